@@ -1,0 +1,76 @@
+"""Typed errors for the server's 4xx answers and for jobs that did not succeed."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import httpx
+
+
+class PipebedError(Exception):
+    """An answer of the server that is not a success."""
+
+    def __init__(self, message: str, status_code: int | None = None, detail: Any = None) -> None:
+        super().__init__(message)
+        self.status_code = status_code
+        self.detail = detail
+
+
+class SceneRejected(PipebedError):
+    """422: the scene is invalid or over the server's limits; ``paths`` names the keys."""
+
+    @property
+    def errors(self) -> list[dict[str, Any]]:
+        return self.detail if isinstance(self.detail, list) else []
+
+    @property
+    def paths(self) -> list[str]:
+        return [
+            err.get("path") or ".".join(str(p) for p in err.get("loc", [])[1:])
+            for err in self.errors
+        ]
+
+
+class Unauthorized(PipebedError):
+    """401: no token or a wrong one."""
+
+
+class NotFound(PipebedError):
+    """404: no such job, no results yet, or no such key in the store."""
+
+
+class QueueFull(PipebedError):
+    """429: too many jobs are waiting; ``retry_after`` seconds is the server's advice."""
+
+    def __init__(self, message: str, status_code: int, detail: Any, retry_after: float) -> None:
+        super().__init__(message, status_code, detail)
+        self.retry_after = retry_after
+
+
+class JobFailed(PipebedError):
+    """The job ended ``failed`` or ``dismissed``; ``status`` says which, the message why."""
+
+    def __init__(self, job_id: str, status: str, message: str) -> None:
+        super().__init__(f"job {job_id} {status}: {message}")
+        self.job_id, self.status = job_id, status
+
+
+def raise_for(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        detail = response.json().get("detail")
+    except ValueError:
+        detail = response.text
+    code = response.status_code
+    if code == 422:
+        lines = [f"{err.get('path') or '(scene)'}: {err.get('msg')}" for err in detail or []]
+        raise SceneRejected("scene rejected:\n  " + "\n  ".join(lines), code, detail)
+    text = f"{code} {response.request.method} {response.request.url}: {detail}"
+    if code == 401:
+        raise Unauthorized(text, code, detail)
+    if code == 404:
+        raise NotFound(text, code, detail)
+    if code == 429:
+        raise QueueFull(text, code, detail, float(response.headers.get("retry-after", 30)))
+    raise PipebedError(text, code, detail)

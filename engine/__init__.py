@@ -1,0 +1,11 @@
+"""pipebed engine: particle-resolved pipe flows with beds of spheres of two sizes."""
+
+__version__ = "0.1.0"
+
+from .run import Cancelled, Progress, run  # noqa: E402
+from .scene import Scene, apply_overrides  # noqa: E402
+from .simulation import Simulation, SimulationError  # noqa: E402
+from .store import StoreExists  # noqa: E402
+
+__all__ = ["Cancelled", "Progress", "Scene", "Simulation", "SimulationError", "StoreExists",
+           "__version__", "apply_overrides", "run"]

@@ -1,0 +1,580 @@
+"""Uhlmann's immersed boundary method for rigid spheres (method.md section 5), as array kernels.
+
+All kernels are pure functions of arrays. Fields are padded float64 arrays of shape
+(nx + 2, ny + 2, nz + 2) (docs/conventions.md); ``origin[c, a]`` is the position, in cells, of
+padded index 0 of velocity component c along axis a (``Grid.offsets(c)``: 0 along c, -1/2
+across), so that point (i, j, k) of component c sits at ((i + origin[c, 0]) dx, ...).
+``periodic`` is an int8 array of three flags. Along a periodic axis the stencil indices wrap into
+the interior 1..n, so a sphere across the boundary sees its periodic images; along a wall axis
+interpolation may read the ghost layer (index 0 and n + 1, filled by the boundary conditions) and
+spreading writes only to the interior 1..n.
+
+The regularized delta function is the 3-point kernel of Roma, Peskin & Berger (1999):
+
+    phi(r) = (1 + sqrt(1 - 3 r^2)) / 3                      |r| <= 1/2
+           = (5 - 3 |r| - sqrt(1 - 3 (1 - |r|)^2)) / 6      1/2 <= |r| <= 3/2
+           = 0                                              otherwise
+    delta_h(x) = phi(x/dx) phi(y/dx) phi(z/dx) / dx^3
+
+Spreading is a scatter; it is made race-free by colouring the markers: the axis with the most cells
+is cut into slabs of at least three cells, markers are sorted into slabs by their cell, and the even
+slabs are spread in parallel, then the odd ones. A marker in a slab writes at most one plane beyond
+either side of its slab, so two slabs of the same parity never write the same point (an even number
+of slabs keeps this true across a periodic boundary).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import NDArray
+
+from engine.boundary import fill_velocity_ghosts
+from engine.grid import Grid
+from engine.markers import (
+    DEFAULT_RETRACTION,
+    marker_count,
+    marker_volume,
+    retracted_radius,
+    saff_kuijlaars,
+)
+
+SLAB_WIDTH = 4
+"""Cells per colouring slab (at least 3 for the 3-point kernel)."""
+
+
+@njit(inline="always", cache=True)
+def _roma(r: float) -> float:
+    a = abs(r)
+    if a <= 0.5:
+        return (1.0 + math.sqrt(max(0.0, 1.0 - 3.0 * a * a))) / 3.0
+    if a <= 1.5:
+        b = 1.0 - a
+        return (5.0 - 3.0 * a - math.sqrt(max(0.0, 1.0 - 3.0 * b * b))) / 6.0
+    return 0.0
+
+
+@njit(cache=True)
+def roma_delta(r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """One-dimensional kernel phi(r) of Roma et al. (1999), r in grid spacings (see module)."""
+    for i in range(r.size):
+        out[i] = _roma(r[i])
+
+
+@njit(inline="always", cache=True)
+def _stencil(x: float, dx: float, origin: float) -> tuple[int, float, float, float]:
+    """First index and the three weights of the kernel about the point nearest to x."""
+    s = x / dx - origin
+    i0 = int(math.floor(s + 0.5))
+    return i0 - 1, _roma(s - i0 + 1.0), _roma(s - i0), _roma(s - i0 - 1.0)
+
+
+@njit(inline="always", cache=True)
+def _pick(m: int, w0: float, w1: float, w2: float) -> float:
+    if m == 0:
+        return w0
+    if m == 1:
+        return w1
+    return w2
+
+
+@njit(inline="always", cache=True)
+def _index(i: int, n: int, periodic: int, lo: int, hi: int) -> int:
+    """Padded index i wrapped into 1..n along a periodic axis; -1 outside lo..hi otherwise."""
+    if periodic:
+        return (i - 1) % n + 1
+    if i < lo or i > hi:
+        return -1
+    return i
+
+
+@njit(inline="always", cache=True)
+def _interp_one(f: NDArray[np.float64], x: float, y: float, z: float, org: NDArray[np.float64],
+                dx: float, periodic: NDArray[np.int8]) -> float:
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+    i0, a0, a1, a2 = _stencil(x, dx, org[0])
+    j0, b0, b1, b2 = _stencil(y, dx, org[1])
+    k0, c0, c1, c2 = _stencil(z, dx, org[2])
+    acc = 0.0
+    for m in range(3):
+        i = _index(i0 + m, nx, periodic[0], 0, nx + 1)
+        if i < 0:
+            continue
+        wa = _pick(m, a0, a1, a2)
+        for n in range(3):
+            j = _index(j0 + n, ny, periodic[1], 0, ny + 1)
+            if j < 0:
+                continue
+            wab = wa * _pick(n, b0, b1, b2)
+            for q in range(3):
+                k = _index(k0 + q, nz, periodic[2], 0, nz + 1)
+                if k < 0:
+                    continue
+                acc += wab * _pick(q, c0, c1, c2) * f[i, j, k]
+    return acc
+
+
+@njit(parallel=True, cache=True)
+def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+                X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
+                periodic: NDArray[np.int8], out: NDArray[np.float64]) -> None:
+    """Velocity at the markers, out[ml, c] = U_c(X_l) (section 5, first step):
+
+        U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3
+    """
+    for ml in prange(X.shape[0]):
+        out[ml, 0] = _interp_one(u, X[ml, 0], X[ml, 1], X[ml, 2], origin[0], dx, periodic)
+        out[ml, 1] = _interp_one(v, X[ml, 0], X[ml, 1], X[ml, 2], origin[1], dx, periodic)
+        out[ml, 2] = _interp_one(w, X[ml, 0], X[ml, 1], X[ml, 2], origin[2], dx, periodic)
+
+
+@njit(inline="always", cache=True)
+def _spread_one(f: NDArray[np.float64], x: float, y: float, z: float, value: float,
+                org: NDArray[np.float64], dx: float, periodic: NDArray[np.int8]) -> None:
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+    i0, a0, a1, a2 = _stencil(x, dx, org[0])
+    j0, b0, b1, b2 = _stencil(y, dx, org[1])
+    k0, c0, c1, c2 = _stencil(z, dx, org[2])
+    for m in range(3):
+        i = _index(i0 + m, nx, periodic[0], 1, nx)
+        if i < 0:
+            continue
+        wa = value * _pick(m, a0, a1, a2)
+        for n in range(3):
+            j = _index(j0 + n, ny, periodic[1], 1, ny)
+            if j < 0:
+                continue
+            wab = wa * _pick(n, b0, b1, b2)
+            for q in range(3):
+                k = _index(k0 + q, nz, periodic[2], 1, nz)
+                if k < 0:
+                    continue
+                f[i, j, k] += wab * _pick(q, c0, c1, c2)
+
+
+@njit(parallel=True, cache=True)
+def spread(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+           X: NDArray[np.float64], F: NDArray[np.float64], dV: NDArray[np.float64],
+           scale: float, dx: float, origin: NDArray[np.float64], periodic: NDArray[np.int8],
+           order: NDArray[np.int64], slab_start: NDArray[np.int64]) -> None:
+    """Add scale * f to the fields, f the marker forces spread with the same kernel (8):
+
+        f_c[ijk] = sum_l F_lc delta_h(x_c[ijk] - X_l) dV_l
+
+    (scale = zeta_k dt gives u*** = u** + zeta_k dt f). ``order`` lists the markers slab by slab,
+    slab s holding order[slab_start[s]:slab_start[s + 1]] (``sort_into_slabs``); even slabs run
+    in parallel, then odd ones, so no two threads write the same point.
+    """
+    n_slabs = slab_start.size - 1
+    inv_vol = 1.0 / (dx * dx * dx)
+    for parity in range(2):
+        for t in prange((n_slabs - parity + 1) // 2):
+            s = 2 * t + parity
+            for q in range(slab_start[s], slab_start[s + 1]):
+                ml = order[q]
+                c = scale * dV[ml] * inv_vol
+                x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+                _spread_one(u, x, y, z, c * F[ml, 0], origin[0], dx, periodic)
+                _spread_one(v, x, y, z, c * F[ml, 1], origin[1], dx, periodic)
+                _spread_one(w, x, y, z, c * F[ml, 2], origin[2], dx, periodic)
+
+
+def slab_layout(shape: tuple[int, int, int], periodic: tuple[bool, bool, bool]) -> tuple[int, int]:
+    """Colouring axis (the one with most cells) and slab count (even along a periodic axis)."""
+    axis = int(np.argmax(shape))
+    n = shape[axis]
+    n_slabs = 2 * (n // (2 * SLAB_WIDTH)) if periodic[axis] else n // SLAB_WIDTH
+    return axis, max(1, n_slabs)
+
+
+@njit(cache=True)
+def sort_into_slabs(X: NDArray[np.float64], axis: int, dx: float, n: int, periodic: int,
+                    n_slabs: int, order: NDArray[np.int64], slab_start: NDArray[np.int64]) -> None:
+    """Counting sort of the markers by slab, slab s = min(cell // SLAB_WIDTH, n_slabs - 1) with
+    cell = floor(X_axis / dx) (wrapped into 0..n-1 along a periodic axis, clipped otherwise)."""
+    m = X.shape[0]
+    slab_start[:] = 0
+    for ml in range(m):
+        s = _slab(X[ml, axis], dx, n, periodic, n_slabs)
+        slab_start[s + 1] += 1
+    for s in range(n_slabs):
+        slab_start[s + 1] += slab_start[s]
+    fill = slab_start[:-1].copy()
+    for ml in range(m):
+        s = _slab(X[ml, axis], dx, n, periodic, n_slabs)
+        order[fill[s]] = ml
+        fill[s] += 1
+
+
+@njit(inline="always", cache=True)
+def _slab(x: float, dx: float, n: int, periodic: int, n_slabs: int) -> int:
+    c = int(math.floor(x / dx))
+    c = c % n if periodic else min(max(c, 0), n - 1)
+    return min(c // SLAB_WIDTH, n_slabs - 1)
+
+
+@njit(parallel=True, cache=True)
+def place_markers(centre: NDArray[np.float64], owner: NDArray[np.int64],
+                  offset: NDArray[np.float64], X: NDArray[np.float64]) -> None:
+    """Marker positions X_l = x_c(owner_l) + R_r e_l (e_l the unit points of (15), (16))."""
+    for ml in prange(X.shape[0]):
+        p = owner[ml]
+        for a in range(3):
+            X[ml, a] = centre[p, a] + offset[ml, a]
+
+
+@njit(parallel=True, cache=True)
+def marker_forces(U: NDArray[np.float64], offset: NDArray[np.float64],
+                  owner: NDArray[np.int64], velocity: NDArray[np.float64],
+                  omega: NDArray[np.float64], inv_zdt: float, F: NDArray[np.float64],
+                  F_total: NDArray[np.float64]) -> None:
+    """Marker force (13), (14), accumulated over multi-direct forcing iterations:
+
+        U_d = u_c + w_c x (X_l - x_c)                                             (13)
+        F_l = (U_d - U(X_l)) / (zeta_k dt),   F_total += F_l                     (14)
+
+    ``offset`` is X_l - x_c.
+    """
+    for ml in prange(U.shape[0]):
+        p = owner[ml]
+        rx, ry, rz = offset[ml, 0], offset[ml, 1], offset[ml, 2]
+        ud0 = velocity[p, 0] + omega[p, 1] * rz - omega[p, 2] * ry
+        ud1 = velocity[p, 1] + omega[p, 2] * rx - omega[p, 0] * rz
+        ud2 = velocity[p, 2] + omega[p, 0] * ry - omega[p, 1] * rx
+        F[ml, 0] = (ud0 - U[ml, 0]) * inv_zdt
+        F[ml, 1] = (ud1 - U[ml, 1]) * inv_zdt
+        F[ml, 2] = (ud2 - U[ml, 2]) * inv_zdt
+        F_total[ml, 0] += F[ml, 0]
+        F_total[ml, 1] += F[ml, 1]
+        F_total[ml, 2] += F[ml, 2]
+
+
+@njit(parallel=True, cache=True)
+def marker_moments(F: NDArray[np.float64], dV: NDArray[np.float64],
+                   offset: NDArray[np.float64], first: NDArray[np.int64],
+                   force: NDArray[np.float64], torque: NDArray[np.float64]) -> None:
+    """IBM integrals per particle p, markers first[p]..first[p+1]-1:
+
+        INT f dV             = sum_l F_l dV_l                                    (30)
+        INT (x - x_c) x f dV = sum_l (X_l - x_c) x F_l dV_l                      (31)
+    """
+    for p in prange(first.size - 1):
+        f0 = f1 = f2 = t0 = t1 = t2 = 0.0
+        for ml in range(first[p], first[p + 1]):
+            g0, g1, g2 = F[ml, 0] * dV[ml], F[ml, 1] * dV[ml], F[ml, 2] * dV[ml]
+            rx, ry, rz = offset[ml, 0], offset[ml, 1], offset[ml, 2]
+            f0 += g0
+            f1 += g1
+            f2 += g2
+            t0 += ry * g2 - rz * g1
+            t1 += rz * g0 - rx * g2
+            t2 += rx * g1 - ry * g0
+        force[p, 0], force[p, 1], force[p, 2] = f0, f1, f2
+        torque[p, 0], torque[p, 1], torque[p, 2] = t0, t1, t2
+
+
+@njit(inline="always", cache=True)
+def _fraction(px: float, py: float, pz: float, R: float, h: float) -> float:
+    """Volume fraction of the cube of half-side h centred at (px, py, pz) (relative to the
+    sphere centre) inside the sphere of radius R: level-set approximation of Kempe & Frohlich
+    (2012), alpha = sum_m max(-phi_m, 0) / sum_m |phi_m| over the 8 corners, phi = |x| - R."""
+    d2 = px * px + py * py + pz * pz
+    band = R + 0.8660254037844387 * 2.0 * h
+    if d2 >= band * band:
+        return 0.0
+    inner = R - 0.8660254037844387 * 2.0 * h
+    if inner > 0.0 and d2 <= inner * inner:
+        return 1.0
+    neg = 0.0
+    tot = 0.0
+    for sx in (-h, h):
+        for sy in (-h, h):
+            for sz in (-h, h):
+                x, y, z = px + sx, py + sy, pz + sz
+                phi = math.sqrt(x * x + y * y + z * z) - R
+                tot += abs(phi)
+                if phi < 0.0:
+                    neg -= phi
+    if tot == 0.0:
+        return 0.0
+    return neg / tot
+
+
+@njit(inline="always", cache=True)
+def _range(xc: float, R: float, dx: float, org: float, n: int, periodic: int) -> tuple[int, int]:
+    lo = int(math.floor((xc - R) / dx - org)) - 1
+    hi = int(math.ceil((xc + R) / dx - org)) + 1
+    if not periodic:
+        lo = max(lo, 1)
+        hi = min(hi, n)
+    return lo, hi
+
+
+@njit(parallel=True, cache=True)
+def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+                       centre: NDArray[np.float64], radius: NDArray[np.float64], dx: float,
+                       origin: NDArray[np.float64], periodic: NDArray[np.int8],
+                       momentum: NDArray[np.float64], angular: NDArray[np.float64]) -> None:
+    """Fluid momentum and angular momentum (per unit density) inside each sphere:
+
+        INT u dV             = sum_ijk u_ijk dx^3 alpha_ijk                      (32)
+        INT (x - x_c) x u dV = sum_ijk (x_ijk - x_c) x u_ijk dx^3 alpha_ijk      (33)
+
+    each component on its own staggered points, alpha_ijk the fraction of that component's cell
+    (the cube of side dx centred on the point) inside the sphere (``_fraction``). Along periodic
+    axes the indices wrap (x_ijk then stays the unwrapped image next to the sphere); along wall
+    axes only interior points 1..n count.
+    """
+    h = 0.5 * dx
+    vol = dx * dx * dx
+    for p in prange(centre.shape[0]):
+        R = radius[p]
+        m0 = m1 = m2 = a0 = a1 = a2 = 0.0
+        for c in range(3):
+            f = u if c == 0 else (v if c == 1 else w)
+            nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+            org = origin[c]
+            ilo, ihi = _range(centre[p, 0], R, dx, org[0], nx, periodic[0])
+            jlo, jhi = _range(centre[p, 1], R, dx, org[1], ny, periodic[1])
+            klo, khi = _range(centre[p, 2], R, dx, org[2], nz, periodic[2])
+            for i in range(ilo, ihi + 1):
+                rx = (i + org[0]) * dx - centre[p, 0]
+                iw = (i - 1) % nx + 1
+                for j in range(jlo, jhi + 1):
+                    ry = (j + org[1]) * dx - centre[p, 1]
+                    jw = (j - 1) % ny + 1
+                    for k in range(klo, khi + 1):
+                        rz = (k + org[2]) * dx - centre[p, 2]
+                        alpha = _fraction(rx, ry, rz, R, h)
+                        if alpha == 0.0:
+                            continue
+                        q = f[iw, jw, (k - 1) % nz + 1] * alpha * vol
+                        if c == 0:
+                            m0 += q
+                            a1 += rz * q
+                            a2 -= ry * q
+                        elif c == 1:
+                            m1 += q
+                            a2 += rx * q
+                            a0 -= rz * q
+                        else:
+                            m2 += q
+                            a0 += ry * q
+                            a1 -= rx * q
+        momentum[p, 0], momentum[p, 1], momentum[p, 2] = m0, m1, m2
+        angular[p, 0], angular[p, 1], angular[p, 2] = a0, a1, a2
+
+
+@dataclass
+class ContactSetup:
+    """What ``engine.contacts.advance`` needs besides the particles and the fluid increments:
+    the contact history ``state``, the bounding ``geometry`` (engine.rigid.Geometry), the contact
+    ``params`` (engine.rigid.ContactParams) and the number of sub-steps per stage ``n_sub``."""
+
+    state: Any
+    geometry: Any
+    params: Any
+    n_sub: int
+
+
+def _counts(radius: NDArray[np.float64], species: NDArray[np.int32], dx: float,
+            n_markers: int | Sequence[int] | Mapping[int, int] | None,
+            retraction: float) -> NDArray[np.int64]:
+    """Markers per particle: the override (one count, or one per species index) or the rule."""
+    if n_markers is None:
+        return np.array([marker_count(2.0 * r / dx, retraction) for r in radius], dtype=np.int64)
+    if isinstance(n_markers, int | np.integer):
+        return np.full(radius.size, int(n_markers), dtype=np.int64)
+    return np.array([int(n_markers[int(s)]) for s in species], dtype=np.int64)
+
+
+class ParticleModel:
+    """Rigid spheres coupled to the fluid by Uhlmann's IBM, one call per RK stage.
+
+    ``stage`` takes u** (after the pipe-wall forcing), adds zeta_k dt f in place (u***, eq. (8)) and
+    advances the particles over the stage with the coupling of (3), (4) in the Breugem (2012) /
+    Kempe & Frohlich (2012) form, integrated over the stage of length zeta_k dt:
+
+        m_p du_c   = -rho_f zeta_k dt sum_l F_l dV_l + rho_f [I_k - I_{k-1}]
+                     + (rho_p - rho_f) V_p g zeta_k dt + (contacts)
+        I_p dw_c   = -rho_f zeta_k dt sum_l r_l x F_l dV_l + rho_f [L_k - L_{k-1}] + (contacts)
+
+    with I, L the fluid momentum and angular momentum inside the sphere, (32), (33).
+
+    Where the internal integrals are evaluated: I_k = I(u***_k, x_c^{k-1}), the field *after*
+    the particle forcing of this stage, on the sphere where it sits during this stage (before it
+    moves); I_{k-1} is the same quantity stored from the previous stage (field u***_{k-1}, the
+    position of that stage). Each integral pairs a field and a position of the same instant, the
+    differences telescope over the run (the total impulse is exact), they include the pressure
+    impulse of the previous projection and the viscous and advective change of this stage, and
+    the forcing that lands inside the sphere appears on both sides, so the particle feels only
+    the part of its forcing that leaves its volume. A lumped model of this coupling damps the
+    slip between sphere and inner fluid by the factor 1 - kappa (1 + rho_f/rho_p) per stage,
+    kappa ~ 1.5 dx/R (the share of the shell forcing that lands inside), stable down to density
+    ratios near 0.1 at 16 cells per diameter, where the rigid-body approximation I = V_p u_c
+    (Uhlmann 2005) fails below about 1.2. On the very first stage (no history) I_{k-1} is taken
+    from u** at the same position.
+
+    Gravity: the fluid carries no hydrostatic pressure; each particle feels its net weight
+    (rho_p - rho_f) V_p g, so a sphere of density ratio 1 feels no net force and a bed at rest
+    stays at rest.
+
+    ``hydrodynamic_force`` / ``hydrodynamic_torque`` (N, N m): the fluid's force on each particle
+    (IBM integral and internal-fluid term, no weight, no contact), averaged over the stages of the
+    current step with their weights zeta_k (the step value once the last stage ran). ``fixed``
+    particles keep their (zero) velocity, forcing the fluid to rest at their markers, and their
+    force is still measured.
+
+    ``stage`` refills the ghost layers of u, v, w after spreading (the divergence of (9) reads
+    them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
+    """
+
+    def __init__(self, grid: Grid, particles: Any, *, rho_f: float, nu: float,
+                 gravity: Sequence[float], n_markers: int | Sequence[int] | None = None,
+                 retraction: float = DEFAULT_RETRACTION, forcing_iterations: int = 1,
+                 contacts: Any = None) -> None:
+        self.grid = grid
+        self.particles = particles
+        self.rho_f = float(rho_f)
+        self.nu = float(nu)
+        self.gravity = np.asarray(gravity, dtype=np.float64)
+        self.retraction = float(retraction)
+        self.forcing_iterations = int(forcing_iterations)
+        self.contacts = contacts
+        dx = grid.dx
+        self.dx = dx
+        self.origin = np.array([grid.offsets(c) for c in range(3)])
+        self.periodic = np.array(grid.periodic, dtype=np.int8)
+        self._walled = np.array([not q for q in grid.periodic], dtype=np.int64)
+        self.lengths = np.array(grid.lengths)
+
+        radius = np.asarray(particles.radius, dtype=np.float64)
+        n = radius.size
+        counts = _counts(radius, np.asarray(particles.species), dx, n_markers, retraction)
+        self.n_markers = counts
+        self.first = np.concatenate(([0], np.cumsum(counts))).astype(np.int64)
+        self.owner = np.repeat(np.arange(n, dtype=np.int64), counts)
+        units = {c: saff_kuijlaars(int(c)) for c in np.unique(counts)}
+        self.offset = np.concatenate(
+            [retracted_radius(r, dx, retraction) * units[c] for r, c in zip(radius, counts,
+                                                                               strict=True)])
+        self.dV = np.concatenate(
+            [np.full(c, marker_volume(r, dx, int(c), retraction)) for r, c in zip(radius, counts,
+                                                                                 strict=True)])
+        m = int(self.first[-1])
+        self.X = np.empty((m, 3))
+        self._U = np.empty((m, 3))
+        self._F = np.empty((m, 3))
+        self.marker_force = np.zeros((m, 3))
+        self._axis, n_slabs = slab_layout(grid.shape, grid.periodic)
+        self._order = np.empty(m, dtype=np.int64)
+        self._slab_start = np.empty(n_slabs + 1, dtype=np.int64)
+
+        self.radius = radius
+        self.volume = 4.0 / 3.0 * math.pi * radius**3
+        self.mass = np.asarray(particles.density, dtype=np.float64) * self.volume
+        self.inertia = 0.4 * self.mass * radius**2
+        self._momentum = np.zeros((n, 3))
+        self._angular = np.zeros((n, 3))
+        self._momentum_prev = np.zeros((n, 3))
+        self._angular_prev = np.zeros((n, 3))
+        self._has_history = False
+        self._ibm_force = np.zeros((n, 3))
+        self._ibm_torque = np.zeros((n, 3))
+        self._sum_force = np.zeros((n, 3))
+        self._sum_torque = np.zeros((n, 3))
+        self._sum_time = 0.0
+        self.hydrodynamic_force = np.zeros((n, 3))
+        self.hydrodynamic_torque = np.zeros((n, 3))
+
+    def _integrals(self, u: NDArray[np.float64], v: NDArray[np.float64],
+                   w: NDArray[np.float64], momentum: NDArray[np.float64],
+                   angular: NDArray[np.float64]) -> None:
+        p = self.particles
+        internal_integrals(u, v, w, np.ascontiguousarray(p.position, dtype=np.float64),
+                           self.radius, self.dx, self.origin, self.periodic, momentum, angular)
+
+    def stage(self, u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+              k: int, zeta_dt: float) -> None:
+        """RK stage k (0, 1, 2) of length zeta_dt = zeta_k dt: forcing (13), (14), (8) in place,
+        coupling (3), (4) with (30)-(33), then the particles advance over the stage."""
+        p = self.particles
+        fixed = np.asarray(p.fixed, dtype=bool)
+        position = np.ascontiguousarray(p.position, dtype=np.float64)
+        velocity = np.where(fixed[:, None], 0.0, p.velocity)
+        omega = np.where(fixed[:, None], 0.0, p.angular_velocity)
+        if not self._has_history:
+            self._integrals(u, v, w, self._momentum_prev, self._angular_prev)
+            self._has_history = True
+
+        place_markers(position, self.owner, self.offset, self.X)
+        sort_into_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
+                        int(self.periodic[self._axis]), self._slab_start.size - 1, self._order,
+                        self._slab_start)
+        self.marker_force[:] = 0.0
+        for _ in range(self.forcing_iterations):
+            interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
+            marker_forces(self._U, self.offset, self.owner, velocity, omega, 1.0 / zeta_dt,
+                          self._F, self.marker_force)
+            spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
+                   self.periodic, self._order, self._slab_start)
+            fill_velocity_ghosts(u, v, w, self._walled)
+        marker_moments(self.marker_force, self.dV, self.offset, self.first, self._ibm_force,
+                       self._ibm_torque)
+        self._integrals(u, v, w, self._momentum, self._angular)
+
+        force = self.rho_f * ((self._momentum - self._momentum_prev) / zeta_dt - self._ibm_force)
+        torque = self.rho_f * ((self._angular - self._angular_prev) / zeta_dt - self._ibm_torque)
+        self._momentum_prev[:] = self._momentum
+        self._angular_prev[:] = self._angular
+        if k == 0:
+            self._sum_force[:] = 0.0
+            self._sum_torque[:] = 0.0
+            self._sum_time = 0.0
+        self._sum_force += zeta_dt * force
+        self._sum_torque += zeta_dt * torque
+        self._sum_time += zeta_dt
+        self.hydrodynamic_force = self._sum_force / self._sum_time
+        self.hydrodynamic_torque = self._sum_torque / self._sum_time
+
+        weight = (self.mass - self.rho_f * self.volume)[:, None] * self.gravity[None, :]
+        dv = zeta_dt * (force + weight) / self.mass[:, None]
+        dw = zeta_dt * torque / self.inertia[:, None]
+        dv[fixed] = 0.0
+        dw[fixed] = 0.0
+        self._advance(dv, dw, zeta_dt)
+
+    def _advance(self, dv: NDArray[np.float64], dw: NDArray[np.float64], zeta_dt: float) -> None:
+        """Particles over the stage: with contacts, the sub-stepped (34)-(36) of engine.rigid;
+        without, (34)-(36) with the fluid increments only (one trapezoidal step)."""
+        p = self.particles
+        if self.contacts is not None:
+            from engine.contacts import advance
+
+            c = self.contacts
+            advance(p, c.state, c.geometry, c.params, dv, dw, zeta_dt, c.n_sub)
+            return
+        old = np.array(p.velocity, dtype=np.float64)
+        p.velocity[...] = old + dv
+        p.angular_velocity[...] = np.asarray(p.angular_velocity) + dw
+        p.position[...] = np.asarray(p.position) + 0.5 * zeta_dt * (old + p.velocity)
+        for a in range(3):
+            if self.periodic[a]:
+                p.position[:, a] = np.mod(p.position[:, a], self.lengths[a])
+
+    def state_arrays(self) -> dict[str, NDArray[np.float64]]:
+        """History for a checkpoint: the internal-fluid integrals of the last stage."""
+        return {"ibm_momentum_prev": self._momentum_prev.copy(),
+                "ibm_angular_prev": self._angular_prev.copy(),
+                "ibm_has_history": np.array([float(self._has_history)])}
+
+    def load_state(self, d: Mapping[str, Any]) -> None:
+        """Restore what ``state_arrays`` saved."""
+        self._momentum_prev[:] = np.asarray(d["ibm_momentum_prev"])
+        self._angular_prev[:] = np.asarray(d["ibm_angular_prev"])
+        self._has_history = bool(np.asarray(d["ibm_has_history"]).ravel()[0])

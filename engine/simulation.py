@@ -1,0 +1,208 @@
+"""The simulation: assembles only the models a scene needs; the time step reads on one screen.
+
+One step (method.md section 3), for each RK3 stage k with zeta_k dt:
+    u*   predictor (5)-(6)                               fluid.predictor
+    u**  pipe-wall forcing (7), (12)                     walls.PipeWall.force
+    u*** particle forcing (8) and particle motion        ibm.ParticleModel.stage
+    u^k  projection (9)-(11)                             pressure.PoissonSolver.project
+         flow-rate control                               flowrate.FlowRateControl.correct
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from . import rk3
+from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .flowrate import FlowRateControl
+from .fluid import kinetic_energy, max_speed, predictor
+from .grid import Grid
+from .pressure import PoissonSolver
+from .scene import CFL_LIMIT, Scene
+from .walls import PipeWall
+
+
+class SimulationError(RuntimeError):
+    """The run cannot go on (non-finite or runaway values); the state before is kept."""
+
+
+class Simulation:
+    """A scene on its grid, with its fields, particles and the models it needs."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.derived = d = scene.derived()
+        self.grid = grid = Grid(d.grid, d.dx, tuple(scene.domain.walls))
+        self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+        self.u, self.v, self.w, self.p = (grid.zeros() for _ in range(4))
+        self._star = [grid.zeros() for _ in range(3)]
+        self._rhs = [grid.zeros() for _ in range(3)]
+        self.pressure = PoissonSolver(grid)
+        self.wall = PipeWall(grid, scene.domain.diameter) if scene.domain.kind == "pipe" else None
+        self.flow = self._flow_control() if scene.flow is not None else None
+        self.particles = None
+        self.particle_model = None
+        self.contacts = None
+        if d.n_particles:
+            from .particles_setup import build_particle_model
+
+            self.particles, self.particle_model = build_particle_model(scene, grid)
+        self.models = list(d.models)
+        self.t = 0.0
+        self.step_count = 0
+        self.dt = d.dt
+        self._speed_ref: float | None = None
+        self._initial_flow()
+
+    # ---- set-up ------------------------------------------------------------------------
+    def _flow_control(self) -> FlowRateControl:
+        scene, grid = self.scene, self.grid
+        if self.wall is not None:
+            pts = self.wall.points[0]
+            area = math.pi * self.wall.radius**2
+            fj, fk = pts.fluid_j, pts.fluid_k
+        else:
+            jj, kk = np.meshgrid(np.arange(1, grid.shape[1] + 1), np.arange(1, grid.shape[2] + 1),
+                                 indexing="ij")
+            fj, fk = jj.ravel(), kk.ravel()
+            area = grid.lengths[1] * grid.lengths[2]
+        return FlowRateControl(fj.astype(np.int64), fk.astype(np.int64), grid.dx, area,
+                               scene.flow.bulk_velocity)
+
+    def _initial_flow(self) -> None:
+        """The developed laminar profile (the paper's shock start), or rest without a flow."""
+        if self.flow is None:
+            return
+        grid, u_b = self.grid, self.scene.flow.bulk_velocity
+        y = grid.coordinates(0, 1)[:, None]
+        z = grid.coordinates(0, 2)[None, :]
+        if self.wall is not None:
+            cy, cz = self.wall.centre
+            r2 = ((y - cy) ** 2 + (z - cz) ** 2) / self.wall.radius**2
+            profile = np.maximum(2.0 * u_b * (1.0 - r2), 0.0)
+        else:
+            profile = np.full((y.size, z.size), u_b)
+            for axis, coord in ((1, y), (2, z)):
+                if not grid.periodic[axis]:
+                    h = grid.lengths[axis]
+                    profile = profile * 6.0 * (coord / h) * (1.0 - coord / h)
+        self.u[:] = profile[None, :, :]
+        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+        if self.wall is not None:
+            self.wall.force(self.u, self.v, self.w)
+        self.flow.correct(self.u, 1.0)
+        self.flow.gx = 0.0
+        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+
+    # ---- time stepping -------------------------------------------------------------------
+    def time_step(self) -> float:
+        """dt of the next step: fixed, or adapted to the CFL number when the scene gives cfl."""
+        d = self.derived
+        dt = d.dt
+        if self.scene.numerics.dt is None:
+            cfl = self.scene.numerics.cfl or self.scene.numerics.preset.cfl
+            speed = max_speed(self.u, self.v, self.w)
+            if self.particles is not None and len(self.particles):
+                speed = max(speed, float(np.abs(self.particles.velocity).sum(axis=1).max()))
+            if speed > 0.0:
+                dt = min(dt, cfl * d.dx / speed)
+        return min(dt, d.t_end - self.t) if self.t + dt > d.t_end else dt
+
+    def step(self) -> None:
+        """Advance one time step of three RK3 stages."""
+        if self._speed_ref is None:
+            self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
+        dt = self.dt = self.time_step()
+        nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
+        gx = self.flow.gx if self.flow is not None else 0.0
+        for k in range(3):
+            zeta_dt = rk3.ZETA[k] * dt
+            us, vs, ws = self._star
+            predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs, nu, dx, dt,
+                      rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
+            self._star = [self.u, self.v, self.w]
+            self.u, self.v, self.w = us, vs, ws
+            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+            if self.wall is not None:
+                self.wall.force(self.u, self.v, self.w)
+            if self.particle_model is not None:
+                self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
+            self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
+            if self.flow is not None:
+                self.flow.correct(self.u, zeta_dt)
+                gx = self.flow.gx
+            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+            fill_ghosts(self.p, PRESSURE, self.walled)
+        self.t += dt
+        self.step_count += 1
+        self._guard()
+
+    def _guard(self) -> None:
+        speed = max_speed(self.u, self.v, self.w)
+        limit = 1e3 * self._speed_ref
+        bad = None
+        if not math.isfinite(speed):
+            bad = "the fluid velocity is not finite"
+        elif speed > limit:
+            bad = f"the fluid velocity runs away (|u| = {speed:.3e} m/s > {limit:.3e})"
+        elif self.particles is not None and not np.isfinite(self.particles.position).all():
+            bad = "a particle position is not finite"
+        elif speed * self.dt / self.grid.dx > 2.0 * CFL_LIMIT:
+            bad = (f"the CFL number {speed * self.dt / self.grid.dx:.2f} is far beyond the "
+                   f"stability limit {CFL_LIMIT:.2f}: lower numerics.dt or give numerics.cfl")
+        if bad:
+            raise SimulationError(f"step {self.step_count}, t = {self.t:.6e} s: {bad}")
+
+    def proceed(self) -> bool:
+        """True while none of the scene's stopping criteria (t_end, t_star_end, steps) is met."""
+        d = self.derived
+        return self.step_count < d.n_steps and self.t < d.t_end * (1.0 - 1e-12)
+
+    def run_steps(self, n: int) -> None:
+        for _ in range(n):
+            self.step()
+
+    # ---- diagnostics -------------------------------------------------------------------
+    @property
+    def t_star(self) -> float:
+        u_b = abs(self.scene.flow.bulk_velocity) if self.scene.flow else 0.0
+        return self.t * u_b / self.scene.reference_length if u_b else 0.0
+
+    def pressure_gradient(self) -> float:
+        """Mean streamwise pressure gradient dp/dx (Pa/m; negative when driving along +x)."""
+        return -self.scene.fluid.density * self.flow.gx if self.flow is not None else 0.0
+
+    def flow_rate(self) -> float:
+        return self.flow.flow_rate(self.u) if self.flow is not None else 0.0
+
+    def kinetic_energy(self) -> float:
+        """Fluid kinetic energy per unit mass averaged over the box (m^2/s^2)."""
+        return kinetic_energy(self.u, self.v, self.w)
+
+    # ---- checkpoints ---------------------------------------------------------------------
+    def state_arrays(self) -> dict[str, Any]:
+        """Everything needed to continue bit for bit."""
+        state: dict[str, Any] = {
+            "u": self.u, "v": self.v, "w": self.w, "p": self.p,
+            "clock": np.array([self.t, self.dt, self.flow.gx if self.flow else 0.0]),
+            "step": np.array([self.step_count]),
+        }
+        if self.particle_model is not None:
+            for key, value in self.particle_model.state_arrays().items():
+                state[f"particles.{key}"] = value
+        return state
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        for name in ("u", "v", "w", "p"):
+            getattr(self, name)[...] = state[name]
+        self.t, self.dt, gx = (float(x) for x in state["clock"])
+        if self.flow is not None:
+            self.flow.gx = gx
+        self.step_count = int(state["step"][0])
+        if self.particle_model is not None:
+            prefix = "particles."
+            self.particle_model.load_state({k[len(prefix):]: v for k, v in state.items()
+                                            if k.startswith(prefix)})

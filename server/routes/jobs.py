@@ -1,0 +1,291 @@
+"""The job routes of the contract (``shared/interface.md`` section 4)."""
+
+from __future__ import annotations
+
+import asyncio
+import html
+import json
+import math
+import tomllib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pydantic import ValidationError
+
+from engine import Scene
+from server.deps import JobDep, SettingsDep, StoreDep, require_token
+from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus
+from server.models import JobList, JobPublic
+
+router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
+
+TOML_TYPES = ("application/toml", "text/toml")
+
+
+def scene_schemas() -> dict[str, Any]:
+    """The scene's JSON schema as OpenAPI components (``Scene`` and its parts)."""
+    schema = Scene.model_json_schema(ref_template="#/components/schemas/{model}")
+    parts = schema.pop("$defs", {})
+    return {**parts, "Scene": schema}
+
+
+SCENE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "a scene document (shared/interface.md section 1), as JSON or TOML",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/Scene"}},
+            "application/toml": {"schema": {"type": "string"}},
+        },
+    }
+}
+
+
+@dataclass(frozen=True)
+class Submitted:
+    data: dict[str, Any]
+    scene: Scene
+    n_cells: int
+    n_steps: int
+
+
+def _error(loc: tuple[Any, ...], msg: str, kind: str) -> dict[str, Any]:
+    return {
+        "type": kind,
+        "loc": ["body", *loc],
+        "path": ".".join(str(part) for part in loc),
+        "msg": msg,
+    }
+
+
+def _rejected(loc: tuple[Any, ...], msg: str, kind: str = "scene") -> RequestValidationError:
+    return RequestValidationError([_error(loc, msg, kind)])
+
+
+DOMAIN_TAGS = ("pipe", "box", "periodic")
+
+
+def _validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
+    """pydantic's errors with scene key paths (the domain's union tag left out)."""
+    return [
+        _error(tuple(p for p in err["loc"] if p not in DOMAIN_TAGS), err["msg"], err["type"])
+        for err in exc.errors(include_url=False)
+    ]
+
+
+def _finite(name: str) -> float:
+    raise ValueError(f"{name} is not a number a scene may hold")
+
+
+def _parse(raw: bytes, content_type: str) -> Any:
+    media = content_type.split(";")[0].strip().lower()
+    try:
+        text = raw.decode("utf-8")
+        if media in TOML_TYPES:
+            return tomllib.loads(text)
+        if media in ("", "application/json") or media.endswith("+json"):
+            return json.loads(text, parse_constant=_finite)
+    except (UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError, JSONDecodeError
+        raise _rejected((), f"unreadable scene: {exc}", "parse") from exc
+    raise HTTPException(
+        status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+        f"send the scene as application/json or application/toml, not {media!r}",
+    )
+
+
+async def submitted_scene(request: Request) -> Submitted:
+    """The request body as a validated scene, or 422 naming the key paths that are wrong."""
+    data = _parse(await request.body(), request.headers.get("content-type", ""))
+    if not isinstance(data, dict):
+        raise _rejected((), "a scene is a JSON object or a TOML document")
+    try:
+        scene = Scene.model_validate(data)
+        derived = scene.derived()
+        n_cells, n_steps = int(derived.n_cells), int(math.ceil(derived.n_steps))
+    except ValidationError as exc:
+        raise RequestValidationError(_validation_errors(exc)) from exc
+    except (ValueError, ArithmeticError) as exc:
+        raise _rejected((), f"the scene's numbers do not work out: {exc}") from exc
+    return Submitted(data, scene, n_cells, n_steps)
+
+
+SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
+
+
+def _public(request: Request, job: JobRecord) -> JobPublic:
+    return JobPublic.from_record(
+        job, str(request.base_url), viewer=request.app.state.viewers.available
+    )
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    openapi_extra=SCENE_BODY,
+    responses={
+        413: {"description": "request body too large"},
+        415: {"description": "neither JSON nor TOML"},
+        429: {"description": "the queue is full"},
+    },
+)
+def create_job(
+    submitted: SubmittedDep,
+    request: Request,
+    response: Response,
+    settings: SettingsDep,
+    store: StoreDep,
+) -> JobPublic:
+    """Queue a scene. Answers 201 with the job and its ``Location``."""
+    if submitted.n_cells > settings.max_cells:
+        raise _rejected(
+            ("numerics",),
+            f"the scene needs {submitted.n_cells} grid cells; this server runs at most"
+            f" {settings.max_cells} (coarsen numerics or shrink the domain)",
+            "limit",
+        )
+    if submitted.n_steps > settings.max_steps:
+        raise _rejected(
+            ("run",),
+            f"the scene needs about {submitted.n_steps} time steps; this server runs at most"
+            f" {settings.max_steps} (end the run earlier)",
+            "limit",
+        )
+    if store.count(JobStatus.accepted) >= settings.max_queued:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            f"{settings.max_queued} jobs are already waiting; try again later",
+            headers={"Retry-After": "60"},
+        )
+    job = store.create(
+        submitted.scene.name, json.dumps(submitted.data), submitted.n_cells, submitted.n_steps
+    )
+    response.headers["Location"] = str(request.url_for("read_job", job_id=job.id))
+    return _public(request, job)
+
+
+@router.get("")
+def list_jobs(
+    request: Request,
+    store: StoreDep,
+    job_status: Annotated[list[JobStatus] | None, Query(alias="status")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=1_000_000_000)] = 0,
+) -> JobList:
+    """The jobs, newest first; ``?status=running&status=accepted`` filters."""
+    jobs = [_public(request, job) for job in store.list(job_status, limit, offset)]
+    return JobList(jobs=jobs, count=len(jobs))
+
+
+@router.get("/{job_id}", responses={404: {"description": "no such job"}})
+def read_job(job: JobDep, request: Request) -> JobPublic:
+    """Status, progress (0-100), step, simulated time, t*, wall time, ETA and links."""
+    return _public(request, job)
+
+
+@router.delete("/{job_id}", responses={404: {"description": "no such job"}})
+def dismiss_job(job: JobDep, request: Request, store: StoreDep) -> JobPublic:
+    """Cancel a queued or running job (it stops within seconds), or dismiss a finished one.
+    Either way the job's files are deleted; its record stays, ``dismissed``."""
+    dismissed = store.dismiss(job.id)
+    assert dismissed is not None
+    return _public(request, dismissed)
+
+
+@router.get("/{job_id}/results", responses={404: {"description": "not (yet) successful"}})
+def read_results(job: JobDep) -> dict[str, Any]:
+    """The run's summary statistics, once the job is ``successful``."""
+    if job.status != JobStatus.successful or job.summary is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"job {job.id} is {job.status}; results come when successful"
+        )
+    return json.loads(job.summary)
+
+
+def _listing(url_path: str, names: list[str]) -> HTMLResponse:
+    """A folder as links, the way fsspec's HTTP file system lists a directory."""
+    base = url_path.rstrip("/")
+    items = "".join(
+        f'<li><a href="{html.escape(f"{base}/{name}")}">{html.escape(name)}</a></li>'
+        for name in names
+    )
+    return HTMLResponse(f"<!doctype html><ul>{items}</ul>")
+
+
+@router.api_route(
+    "/{job_id}/store/{key:path}",
+    methods=["GET", "HEAD"],
+    responses={403: {"description": "path leaves the store"}, 404: {"description": "no such key"}},
+)
+def read_store(job: JobDep, request: Request, settings: SettingsDep, key: str) -> Response:
+    """The job's zarr store, read-only: ``xarray.open_zarr(".../jobs/ID/store")``.
+
+    A missing key answers 404 (zarr reads that as absent); a folder answers a list of links.
+    """
+    root = JobFiles.of(settings.data_dir, job.id).store
+    if job.status == JobStatus.dismissed or not root.is_dir():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job.id} has no store")
+    root = root.resolve()
+    try:
+        target = (root / key).resolve()
+        is_file, is_dir = target.is_file(), target.is_dir()
+    except (OSError, ValueError) as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no such key") from exc
+    if not target.is_relative_to(root):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "the path leaves the store")
+    if is_file:
+        media = "application/json" if target.suffix == ".json" else "application/octet-stream"
+        return FileResponse(target, media_type=media)
+    if is_dir:
+        return _listing(request.url.path, sorted(p.name for p in target.iterdir()))
+    raise HTTPException(status.HTTP_404_NOT_FOUND, f"no key {key!r} in the store")
+
+
+@router.api_route("/{job_id}/store", methods=["GET", "HEAD"], include_in_schema=False)
+def read_store_root(job: JobDep, request: Request, settings: SettingsDep) -> Response:
+    return read_store(job, request, settings, "")
+
+
+@router.get("/{job_id}/events", response_class=EventSourceResponse)
+async def job_events(
+    job: JobDep, request: Request, store: StoreDep
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events: the job (as ``GET /jobs/{id}``) each time it changes, until it ends.
+    The event name is the status."""
+    poll_s = request.app.state.settings.poll_s
+    last: float | None = None
+    current: JobRecord | None = job
+    while current is not None:
+        if current.updated != last:
+            last = current.updated
+            yield ServerSentEvent(
+                data=_public(request, current).model_dump(mode="json"),
+                event=str(current.status),
+                id=f"{current.updated:.6f}",
+            )
+        if current.status in FINISHED or await request.is_disconnected():
+            return
+        await asyncio.sleep(poll_s)
+        current = await run_in_threadpool(store.get, job.id)
+
+
+@router.get(
+    "/{job_id}/view",
+    response_class=RedirectResponse,
+    status_code=status.HTTP_307_TEMPORARY_REDIRECT,
+    responses={404: {"description": "no viewer on this server"}, 409: {"description": "no store"}},
+)
+def open_view(job: JobDep, request: Request, settings: SettingsDep) -> RedirectResponse:
+    """Redirect to the job's 3D view (started on first request)."""
+    viewers = request.app.state.viewers
+    if not viewers.available:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "this server has no 3D viewer")
+    store = JobFiles.of(settings.data_dir, job.id).store
+    if job.status == JobStatus.dismissed or not store.is_dir():
+        raise HTTPException(status.HTTP_409_CONFLICT, f"job {job.id} has no store to view yet")
+    return RedirectResponse(viewers.url(job.id, store), status.HTTP_307_TEMPORARY_REDIRECT)

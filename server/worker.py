@@ -1,0 +1,142 @@
+"""Runs one attempt of one job: the engine into the job's store, progress into the database.
+
+The same function runs in a spawned local process and as a Dask task. It needs only the database
+and the job's folder; the engine is imported here, after the Numba thread count is set.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from server.jobs import JobFiles, JobStore, exclusive
+
+PROGRESS_FIELDS = ("step", "n_steps", "t", "t_star", "wall_s", "eta_s", "fraction")
+
+
+@dataclass(frozen=True)
+class WorkerTask:
+    """What a worker needs to run one attempt (picklable for spawn and Dask)."""
+
+    job_id: str
+    attempt: int
+    db_path: str
+    job_dir: str
+    threads: int
+    checkpoint_interval: float | None = None
+    # Local workers stop (with a checkpoint) when the server that spawned them is gone.
+    parent_pid: int | None = None
+    beat_s: float = 0.5
+
+
+class Monitor(threading.Thread):
+    """Heartbeat thread: writes the latest progress and decides when the engine must stop.
+
+    It stops the run when the job is no longer this attempt's (cancelled, dismissed, re-queued by
+    a server shutdown or restart) and when the parent server died.
+    """
+
+    def __init__(self, store: JobStore, task: WorkerTask, stop: threading.Event) -> None:
+        super().__init__(name=f"pipebed-monitor-{task.job_id}", daemon=True)
+        self.store, self.task, self.stop = store, task, stop
+        self._latest: dict[str, Any] | None = None
+        self._done = threading.Event()
+
+    def report(self, progress: Any) -> None:
+        """The engine's progress callback: keep the latest, the thread writes it."""
+        self._latest = {name: getattr(progress, name) for name in PROGRESS_FIELDS}
+
+    def beat(self) -> None:
+        latest, self._latest = self._latest, None
+        if not self.store.heartbeat(self.task.job_id, self.task.attempt, latest):
+            self.stop.set()
+        if self.task.parent_pid is not None and os.getppid() != self.task.parent_pid:
+            self.stop.set()
+
+    def run(self) -> None:
+        while not self._done.wait(self.task.beat_s):
+            self.beat()
+
+    def close(self) -> None:
+        self._done.set()
+        self.join()
+        self.beat()
+
+
+def _own_process(task: WorkerTask) -> bool:
+    return task.parent_pid is not None and threading.current_thread() is threading.main_thread()
+
+
+def _import_engine(task: WorkerTask) -> Any:
+    if _own_process(task):
+        os.environ["NUMBA_NUM_THREADS"] = str(task.threads)
+    import numba
+
+    import engine
+
+    numba.set_num_threads(max(1, min(task.threads, numba.config.NUMBA_NUM_THREADS)))
+    return engine
+
+
+def has_checkpoint(store: Path) -> bool:
+    return (store / "checkpoint" / "zarr.json").is_file()
+
+
+def run_job(task: WorkerTask) -> str:
+    """Run one attempt; returns ``successful``, ``failed`` or ``stopped`` (to be resumed)."""
+    stop = threading.Event()
+    if _own_process(task):
+        # The server coordinates shutdown; SIGTERM here means "checkpoint and leave".
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    store = JobStore(Path(task.db_path))
+    files = JobFiles(Path(task.job_dir))
+
+    def still_ours() -> bool:
+        # An older attempt may still be writing its checkpoint: wait while the job is ours.
+        return store.heartbeat(task.job_id, task.attempt, None) and not stop.is_set()
+
+    with exclusive(files.lock, keep_trying=still_ours, pause=task.beat_s) as locked:
+        if not locked:
+            return "stopped"
+        return _run_locked(task, store, files, stop)
+
+
+def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: threading.Event) -> str:
+    job = store.start_attempt(task.job_id, task.attempt, os.getpid())
+    if job is None:
+        return "stopped"
+    monitor = Monitor(store, task, stop)
+    monitor.start()
+    engine = None
+    try:
+        engine = _import_engine(task)
+        scene = engine.Scene.model_validate_json(job.scene)
+        resume = has_checkpoint(files.store)
+        options = {}
+        if task.checkpoint_interval is not None:
+            options["checkpoint_interval"] = task.checkpoint_interval
+        summary = engine.run(
+            scene,
+            files.store,
+            resume=resume,
+            overwrite=not resume,
+            progress=monitor.report,
+            should_stop=stop.is_set,
+            **options,
+        )
+    except Exception as exc:
+        monitor.close()
+        if engine is not None and isinstance(exc, engine.Cancelled):
+            return "stopped"
+        files.log.write_text(traceback.format_exc())
+        store.fail(task.job_id, f"{type(exc).__name__}: {exc}", task.attempt)
+        return "failed"
+    monitor.close()
+    store.succeed(task.job_id, task.attempt, summary)
+    return "successful"

@@ -1,0 +1,243 @@
+"""Kernels of the particle IBM (method.md section 5): markers, delta kernel, interpolation,
+spreading, volume fractions, and one forcing stage of the particle model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from engine import ibm
+from engine.grid import Grid
+from engine.markers import (
+    marker_count,
+    marker_volume,
+    retracted_radius,
+    saff_kuijlaars,
+)
+from engine.rigid import Particles
+
+DX = 0.1
+
+
+def _origin() -> np.ndarray:
+    return np.array([Grid.offsets(c) for c in range(3)])
+
+
+def _sphere_markers(centre: np.ndarray, radius: float, n: int) -> np.ndarray:
+    return centre + retracted_radius(radius, DX) * saff_kuijlaars(n)
+
+
+def _coords(grid: Grid, c: int) -> list[np.ndarray]:
+    return np.meshgrid(*(grid.coordinates(c, a) for a in range(3)), indexing="ij")
+
+
+def _spread(grid: Grid, X: np.ndarray, F: np.ndarray, dV: np.ndarray,
+            serial: bool = False) -> list[np.ndarray]:
+    axis, n_slabs = ibm.slab_layout(grid.shape, grid.periodic)
+    if serial:
+        n_slabs = 1
+    order = np.empty(len(X), dtype=np.int64)
+    start = np.empty(n_slabs + 1, dtype=np.int64)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    ibm.sort_into_slabs(X, axis, grid.dx, grid.shape[axis], int(periodic[axis]), n_slabs,
+                        order, start)
+    fields = [grid.zeros() for _ in range(3)]
+    ibm.spread(*fields, X, F, dV, 1.0, grid.dx, _origin(), periodic, order, start)
+    return fields
+
+
+# ---- markers -----------------------------------------------------------------------------
+def test_marker_count_rule() -> None:
+    assert marker_count(20.0, 0.3) == 1183  # the paper's count, pi (20 - 0.6)^2
+    # The paper's 409 for the small spheres is the rule at 12 dx, not at 10 dx (278); a scene
+    # reproduces it with numerics.markers = 409.
+    assert marker_count(12.0, 0.3) == 409
+    assert marker_count(10.0, 0.3) == math.ceil(math.pi * 9.4**2) == 278
+    assert marker_count(16.0, 0.0) == math.ceil(math.pi * 256.0)
+    ratio = marker_count(40.0, 0.3) / marker_count(20.0, 0.3)
+    assert ratio == pytest.approx((40 - 0.6) ** 2 / (20 - 0.6) ** 2, rel=1e-3)
+
+
+@pytest.mark.parametrize("cells", [10.0, 16.0, 20.0])
+def test_markers_one_spacing_apart(cells: float) -> None:
+    n = marker_count(cells)
+    pts = saff_kuijlaars(n)
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=1), 1.0, atol=1e-12)
+    radius = 0.5 * cells * DX
+    X = retracted_radius(radius, DX) * pts
+    d2 = ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    spacing = np.sqrt(d2.min(axis=1))
+    assert np.median(spacing) == pytest.approx(DX, rel=0.1)
+    # the marker volume is the shell of thickness dx around the retracted sphere, about dx^3
+    dv = marker_volume(radius, DX, n)
+    r = retracted_radius(radius, DX)
+    shell = 4.0 / 3.0 * math.pi * ((r + DX / 2) ** 3 - (r - DX / 2) ** 3)
+    assert dv * n == pytest.approx(shell, rel=1e-12)
+    assert dv == pytest.approx(DX**3, rel=0.05)
+
+
+# ---- delta kernel ------------------------------------------------------------------------
+def test_roma_moment_conditions() -> None:
+    rng = np.random.default_rng(3)
+    for s in rng.uniform(-0.5, 0.5, 50):
+        r = s - np.arange(-3, 4)
+        phi = np.empty_like(r)
+        ibm.roma_delta(r, phi)
+        assert phi.sum() == pytest.approx(1.0, abs=1e-14)
+        assert (r * phi).sum() == pytest.approx(0.0, abs=1e-14)
+        assert (phi**2).sum() == pytest.approx(0.5, abs=1e-14)
+        assert np.count_nonzero(phi) <= 3
+    phi = np.empty(3)
+    ibm.roma_delta(np.array([1.5, 2.0, -1.5]), phi)
+    np.testing.assert_allclose(phi, 0.0, atol=1e-15)
+
+
+# ---- interpolation -----------------------------------------------------------------------
+@pytest.mark.parametrize("walls", [(), ("z-", "z+")])
+def test_interpolation_of_linear_field_is_exact(walls: tuple[str, ...]) -> None:
+    grid = Grid((16, 14, 12), DX, walls)
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=3)
+    b = rng.normal(size=(3, 3))
+    fields = []
+    for c in range(3):
+        x = _coords(grid, c)
+        fields.append(a[c] + b[c, 0] * x[0] + b[c, 1] * x[1] + b[c, 2] * x[2])
+    X = _sphere_markers(np.array([0.81, 0.72, 0.6]), 0.35, 200)
+    U = np.empty_like(X)
+    ibm.interpolate(*fields, X, DX, _origin(), np.array(grid.periodic, dtype=np.int8), U)
+    np.testing.assert_allclose(U, a + X @ b.T, rtol=0, atol=1e-12)
+
+
+# ---- spreading ---------------------------------------------------------------------------
+def test_spread_conserves_force_and_torque_across_periodic_boundary() -> None:
+    grid = Grid((24, 20, 16), DX)
+    rng = np.random.default_rng(5)
+    centre = np.array([0.05, 1.97, 0.8])  # overlapping two periodic boundaries
+    X = _sphere_markers(centre, 0.4, 300)
+    F = rng.normal(size=X.shape)
+    dV = rng.uniform(0.5, 1.5, len(X)) * DX**3
+    fields = _spread(grid, X, F, dV)
+    total = np.array([f[1:-1, 1:-1, 1:-1].sum() * DX**3 for f in fields])
+    expected = (F * dV[:, None]).sum(axis=0)
+    np.testing.assert_allclose(total, expected, rtol=1e-12, atol=1e-14)
+    # torque about the centre: grid points taken as the periodic image nearest to the centre
+    L = np.array(grid.lengths)
+    torque = np.zeros(3)
+    for c, f in enumerate(fields):
+        x = np.stack([xi[1:-1, 1:-1, 1:-1] for xi in _coords(grid, c)], axis=-1) - centre
+        x -= L * np.round(x / L)
+        e = np.zeros(3)
+        e[c] = 1.0
+        torque += np.cross(x, e * f[1:-1, 1:-1, 1:-1][..., None]).sum(axis=(0, 1, 2)) * DX**3
+    expected_t = np.cross(X - centre, F * dV[:, None]).sum(axis=0)
+    np.testing.assert_allclose(torque, expected_t, rtol=1e-11, atol=1e-14)
+
+
+def test_parallel_spreading_matches_serial() -> None:
+    """The slab colouring gives the same field as one thread spreading every marker."""
+    grid = Grid((32, 16, 16), DX)
+    rng = np.random.default_rng(6)
+    centres = rng.uniform(0.0, 1.0, (12, 3)) * np.array(grid.lengths)
+    X = np.concatenate([_sphere_markers(c, 0.3, 120) for c in centres])
+    F = rng.normal(size=X.shape)
+    dV = np.full(len(X), DX**3)
+    parallel = _spread(grid, X, F, dV)
+    serial = _spread(grid, X, F, dV, serial=True)
+    for a, b in zip(parallel, serial, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+
+
+def test_slab_colouring_separates_writes() -> None:
+    """Slabs of one parity never touch the same grid plane (wrap-around included)."""
+    for n in (16, 24, 30, 320):
+        _, n_slabs = ibm.slab_layout((n, 8, 8), (True, True, True))
+        assert n_slabs % 2 == 0 or n_slabs == 1
+        planes: dict[int, set[int]] = {}
+        for cell in range(n):
+            s = min(cell // ibm.SLAB_WIDTH, n_slabs - 1)
+            planes.setdefault(s, set()).update((cell - 1 + d) % n for d in range(4))
+        for s in range(n_slabs):
+            for t in range(s + 2, n_slabs, 2):
+                assert not planes[s] & planes[t]
+
+
+# ---- volume fractions and internal integrals --------------------------------------------
+@pytest.mark.parametrize(("cells", "tol"), [(8, 0.025), (16, 0.007)])
+def test_volume_fractions_sum_to_sphere_volume(cells: int, tol: float) -> None:
+    dx = 1.0 / cells
+    grid = Grid((2 * cells, 2 * cells, 2 * cells), dx)
+    ones = [grid.zeros() + 1.0 for _ in range(3)]
+    rng = np.random.default_rng(7)
+    centres = 1.0 + rng.uniform(-0.5, 0.5, (6, 3)) * dx
+    centres[0] = [0.02, 1.99, 1.0]  # across periodic boundaries
+    radius = np.full(6, 0.5)
+    mom, ang = np.empty((6, 3)), np.empty((6, 3))
+    ibm.internal_integrals(*ones, centres, radius, dx, _origin(),
+                           np.ones(3, dtype=np.int8), mom, ang)
+    volume = 4.0 / 3.0 * math.pi * 0.125
+    np.testing.assert_allclose(mom / volume, 1.0, atol=tol)
+    # the spread of the estimate with the position on the grid is much smaller than its bias
+    assert np.ptp(mom / volume) < 0.2 * tol
+
+
+def test_internal_angular_momentum_of_rigid_rotation() -> None:
+    cells = 12
+    dx = 1.0 / cells
+    grid = Grid((2 * cells,) * 3, dx)
+    centre = np.array([[1.01, 0.97, 1.03]])
+    omega = np.array([0.3, -0.5, 0.7])
+    fields = []
+    for c in range(3):
+        x = np.stack(_coords(grid, c), axis=-1) - centre[0]
+        fields.append(np.ascontiguousarray(np.cross(omega, x)[..., c]))
+    mom, ang = np.empty((1, 3)), np.empty((1, 3))
+    ibm.internal_integrals(*fields, centre, np.array([0.5]), dx, _origin(),
+                           np.ones(3, dtype=np.int8), mom, ang)
+    inertia = 8.0 / 15.0 * math.pi * 0.5**5  # INT |r_perp|^2 dV of the unit-density sphere
+    np.testing.assert_allclose(ang[0], inertia * omega, rtol=0.01)
+    np.testing.assert_allclose(mom[0], 0.0, atol=1e-3 * inertia)
+
+
+# ---- one stage of the particle model ----------------------------------------------------
+def test_stage_forces_markers_to_rigid_motion() -> None:
+    """A fixed sphere in uniform flow: the forcing brings the marker velocity towards zero (the
+    more so with multi-direct forcing), adds exactly -zeta dt sum F dV of momentum to the fluid,
+    and the measured force points downstream."""
+    grid = Grid((24, 24, 24), DX)
+    residual = []
+    for iterations in (1, 3):
+        u, v, w = grid.zeros() + 1.0, grid.zeros(), grid.zeros()
+        particles = Particles.create([[1.2, 1.2, 1.2]], radius=0.5, density=2500.0, fixed=True)
+        model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81],
+                                  forcing_iterations=iterations)
+        before = u[1:-1, 1:-1, 1:-1].sum()
+        model.stage(u, v, w, 0, 0.01)
+        U = np.empty_like(model.X)
+        ibm.interpolate(u, v, w, model.X, DX, _origin(), np.ones(3, dtype=np.int8), U)
+        residual.append(np.abs(U).max())
+        impulse = (u[1:-1, 1:-1, 1:-1].sum() - before) * DX**3
+        ibm_force = (model.marker_force * model.dV[:, None]).sum(axis=0)
+        assert impulse == pytest.approx(0.01 * ibm_force[0], rel=1e-10)
+        assert model.hydrodynamic_force[0, 0] > 0.0
+        np.testing.assert_allclose(particles.position, [[1.2, 1.2, 1.2]])
+        np.testing.assert_allclose(particles.velocity, 0.0)
+    assert residual[0] < 0.6
+    assert residual[1] < 0.5 * residual[0]
+
+
+def test_checkpoint_state_round_trip() -> None:
+    grid = Grid((16, 16, 16), DX)
+    particles = Particles.create([[0.8, 0.8, 0.8]], radius=0.3, density=1500.0)
+    model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81])
+    u, v, w = grid.zeros() + 0.1, grid.zeros(), grid.zeros()
+    model.stage(u, v, w, 0, 0.01)
+    state = model.state_arrays()
+    other = ibm.ParticleModel(grid, particles.copy(), rho_f=1000.0, nu=1e-3,
+                              gravity=[0, 0, -9.81])
+    other.load_state(state)
+    for key, value in other.state_arrays().items():
+        np.testing.assert_array_equal(value, state[key])

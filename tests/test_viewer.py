@@ -1,0 +1,447 @@
+"""The 3D monitor (server/viewer.py), checked in real headless Chromium.
+
+The stores are written here with zarr directly, following docs/conventions.md: a pipe with a bed of
+resting particles of two species and a layer of moving ones above it. Set
+``PIPEBED_SAVE_SCREENSHOTS=1`` to write the pipe view to docs/img/viewer_pipe.png.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import os
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from functools import partial
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zarr
+
+from server.viewer import (
+    PALETTE,
+    StoreReader,
+    StoreViewer,
+    bed_mask,
+    bed_surface,
+    domain_from_attrs,
+    shields_numbers,
+    species_from_attrs,
+    start_viewer,
+)
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+]
+ROOT = Path(__file__).resolve().parents[1]
+
+D = 5.0e-3
+LENGTH = 1.0e-2
+BOX = 6.0e-3
+U_B = 0.1839
+SCENE: dict[str, Any] = {
+    "name": "viewer_test",
+    "description": "synthetic bed for the viewer test",
+    "gravity": [0.0, 0.0, -9.81],
+    "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
+    "domain": {"kind": "pipe", "diameter": D, "length": LENGTH, "box_width": BOX},
+    "flow": {"bulk_velocity": U_B},
+    "species": [
+        {"name": "large", "diameter": 1.0e-3, "density": 2500.0, "volume_fraction": 0.15},
+        {"name": "small", "diameter": 0.5e-3, "density": 2500.0, "volume_fraction": 0.04},
+    ],
+    "run": {"output_interval": 1.36e-2},
+}
+
+
+def _place(rng: np.random.Generator, n_large: int, n_small: int) -> tuple[np.ndarray, ...]:
+    """Non-overlapping random spheres in the pipe, larger first (rejection sampling)."""
+    centre = np.array([BOX / 2, BOX / 2])
+    pos: list[np.ndarray] = []
+    rad: list[float] = []
+    spec: list[int] = []
+    for s, (n, d) in enumerate(((n_large, 1.0e-3), (n_small, 0.5e-3))):
+        r = d / 2
+        tries = 0
+        while sum(1 for k in spec if k == s) < n and tries < 20000:
+            tries += 1
+            p = np.array([rng.uniform(0, LENGTH), *(centre + rng.uniform(-D / 2, D / 2, 2))])
+            if np.linalg.norm(p[1:] - centre) > D / 2 - r:
+                continue
+            if pos:
+                q = np.array(pos)
+                dxv = q - p
+                dxv[:, 0] -= LENGTH * np.round(dxv[:, 0] / LENGTH)
+                if np.any(np.linalg.norm(dxv, axis=1) < np.array(rad) + r):
+                    continue
+            pos.append(p)
+            rad.append(r)
+            spec.append(s)
+    return np.array(pos), 2 * np.array(rad), np.array(spec, dtype=np.int32)
+
+
+def _frames(pos0: np.ndarray, n_frames: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frames: particles in the lower third rest (the bed), those above move at 0.8 U_b."""
+    moving = pos0[:, 2] > BOX / 2 - D / 6
+    vel = np.zeros_like(pos0)
+    vel[moving, 0] = 0.8 * U_B
+    pos = np.empty((n_frames, *pos0.shape))
+    for f in range(n_frames):
+        pos[f] = pos0 + vel * f * dt
+        pos[f, :, 0] %= LENGTH
+    return pos, np.broadcast_to(vel, pos.shape).copy()
+
+
+class SyntheticStore:
+    """A result store written with zarr as docs/conventions.md lays it out; can grow."""
+
+    def __init__(self, path: Path, n_large: int = 40, n_small: int = 60, seed: int = 1) -> None:
+        rng = np.random.default_rng(seed)
+        self.path = path
+        self.pos0, self.diameter, self.species = _place(rng, n_large, n_small)
+        self.dt = SCENE["run"]["output_interval"]
+        n_p = len(self.diameter)
+        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+        root.attrs.update(
+            {
+                "scene": SCENE,
+                "code_version": "test",
+                "units": {"time": "s", "position": "m", "velocity": "m/s"},
+                "models": ["fluid", "ibm", "collisions", "pipe_walls"],
+                "species": ["large", "small"],
+                "domain": {
+                    "kind": "pipe",
+                    "lengths": [LENGTH, BOX, BOX],
+                    "pipe_diameter": D,
+                    "centre": [BOX / 2, BOX / 2],
+                },
+                "status": "running",
+            }
+        )
+        self.root = root
+
+        def array(name: str, shape: tuple[int, ...], dims: tuple[str, ...], **kw: Any) -> Any:
+            chunks = tuple(
+                1 if d in ("frame", "snapshot") else max(s, 1)
+                for s, d in zip(shape, dims, strict=True)
+            )
+            return root.create_array(
+                name, shape=shape, dtype=kw.get("dtype", "f8"), chunks=chunks, dimension_names=dims
+            )
+
+        array("time", (0,), ("frame",))
+        array("step", (0,), ("frame",), dtype="i8")
+        for name in ("position", "velocity", "angular_velocity", "hydrodynamic_force"):
+            array(f"particles/{name}", (0, n_p, 3), ("frame", "particle", "xyz"))
+        array("particles/diameter", (n_p,), ("particle",))[:] = self.diameter
+        array("particles/species", (n_p,), ("particle",), dtype="i4")[:] = self.species
+        for name in ("mean_velocity_large", "mean_velocity_small", "bed_height"):
+            array(f"series/{name}", (0,), ("frame",))
+        self.n = 0
+
+    def append(self, count: int) -> None:
+        """Append ``count`` frames (particles first, time last, as a writer would)."""
+        pos, vel = _frames(self.pos0, self.n + count, self.dt)
+        pos, vel = pos[self.n :], vel[self.n :]
+        r = self.root
+        for name, data in (("position", pos), ("velocity", vel)):
+            r[f"particles/{name}"].append(data, axis=0)
+        for name in ("angular_velocity", "hydrodynamic_force"):
+            r[f"particles/{name}"].append(np.zeros_like(pos), axis=0)
+        for s in (0, 1):
+            name = ("large", "small")[s]
+            u = vel[:, self.species == s, 0].mean(axis=1)
+            r[f"series/mean_velocity_{name}"].append(u * np.linspace(0.9, 1.0, count))
+        r["series/bed_height"].append(np.full(count, 0.3 * D))
+        r["step"].append(np.arange(self.n, self.n + count) * 100)
+        r["time"].append((np.arange(self.n, self.n + count)) * self.dt)
+        self.n += count
+
+    def write_stats(self) -> None:
+        """Cross-section concentration maps (species, y, z) with their coordinates."""
+        ny = 12
+        y = (np.arange(ny) + 0.5) * BOX / ny
+        yy, zz = np.meshgrid(y, y, indexing="ij")
+        inside = (yy - BOX / 2) ** 2 + (zz - BOX / 2) ** 2 <= (D / 2) ** 2
+        conc = np.stack([np.where(inside & (zz < BOX / 2 - D / 6), c, 0.0) for c in (0.5, 0.1)])
+        g = self.root.require_group("stats")
+        g.create_array("concentration", data=conc, dimension_names=("species", "y", "z"))
+        g.create_array("streamwise_velocity", data=conc * 0, dimension_names=("species", "y", "z"))
+        g.create_array("y", data=y, dimension_names=("y",))
+        g.create_array("z", data=y, dimension_names=("z",))
+
+    def finish(self) -> None:
+        """Mark the store finished."""
+        self.root.attrs["status"] = "finished"
+
+
+@pytest.fixture
+def finished_store(tmp_path: Path) -> SyntheticStore:
+    """A finished store of 6 frames with series and statistics."""
+    store = SyntheticStore(tmp_path / "run.zarr")
+    store.append(6)
+    store.write_stats()
+    store.finish()
+    return store
+
+
+# --------------------------------------------------------------------------- no browser
+
+
+def test_reader_and_numbers(finished_store: SyntheticStore) -> None:
+    """The reader sees the frames, series and maps; the bed and Shields numbers are sensible."""
+    reader = StoreReader(finished_store.path)
+    assert reader.n_frames == 6
+    assert reader.status == "finished"
+    assert reader.n_particles == len(finished_store.diameter)
+    pos, vel = reader.frame(3)
+    assert pos.shape == (reader.n_particles, 3)
+    assert reader.series("mean_velocity_large") is not None
+    assert reader.series("no_such_series") is None
+    assert reader.stats("concentration").shape == (2, 12, 12)
+
+    attrs = reader.attrs
+    domain = domain_from_attrs(attrs)
+    assert domain.kind == "pipe" and domain.pipe_diameter == D
+    species = species_from_attrs(attrs)
+    theta = shields_numbers(attrs, species, D)
+    # theta = 8 mu U_b / D / ((rho_p - rho_f) g d): 0.02 for the large spheres at this U_b.
+    assert theta["large"] == pytest.approx(0.02, rel=0.01)
+    assert theta["small"] == pytest.approx(0.04, rel=0.01)
+
+    bed = bed_mask(vel[:, 0], U_B)
+    assert bed.any() and not bed.all()
+    surface = bed_surface(pos, 0.5 * reader.diameter, domain, 1.0e-3)
+    assert surface.has_bed.any()
+    # The bed of the synthetic store reaches about a third of the pipe up.
+    top = surface.height[surface.has_bed].mean() - (BOX / 2 - D / 2)
+    assert 0.15 * D < top < 0.6 * D
+
+
+def test_empty_store(tmp_path: Path) -> None:
+    """A store with no frames yet opens and shows what exists; frames appear on refresh."""
+    store = SyntheticStore(tmp_path / "empty.zarr")
+    viewer, url = start_viewer(store.path)
+    try:
+        assert url.startswith("http://127.0.0.1:")
+        assert viewer.n_frames == 0 and viewer.current == -1
+        assert "no frames yet" in viewer.info.content
+        store.append(2)
+        assert viewer.refresh()
+        assert viewer.n_frames == 2 and viewer.current == 1
+    finally:
+        viewer.close()
+
+
+class _AuthHandler(SimpleHTTPRequestHandler):
+    """Static files that answer 401 without the expected bearer token."""
+
+    token = "secret"
+
+    def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
+        if self.headers.get("Authorization") != f"Bearer {self.token}":
+            self.send_error(401)
+            return
+        super().do_GET()
+
+    def log_message(self, *args: Any) -> None:
+        """Keep the test output quiet."""
+
+
+def test_store_over_http(finished_store: SyntheticStore) -> None:
+    """A store URL with a bearer token is read over HTTP (no directory listing needed)."""
+    handler = partial(_AuthHandler, directory=str(finished_store.path.parent))
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/{finished_store.path.name}"
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(f"{url}/zarr.json")
+        reader = StoreReader(url, token="secret")
+        assert reader.n_frames == 6
+        assert reader.frame(5)[0].shape == (reader.n_particles, 3)
+        assert reader.stats("concentration") is not None
+    finally:
+        httpd.shutdown()
+
+
+# --------------------------------------------------------------------------- in Chromium
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """One headless Chromium (software WebGL) for the module.
+
+    Playwright gives every launch a fresh temporary profile (it refuses ``--user-data-dir``).
+    """
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} is not installed (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+_CANVAS_JS = """() => {
+  const cs = [...document.querySelectorAll('canvas')];
+  if (!cs.length) return null;
+  const c = cs.reduce((a, b) => (a.width * a.height >= b.width * b.height ? a : b));
+  return c.toDataURL('image/png');
+}"""
+
+
+def _canvas(page: Any) -> np.ndarray:
+    """The 3D canvas as an RGB array (the panel is not part of it)."""
+    from PIL import Image
+
+    url = page.evaluate(_CANVAS_JS)
+    assert url, "no canvas on the page"
+    data = base64.b64decode(url.split(",", 1)[1])
+    rgba = np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"), dtype=np.float64)
+    alpha = rgba[..., 3:] / 255.0
+    # The page behind the canvas is white.
+    return np.round(rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)).astype(np.int64)
+
+
+def _hue_count(img: np.ndarray, rgb: tuple[int, int, int], tol: float = 12.0) -> int:
+    """Pixels of clearly saturated colour within ``tol`` degrees of the hue of ``rgb``."""
+
+    def hue_sat(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = a.astype(np.float64)
+        mx, mn = a.max(-1), a.min(-1)
+        c = np.where(mx > mn, mx - mn, 1.0)
+        r, g, b = a[..., 0], a[..., 1], a[..., 2]
+        h = np.where(
+            mx == r, ((g - b) / c) % 6, np.where(mx == g, (b - r) / c + 2, (r - g) / c + 4)
+        )
+        return 60.0 * h, (mx - mn) / np.maximum(mx, 1.0)
+
+    h, s = hue_sat(img)
+    h0, _ = hue_sat(np.array(rgb))
+    dh = np.abs((h - h0 + 180.0) % 360.0 - 180.0)
+    return int(np.count_nonzero((dh < tol) & (s > 0.3)))
+
+
+def _wait_for(predicate: Any, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            if predicate():
+                return
+        except AssertionError:
+            pass
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _open(browser: Any, url: str) -> Any:
+    page = browser.new_page(viewport={"width": 1100, "height": 700})
+    page.goto(url)
+    return page
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> int:
+    """Pixels that differ clearly between two pictures."""
+    return int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
+
+
+def _settle(page: Any, seconds: float = 1.5) -> np.ndarray:
+    """Wait for the client to apply updates, then grab the canvas."""
+    time.sleep(seconds)
+    return _canvas(page)
+
+
+def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> None:
+    """Particles in their species colours and the pipe are drawn; the slider moves them."""
+    viewer, url = start_viewer(finished_store.path)
+    page = _open(browser, url)
+    try:
+        viewer.show_surface.value = False
+        large, small = PALETTE[0], PALETTE[1]
+        _wait_for(
+            lambda: (
+                _hue_count(_canvas(page), large) > 300 and _hue_count(_canvas(page), small) > 100
+            ),
+            60,
+            "both species to be drawn",
+        )
+        first = _settle(page)
+        if os.environ.get("PIPEBED_SAVE_SCREENSHOTS"):
+            viewer.show_surface.value = True
+            time.sleep(2.0)
+            out = ROOT / "docs" / "img"
+            out.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(out / "viewer_pipe.png"))
+            viewer.show_surface.value = False
+            first = _settle(page)
+
+        # The pipe: hiding it changes the picture.
+        viewer.show_walls.value = False
+        no_pipe = _settle(page)
+        assert _changed(first, no_pipe) > 2000
+        viewer.show_walls.value = True
+
+        # The bed is marked: darker versions of the species colours are present.
+        assert _hue_count(first, large) > 300
+        viewer.mark_bed.value = False
+        unmarked = _settle(page)
+        assert _changed(first, unmarked) > 200
+        viewer.mark_bed.value = True
+
+        # The time slider: the last frame looks different from the first.
+        viewer.frame_slider.value = viewer.n_frames - 1
+        assert viewer.current == viewer.n_frames - 1
+        last = _settle(page)
+        assert _changed(first, last) > 300
+        assert "t* =" in viewer.info.content
+
+        # The bed surface mesh is drawn when switched on.
+        viewer.show_surface.value = True
+        with_surface = _settle(page)
+        assert _changed(last, with_surface) > 500
+    finally:
+        page.close()
+        viewer.close()
+
+
+def test_live_view_follows_growing_store(browser: Any, tmp_path: Path) -> None:
+    """The live view of a store that grows shows the new frames without a reload."""
+    store = SyntheticStore(tmp_path / "live.zarr", n_large=30, n_small=30)
+    store.append(1)
+    viewer: StoreViewer
+    viewer, url = start_viewer(store.path)
+    stop = threading.Event()
+
+    def grow() -> None:
+        while not stop.is_set() and store.n < 40:
+            store.append(1)
+            stop.wait(0.4)
+
+    page = _open(browser, url)
+    writer = threading.Thread(target=grow, daemon=True)
+    try:
+        assert viewer.live.value
+        _wait_for(lambda: _hue_count(_canvas(page), PALETTE[0]) > 200, 60, "the first frame")
+        before = _canvas(page)
+        frame_before = viewer.current
+        writer.start()
+        _wait_for(lambda: viewer.current >= frame_before + 4, 30, "the viewer to follow")
+        after = _settle(page)
+        assert _changed(before, after) > 200
+    finally:
+        stop.set()
+        writer.join(timeout=5)
+        page.close()
+        viewer.close()
