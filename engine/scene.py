@@ -21,6 +21,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
+from .markers import marker_count
+
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Vector = tuple[float, float, float]
@@ -91,6 +93,14 @@ class BoxDomain(Model):
     @property
     def fluid_volume(self) -> float:
         return float(np.prod(self.size))
+
+    @model_validator(mode="after")
+    def _walls_pair(self) -> BoxDomain:
+        for ax in "xyz":
+            if (f"{ax}-" in self.walls) != (f"{ax}+" in self.walls):
+                _fail(("walls",), f"walls close an axis at both faces: give both {ax}- and "
+                      f"{ax}+ (a periodic direction has a single seam), or neither")
+        return self
 
 
 class PeriodicDomain(Model):
@@ -445,12 +455,6 @@ class Derived:
         out["n_cells"] = self.n_cells
         out["n_particles"] = self.n_particles
         return out
-
-
-def marker_count(diameter_cells: float, retraction: float) -> int:
-    """Markers about one spacing apart on a sphere retracted by ``retraction`` cells:
-    N_L = pi (d/dx - 2 retraction)^2 (1183 at d = 20 dx, 409 at 10 dx with 0.3 dx)."""
-    return max(4, round(math.pi * (diameter_cells - 2.0 * retraction) ** 2))
 
 
 def _terminal_velocity(s: Species, fluid: Fluid, g: float) -> float:

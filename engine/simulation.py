@@ -11,16 +11,21 @@ One step (method.md section 3), for each RK3 stage k with zeta_k dt:
 from __future__ import annotations
 
 import math
+from time import perf_counter
 from typing import Any
 
 import numpy as np
 
 from . import rk3
 from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .contacts import ContactState
 from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
 from .grid import Grid
+from .ibm import ContactSetup, ParticleModel
+from .placement import random_positions, settle
 from .pressure import PoissonSolver
+from .rigid import ContactParams, Geometry, Particles
 from .scene import CFL_LIMIT, Scene
 from .walls import PipeWall
 
@@ -43,18 +48,17 @@ class Simulation:
         self.pressure = PoissonSolver(grid)
         self.wall = PipeWall(grid, scene.domain.diameter) if scene.domain.kind == "pipe" else None
         self.flow = self._flow_control() if scene.flow is not None else None
-        self.particles = None
-        self.particle_model = None
-        self.contacts = None
-        if d.n_particles:
-            from .particles_setup import build_particle_model
-
-            self.particles, self.particle_model = build_particle_model(scene, grid)
         self.models = list(d.models)
+        self.particles: Particles | None = None
+        self.particle_model: ParticleModel | None = None
+        self.contacts: ContactSetup | None = None
+        if d.n_particles:
+            self._build_particles()
         self.t = 0.0
         self.step_count = 0
         self.dt = d.dt
         self._speed_ref: float | None = None
+        self.timers: dict[str, float] = {}
         self._initial_flow()
 
     # ---- set-up ------------------------------------------------------------------------
@@ -71,6 +75,54 @@ class Simulation:
             area = grid.lengths[1] * grid.lengths[2]
         return FlowRateControl(fj.astype(np.int64), fk.astype(np.int64), grid.dx, area,
                                scene.flow.bulk_velocity)
+
+    def _build_particles(self) -> None:
+        """Particles placed at random (seeded) and by hand, their contacts and their IBM."""
+        scene, d, grid = self.scene, self.derived, self.grid
+        if scene.domain.kind == "pipe":
+            geometry = Geometry.pipe(grid.lengths[0], grid.lengths[1], scene.domain.diameter)
+        elif scene.domain.kind == "box":
+            geometry = Geometry.box(list(grid.lengths), list(scene.domain.walls))
+        else:
+            geometry = Geometry.periodic_box(list(grid.lengths))
+        names = [s.name for s in scene.species]
+        position, species = random_positions(
+            geometry, [s.diameter for s in scene.species],
+            [d.counts_random[n] for n in names], scene.run.seed)
+        placed = scene.particles
+        position = np.concatenate([position, np.array([p.position for p in placed]).reshape(-1, 3)])
+        species = np.concatenate([species, np.array([names.index(p.species) for p in placed],
+                                                    dtype=np.int32)])
+        velocity = np.zeros_like(position)
+        omega = np.zeros_like(position)
+        fixed = np.zeros(len(species), dtype=bool)
+        n_random = len(species) - len(placed)
+        for i, p in enumerate(placed):
+            velocity[n_random + i] = p.velocity
+            omega[n_random + i] = p.angular_velocity
+            fixed[n_random + i] = p.fixed
+        diameter = np.array([s.diameter for s in scene.species])[species]
+        density = np.array([s.density for s in scene.species])[species]
+        self.particles = Particles.create(position, diameter / 2.0, density, species, velocity,
+                                          omega, fixed)
+        col = scene.collisions
+        if col.enabled:
+            params = ContactParams(
+                fluid_dt=d.dt, viscosity=scene.fluid.dynamic_viscosity, friction=col.friction,
+                restitution_normal=col.restitution_normal,
+                restitution_tangential=col.restitution_tangential,
+                stretch_steps=col.stretch_steps, lubrication=col.lubrication)
+            self.contacts = ContactSetup(ContactState(), geometry, params, d.particle_substeps)
+            if scene.run.initial == "settled":
+                self.settle_info = settle(self.particles, geometry, params, scene.fluid.density,
+                                          scene.fluid.dynamic_viscosity, scene.gravity,
+                                          t_max=2.0, state=self.contacts.state)
+                self.models.append("settled_start")
+        overrides = scene.numerics.markers
+        self.particle_model = ParticleModel(
+            grid, self.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
+            gravity=scene.gravity, n_markers=overrides, retraction=d.marker_retraction,
+            forcing_iterations=d.forcing_iterations, contacts=self.contacts)
 
     def _initial_flow(self) -> None:
         """The developed laminar profile (the paper's shock start), or rest without a flow."""
@@ -112,33 +164,45 @@ class Simulation:
         return min(dt, d.t_end - self.t) if self.t + dt > d.t_end else dt
 
     def step(self) -> None:
-        """Advance one time step of three RK3 stages."""
+        """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""
         if self._speed_ref is None:
             self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
         dt = self.dt = self.time_step()
         nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
         gx = self.flow.gx if self.flow is not None else 0.0
+        lap = self._lap
         for k in range(3):
             zeta_dt = rk3.ZETA[k] * dt
+            clock = perf_counter()
             us, vs, ws = self._star
             predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs, nu, dx, dt,
                       rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
             self._star = [self.u, self.v, self.w]
             self.u, self.v, self.w = us, vs, ws
             fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+            clock = lap("advection_diffusion", clock)
             if self.wall is not None:
                 self.wall.force(self.u, self.v, self.w)
+                clock = lap("wall_forcing", clock)
             if self.particle_model is not None:
                 self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
+                clock = lap("particles", clock)
             self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
+            clock = lap("pressure", clock)
             if self.flow is not None:
                 self.flow.correct(self.u, zeta_dt)
                 gx = self.flow.gx
             fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
             fill_ghosts(self.p, PRESSURE, self.walled)
+            lap("correction", clock)
         self.t += dt
         self.step_count += 1
         self._guard()
+
+    def _lap(self, part: str, since: float) -> float:
+        now = perf_counter()
+        self.timers[part] = self.timers.get(part, 0.0) + now - since
+        return now
 
     def _guard(self) -> None:
         speed = max_speed(self.u, self.v, self.w)
@@ -190,9 +254,15 @@ class Simulation:
             "clock": np.array([self.t, self.dt, self.flow.gx if self.flow else 0.0]),
             "step": np.array([self.step_count]),
         }
-        if self.particle_model is not None:
+        if self.particles is not None:
+            pt = self.particles
+            state.update({"particles.position": pt.position, "particles.velocity": pt.velocity,
+                          "particles.angular_velocity": pt.angular_velocity})
             for key, value in self.particle_model.state_arrays().items():
-                state[f"particles.{key}"] = value
+                state[f"ibm.{key}"] = value
+            if self.contacts is not None:
+                for key, value in self.contacts.state.to_arrays().items():
+                    state[f"contacts.{key}"] = value
         return state
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
@@ -202,7 +272,13 @@ class Simulation:
         if self.flow is not None:
             self.flow.gx = gx
         self.step_count = int(state["step"][0])
-        if self.particle_model is not None:
-            prefix = "particles."
-            self.particle_model.load_state({k[len(prefix):]: v for k, v in state.items()
-                                            if k.startswith(prefix)})
+        if self.particles is not None:
+            for name in ("position", "velocity", "angular_velocity"):
+                getattr(self.particles, name)[...] = state[f"particles.{name}"]
+            self.particle_model.load_state(_section(state, "ibm."))
+            if self.contacts is not None:
+                self.contacts.state = ContactState.from_arrays(_section(state, "contacts."))
+
+
+def _section(state: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}

@@ -26,6 +26,7 @@ class Settings(BaseSettings):
     token: SecretStr | None = Field(None, description="bearer token required by every endpoint")
     max_cells: int = Field(20_000_000, ge=1, description="grid cells allowed per job")
     max_steps: int = Field(10_000_000, ge=1, description="time steps allowed per job")
+    max_particles: int = Field(100_000, ge=0, description="particles allowed per job")
     max_queued: int = Field(1000, ge=1, description="accepted jobs waiting at once")
     max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
     checkpoint_interval: float | None = Field(

@@ -704,7 +704,7 @@ class StoreViewer:
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.scene.set_up_direction("+z")
         self.server.scene.world_axes.visible = False
-        self.server.scene.configure_environment_map("warehouse", environment_intensity=0.3)
+        self.server.scene.configure_environment_map("studio", environment_intensity=0.25)
         self.server.gui.configure_theme(
             control_layout="floating",
             control_width="medium",

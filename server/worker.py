@@ -6,6 +6,7 @@ and the job's folder; the engine is imported here, after the Numba thread count 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -84,7 +85,13 @@ def _import_engine(task: WorkerTask) -> Any:
 
 
 def has_checkpoint(store: Path) -> bool:
-    return (store / "checkpoint" / "zarr.json").is_file()
+    """Whether the store holds a complete checkpoint (the checkpoint group's ``current``
+    attribute names it, docs/conventions.md); without one a run starts over."""
+    try:
+        meta = json.loads((store / "checkpoint" / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("attributes", {}).get("current") is not None
 
 
 def run_job(task: WorkerTask) -> str:

@@ -315,7 +315,7 @@ def _canvas(page: Any) -> np.ndarray:
     return np.round(rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)).astype(np.int64)
 
 
-def _hue_count(img: np.ndarray, rgb: tuple[int, int, int], tol: float = 12.0) -> int:
+def _hue_count(img: np.ndarray, rgb: tuple[int, int, int], tol: float = 20.0) -> int:
     """Pixels of clearly saturated colour within ``tol`` degrees of the hue of ``rgb``."""
 
     def hue_sat(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -53,6 +53,7 @@ class Submitted:
     scene: Scene
     n_cells: int
     n_steps: int
+    n_particles: int
 
 
 def _error(loc: tuple[Any, ...], msg: str, kind: str) -> dict[str, Any]:
@@ -108,11 +109,12 @@ async def submitted_scene(request: Request) -> Submitted:
         scene = Scene.model_validate(data)
         derived = scene.derived()
         n_cells, n_steps = int(derived.n_cells), int(math.ceil(derived.n_steps))
+        n_particles = int(derived.n_particles)
     except ValidationError as exc:
         raise RequestValidationError(_validation_errors(exc)) from exc
     except (ValueError, ArithmeticError) as exc:
         raise _rejected((), f"the scene's numbers do not work out: {exc}") from exc
-    return Submitted(data, scene, n_cells, n_steps)
+    return Submitted(data, scene, n_cells, n_steps, n_particles)
 
 
 SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
@@ -154,6 +156,13 @@ def create_job(
             ("run",),
             f"the scene needs about {submitted.n_steps} time steps; this server runs at most"
             f" {settings.max_steps} (end the run earlier)",
+            "limit",
+        )
+    if submitted.n_particles > settings.max_particles:
+        raise _rejected(
+            ("species",),
+            f"the scene holds {submitted.n_particles} particles; this server runs at most"
+            f" {settings.max_particles}",
             "limit",
         )
     if store.count(JobStatus.accepted) >= settings.max_queued:

@@ -1,0 +1,425 @@
+"""The job service end to end: a real server (uvicorn in a subprocess on a free 127.0.0.1 port)
+with real spawned workers running tiny scenes of the real engine.
+
+Every server shares one Numba cache (``.cache/numba``), so only the first worker compiles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import zarr
+
+REPO = Path(__file__).resolve().parents[1]
+NUMBA_CACHE = REPO / ".cache" / "numba"
+TOKEN = "test-token"
+SERVER_ENV = {
+    "NUMBA_CACHE_DIR": str(NUMBA_CACHE),
+    "NUMBA_NUM_THREADS": "1",
+    "PIPEBED_THREADS_PER_WORKER": "1",
+    "PIPEBED_CHECKPOINT_INTERVAL": "0.3",
+    "PIPEBED_POLL_S": "0.2",
+    "PIPEBED_MAX_CELLS": "4096",
+    "PIPEBED_MAX_STEPS": "100000",
+    "PIPEBED_MAX_PARTICLES": "50",
+    "PIPEBED_MAX_QUEUED": "30",
+    "PIPEBED_MAX_BODY_BYTES": "65536",
+}
+
+
+def tiny_scene(steps: int = 200, name: str = "tiny", **flow: float) -> dict[str, Any]:
+    """A triply periodic box of 8^3 cells with two settling spheres and a bulk flow."""
+    return {
+        "name": name,
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
+        "domain": {"kind": "periodic", "size": [1.0e-3, 1.0e-3, 1.0e-3]},
+        "flow": {"bulk_velocity": 0.01, **flow},
+        "numerics": {"dx": 1.25e-4, "cfl": 0.5},
+        "run": {"steps": steps, "output_interval": 0.02, "field_interval": 0.1},
+    }
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class ServerProcess:
+    """``server.app.serve`` in a subprocess, as ``pipebed serve`` runs it."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        token: str | None = None,
+        workers: int = 2,
+        dask: str | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
+        self.data_dir, self.token, self.workers, self.dask = data_dir, token, workers, dask
+        self.env = {**os.environ, **SERVER_ENV, **(env or {})}
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.log = data_dir.with_name(f"{data_dir.name}-server.log")
+
+    def start(self) -> ServerProcess:
+        code = (
+            "from server.app import serve; "
+            f"serve('127.0.0.1', {self.port}, {str(self.data_dir)!r}, {self.workers}, "
+            f"{self.dask!r}, {self.token!r})"
+        )
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", code], env=self.env, cwd=REPO, stdout=log, stderr=log
+            )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, self.log.read_text()
+            try:
+                if httpx.get(f"{self.url}/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.2)
+        raise AssertionError(f"server did not come up:\n{self.log.read_text()}")
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        assert self.proc is not None
+        self.proc.send_signal(sig)
+        return self.proc.wait(timeout=60)
+
+    def http(self) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+    def db(self, job_id: str) -> dict[str, Any]:
+        with sqlite3.connect(self.data_dir / "jobs.sqlite") as conn:
+            conn.row_factory = sqlite3.Row
+            return dict(conn.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone())
+
+    def store(self, job_id: str) -> Path:
+        return self.data_dir / "jobs" / job_id / "store.zarr"
+
+
+def wait_for(
+    http: httpx.Client, job_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 120
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            info = http.get(f"/jobs/{job_id}").json()
+            if done(info):
+                return info
+            assert info["status"] != "failed", info["message"]
+        except httpx.TransportError:
+            pass
+        assert time.monotonic() < deadline, f"timed out waiting for job {job_id}"
+        time.sleep(0.2)
+
+
+def finished(info: dict[str, Any]) -> bool:
+    return info["status"] in ("successful", "failed", "dismissed")
+
+
+def has_checkpoint(store: Path) -> bool:
+    try:
+        return zarr.open_group(str(store / "checkpoint"), mode="r").attrs.get("current") is not None
+    except Exception:  # noqa: BLE001 - the store is being written; not there yet
+        return False
+
+
+def final_data(store: Path) -> dict[str, np.ndarray]:
+    root = zarr.open_group(str(store), mode="r")
+    names = ["time", "step", "fields/u", "fields/p"]
+    names += [f"series/{name}" for name, _ in root["series"].arrays()]
+    return {name: root[name][...] for name in names}
+
+
+def submit(http: httpx.Client, scene: dict[str, Any]) -> str:
+    response = http.post("/jobs", json=scene)
+    assert response.status_code == 201, response.text
+    return response.json()["id"]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """One token-protected server with two workers for the tests of this module."""
+    NUMBA_CACHE.mkdir(parents=True, exist_ok=True)
+    srv = ServerProcess(tmp_path_factory.mktemp("srv") / "data", token=TOKEN).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture()
+def http(server: ServerProcess) -> Iterator[httpx.Client]:
+    with server.http() as client:
+        yield client
+
+
+@pytest.mark.timeout(240)
+def test_submit_progress_results_and_store_over_http(server: ServerProcess, http: httpx.Client):
+    import xarray as xr
+
+    response = http.post("/jobs", json=tiny_scene(steps=300))
+    assert response.status_code == 201, response.text
+    job = response.json()
+    assert response.headers["location"] == f"{server.url}/jobs/{job['id']}"
+    assert job["status"] == "accepted"
+    assert {link["rel"] for link in job["links"]} >= {"self", "results", "store"}
+    assert http.get(f"/jobs/{job['id']}/results").status_code == 404
+
+    events = []
+    with http.stream("GET", f"/jobs/{job['id']}/events", timeout=180) as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        for line in stream.iter_lines():
+            if line.startswith("data:"):
+                events.append(json.loads(line[5:]))
+    assert events[-1]["status"] == "successful", events[-1]
+    running = [e for e in events if e["status"] == "running" and 0 < e["progress"] < 100]
+    assert running, "no progress event while running"
+    assert all(e["eta_s"] is not None and e["t_star"] > 0 for e in running)
+    steps = [e["step"] for e in events]
+    assert steps == sorted(steps)
+
+    info = http.get(f"/jobs/{job['id']}").json()
+    assert info["progress"] == 100 and info["step"] == 300 and info["time"] > 0
+    results = http.get(f"/jobs/{job['id']}/results")
+    assert results.status_code == 200 and results.json()["steps"] == 300
+
+    listed = http.get("/jobs", params={"status": "successful"}).json()["jobs"]
+    assert job["id"] in {j["id"] for j in listed}
+    assert all(j["status"] == "successful" for j in listed)
+
+    store_url = f"{server.url}/jobs/{job['id']}/store"
+    options = {"client_kwargs": {"headers": {"Authorization": f"Bearer {TOKEN}"}}}
+    ds = xr.open_zarr(store_url, consolidated=False, storage_options=options)
+    local = final_data(server.store(job["id"]))
+    np.testing.assert_array_equal(ds["time"].values, local["time"])
+    particles = xr.open_zarr(
+        store_url, group="particles", consolidated=False, storage_options=options
+    )
+    assert particles["position"].dims == ("frame", "particle", "xyz")
+    np.testing.assert_array_equal(particles["position"].values, local["particles/position"])
+
+    assert http.get(f"/jobs/{job['id']}/store/no/such/key").status_code == 404
+    assert http.head(f"/jobs/{job['id']}/store/zarr.json").status_code == 200
+
+
+def test_path_traversal_is_refused(server: ServerProcess, http: httpx.Client):
+    job_id = submit(http, tiny_scene(steps=20))
+    wait_for(http, job_id, finished)
+    assert http.get(f"/jobs/{job_id}/store/zarr.json").status_code == 200
+    for sneaky in ("%2e%2e/%2e%2e/jobs.sqlite", "..%2f..%2fjobs.sqlite", "%2fetc%2fpasswd"):
+        response = http.get(f"/jobs/{job_id}/store/{sneaky}")
+        assert response.status_code in (403, 404), (sneaky, response.status_code)
+        assert b"SQLite" not in response.content and b"root:" not in response.content
+    raw = f"GET /jobs/{job_id}/store/../../jobs.sqlite HTTP/1.1\r\nHost: x\r\n"
+    raw += f"Authorization: Bearer {TOKEN}\r\nConnection: close\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", server.port)) as sock:
+        sock.sendall(raw.encode())
+        answer = sock.recv(65536)
+    assert answer.split(b" ")[1] in (b"403", b"404"), answer[:100]
+
+
+def test_invalid_scenes_get_422_with_key_paths(http: httpx.Client):
+    def paths(response: httpx.Response) -> list[str]:
+        assert response.status_code == 422, response.text
+        return [err["path"] for err in response.json()["detail"]]
+
+    unknown = tiny_scene()
+    unknown["numerics"]["dxx"] = 1.0
+    assert "numerics.dxx" in paths(http.post("/jobs", json=unknown))
+    negative = tiny_scene()
+    negative["fluid"]["density"] = -1.0
+    assert "fluid.density" in paths(http.post("/jobs", json=negative))
+    stray = tiny_scene()
+    stray["particles"][0]["species"] = "sand"
+    assert "particles.0.species" in paths(http.post("/jobs", json=stray))
+
+    toml = '[fluid]\ndensity = 1000.0\nkinematic_viscosity = 1e-6\n[domain]\nkind = "box"\n'
+    toml += "size = [1e-3, 1e-3, 1e-3]\nwals = []\n[run]\nsteps = 10\n"
+    response = http.post("/jobs", content=toml, headers={"Content-Type": "application/toml"})
+    assert "domain.wals" in paths(response)
+    bad_toml = http.post("/jobs", content="[fluid", headers={"Content-Type": "application/toml"})
+    assert paths(bad_toml) == [""]
+
+    big = tiny_scene()
+    big["numerics"]["dx"] = 2.5e-5  # 40^3 cells > PIPEBED_MAX_CELLS
+    response = http.post("/jobs", json=big)
+    assert paths(response) == ["numerics"] and response.json()["detail"][0]["type"] == "limit"
+    long = tiny_scene(steps=10_000_000)
+    assert paths(http.post("/jobs", json=long)) == ["run"]
+
+    plain = http.post("/jobs", content="x", headers={"Content-Type": "text/plain"})
+    assert plain.status_code == 415
+    assert http.post("/jobs", content=b"{" * 100_000).status_code == 413
+
+
+def test_token_is_required_everywhere_but_health(server: ServerProcess):
+    with httpx.Client(base_url=server.url, timeout=10) as anonymous:
+        assert anonymous.get("/health").status_code == 200
+        for method, path in [
+            ("GET", "/jobs"),
+            ("POST", "/jobs"),
+            ("GET", "/jobs/abc"),
+            ("DELETE", "/jobs/abc"),
+            ("GET", "/jobs/abc/results"),
+            ("GET", "/jobs/abc/store/zarr.json"),
+            ("GET", "/jobs/abc/events"),
+            ("GET", "/openapi.json"),
+        ]:
+            response = anonymous.request(method, path)
+            assert response.status_code == 401, (method, path, response.status_code)
+            assert response.headers["www-authenticate"] == "Bearer"
+        wrong = anonymous.get("/jobs", headers={"Authorization": "Bearer nope"})
+        assert wrong.status_code == 401
+
+
+@pytest.mark.timeout(120)
+def test_cancel_running_job_stops_within_seconds(server: ServerProcess, http: httpx.Client):
+    job_id = submit(http, tiny_scene(steps=50_000, name="long"))
+    wait_for(http, job_id, lambda i: i["status"] == "running" and i["step"] > 0)
+    pid = server.db(job_id)["worker_pid"]
+    assert pid
+    cancelled = http.delete(f"/jobs/{job_id}")
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "dismissed"
+    deadline = time.monotonic() + 5
+    while _alive(pid):
+        assert time.monotonic() < deadline, "the worker did not stop within 5 s"
+        time.sleep(0.1)
+    wait_for(http, job_id, lambda i: not server.store(job_id).exists(), timeout=10)
+    assert http.get(f"/jobs/{job_id}/store/zarr.json").status_code == 404
+    assert http.get(f"/jobs/{job_id}").json()["status"] == "dismissed"
+    queued = http.delete(f"/jobs/{submit(http, tiny_scene(steps=50_000))}")
+    assert queued.json()["status"] == "dismissed"
+    assert http.delete("/jobs/0123456789abcdef").status_code == 404
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie (exited, not yet reaped by the server) no longer runs.
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split(") ")[-1][0] != "Z"
+
+
+@pytest.mark.timeout(240)
+def test_sigkilled_worker_resumes_to_the_same_result(server: ServerProcess, http: httpx.Client):
+    scene = tiny_scene(steps=400, name="resumed")
+    reference = submit(http, tiny_scene(steps=400, name="reference"))
+    killed = submit(http, scene)
+    store = server.store(killed)
+    wait_for(http, killed, lambda i: i["progress"] >= 30 and has_checkpoint(store))
+    pid = server.db(killed)["worker_pid"]
+    os.kill(pid, signal.SIGKILL)
+    info = wait_for(http, killed, finished, timeout=180)
+    assert info["status"] == "successful", info["message"]
+    assert info["restarts"] == 1
+    assert server.db(killed)["attempt"] == 2
+    assert wait_for(http, reference, finished)["status"] == "successful"
+    expected, got = final_data(server.store(reference)), final_data(store)
+    for name, values in expected.items():
+        np.testing.assert_array_equal(got[name], values, err_msg=name)
+    summary = http.get(f"/jobs/{killed}/results").json()
+    expected_summary = http.get(f"/jobs/{reference}/results").json()
+    assert summary["mean"] == expected_summary["mean"]
+
+
+@pytest.mark.timeout(300)
+def test_server_restart_mid_job(tmp_path: Path):
+    """A graceful restart (SIGTERM) and a crash (SIGKILL) of the server: the job finishes."""
+    srv = ServerProcess(tmp_path / "data", workers=1).start()
+    with srv.http() as http:
+        job_id = submit(http, tiny_scene(steps=600, name="restarted"))
+        store = srv.store(job_id)
+        wait_for(http, job_id, lambda i: i["progress"] >= 15 and has_checkpoint(store))
+        assert srv.stop(signal.SIGTERM) == 0
+    assert srv.db(job_id)["status"] == "accepted"  # handed back to the queue, checkpointed
+
+    srv.start()
+    with srv.http() as http:
+        progress = wait_for(http, job_id, lambda i: i["status"] == "running")["progress"]
+        assert progress >= 15, "the job started over instead of resuming"
+        wait_for(http, job_id, lambda i: i["progress"] >= 60)
+        orphan = srv.db(job_id)["worker_pid"]
+        srv.stop(signal.SIGKILL)
+    # The orphaned worker notices that its server is gone and leaves with a checkpoint.
+    deadline = time.monotonic() + 10
+    while _alive(orphan):
+        assert time.monotonic() < deadline, "an orphaned worker kept running"
+        time.sleep(0.1)
+
+    srv.start()
+    with srv.http() as http:
+        info = wait_for(http, job_id, finished, timeout=180)
+        assert info["status"] == "successful", info["message"]
+        assert info["step"] == 600 and info["restarts"] == 0
+    srv.stop()
+    assert len(final_data(store)["time"]) == len(zarr.open_group(str(store))["step"])
+
+
+@pytest.mark.timeout(240)
+def test_dask_local_cluster_runs_a_job(tmp_path: Path):
+    from distributed import LocalCluster
+
+    env = {"NUMBA_CACHE_DIR": str(NUMBA_CACHE)}
+    os.environ.update(env)  # the Dask worker runs in this process
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
+        scheduler_port=0,
+    ) as cluster:
+        srv = ServerProcess(tmp_path / "data", workers=1, dask=cluster.scheduler_address).start()
+        try:
+            with srv.http() as http:
+                assert http.get("/health").json()["executor"] == "dask"
+                job_id = submit(http, tiny_scene(steps=100, name="dask"))
+                info = wait_for(http, job_id, finished, timeout=200)
+                assert info["status"] == "successful", info["message"]
+                assert http.get(f"/jobs/{job_id}/results").json()["steps"] == 100
+        finally:
+            srv.stop()
+
+
+@pytest.mark.timeout(240)
+def test_openapi_fuzzing_finds_no_server_errors(server: ServerProcess):
+    import schemathesis
+    from hypothesis import HealthCheck, settings
+    from schemathesis.checks import not_a_server_error
+
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json", headers=headers)
+    for operation in schema.get_all_operations():
+        op = operation.ok()
+        if op.path.endswith("/events"):
+            continue  # streams until the job ends; its 404 and 401 answers are covered above
+
+        @settings(
+            max_examples=15, deadline=None, database=None,
+            suppress_health_check=list(HealthCheck),
+        )
+        @schemathesis.given(case=op.as_strategy())
+        def check(case: Any) -> None:
+            response = case.call(headers=headers, timeout=30)
+            case.validate_response(response, checks=[not_a_server_error])
+
+        check()
+    with server.http() as http:
+        for job in http.get("/jobs", params={"status": ["accepted", "running"]}).json()["jobs"]:
+            http.delete(f"/jobs/{job['id']}")
