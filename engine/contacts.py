@@ -42,13 +42,19 @@ damping while h 6 pi mu R_ij lambda(eps_sigma) / m_e < 2 (about 0.02 at the pape
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
+import numba
 import numpy as np
 from numba import njit, prange
 
 from engine.rigid import ContactParams, Geometry, Particles
 
 _SEVEN_HALVES = 3.5  # 1 + 1/K^2 with K^2 = 2/5 (solid sphere), eq. (24)
+# Below this many particles per thread a parallel region costs more than it saves (each sub-step
+# opens two): small systems run the same kernels on fewer threads.
+PARTICLES_PER_THREAD = 2000
 
 
 @njit(cache=True)
@@ -82,6 +88,32 @@ def spring_dashpot(m_e: float, restitution: float, contact_time: float) -> tuple
     """(k, eta) of eq. (21): k = m_e (pi^2 + ln^2 e) / T_c^2, eta = -2 m_e ln e / T_c."""
     le = math.log(restitution)
     return m_e * (math.pi**2 + le * le) / contact_time**2, -2.0 * m_e * le / contact_time
+
+
+def kernel_parameters(params: ContactParams) -> np.ndarray:
+    """The parameters as one float64 array for the kernels: [T_c, e_n, e_t, mu_c, mu, lubrication,
+    eps_sigma, eps_pp_dx, eps_pw_dx, k_n / m_e, eta_n / m_e, k_t / m_e, eta_t / m_e]
+    (k, eta of (21), (24), (25) per unit m_e)."""
+    tc = params.contact_time
+    kn, etan = spring_dashpot(1.0, params.restitution_normal, tc)
+    kt, etat = spring_dashpot(1.0 / _SEVEN_HALVES, params.restitution_tangential, tc)
+    return np.array(
+        [
+            tc,
+            params.restitution_normal,
+            params.restitution_tangential,
+            params.friction,
+            params.viscosity,
+            1.0 if params.lubrication else 0.0,
+            params.eps_sigma,
+            params.eps_pp_dx,
+            params.eps_pw_dx,
+            kn,
+            etan,
+            kt,
+            etat,
+        ]
+    )
 
 
 @njit(cache=True)
@@ -202,8 +234,7 @@ def _pair(
         c *= -6.0 * math.pi * prm[4] * rab * un
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / sinv
-    kn, etan = spring_dashpot(me, prm[1], prm[0])
-    kt, etat = spring_dashpot(me / _SEVEN_HALVES, prm[2], prm[0])
+    kn, etan, kt, etat = me * prm[9], me * prm[10], me * prm[11], me * prm[12]
     fn = -kn * gap + etan * un
     # mid-step contact-point velocity, for the spring increment
     ox = ra * wm[a, 0] + rb * wm[b, 0]
@@ -282,8 +313,7 @@ def _wall(
         c = -6.0 * math.pi * prm[4] * ri * un * lubrication_factor(gap / ri, prm[6], prm[8], True)
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / minv[i]
-    kn, etan = spring_dashpot(me, prm[1], prm[0])
-    kt, etat = spring_dashpot(me / _SEVEN_HALVES, prm[2], prm[0])
+    kn, etan, kt, etat = me * prm[9], me * prm[10], me * prm[11], me * prm[12]
     fn = -kn * gap + etan * un
     mx = um[i, 0] + ri * (wm[i, 1] * nz - wm[i, 2] * ny)
     my = um[i, 1] + ri * (wm[i, 2] * nx - wm[i, 0] * nz)
@@ -491,7 +521,88 @@ def _wrap(x: np.ndarray, i: int, lengths: np.ndarray, periodic: np.ndarray) -> N
             x[i, a] -= lengths[a] * math.floor(x[i, a] / lengths[a])
 
 
+@njit(cache=True)
+def _predict(
+    i: int,
+    x: np.ndarray,
+    u: np.ndarray,
+    w: np.ndarray,
+    dv: np.ndarray,
+    dw: np.ndarray,
+    force: np.ndarray,
+    torque: np.ndarray,
+    minv: np.ndarray,
+    iinv: np.ndarray,
+    h: float,
+    xp: np.ndarray,
+    up: np.ndarray,
+    wp: np.ndarray,
+    um: np.ndarray,
+    wm: np.ndarray,
+    x_ref: np.ndarray,
+    lengths: np.ndarray,
+    periodic: np.ndarray,
+    lim2: float,
+    moved: np.ndarray,
+) -> None:
+    """Predictor of particle i: u* = u + du + h F / m, x* = x + h (u + u*) / 2 (wrapped); flags
+    a move of more than skin / 2 since the last list build."""
+    d2 = 0.0
+    for a in range(3):
+        up[i, a] = u[i, a] + dv[i, a] + h * force[i, a] * minv[i]
+        wp[i, a] = w[i, a] + dw[i, a] + h * torque[i, a] * iinv[i]
+        um[i, a] = 0.5 * (u[i, a] + up[i, a])
+        wm[i, a] = 0.5 * (w[i, a] + wp[i, a])
+        xp[i, a] = x[i, a] + h * um[i, a] * (minv[i] > 0.0)
+    _wrap(xp, i, lengths, periodic)
+    for a in range(3):
+        d = _min_image(xp[i, a] - x_ref[i, a], lengths[a], periodic[a])
+        d2 += d * d
+    moved[i] = d2 > lim2
+
+
 @njit(parallel=True, cache=True)
+def _correct_and_predict(
+    x: np.ndarray,
+    u: np.ndarray,
+    w: np.ndarray,
+    dv: np.ndarray,
+    dw: np.ndarray,
+    force: np.ndarray,
+    torque: np.ndarray,
+    scratch: np.ndarray,
+    minv: np.ndarray,
+    iinv: np.ndarray,
+    h: float,
+    x_ref: np.ndarray,
+    lengths: np.ndarray,
+    periodic: np.ndarray,
+    lim2: float,
+    moved: np.ndarray,
+    correct: bool,
+    predict: bool,
+) -> None:
+    """Corrector (34)-(36) of the sub-step just evaluated (F^q in scratch[5], T^q in scratch[6]):
+    u^q = u^{q-1} + du + (h/2)(F^q + F^{q-1})/m,  x^q = x^{q-1} + (h/2)(u^q + u^{q-1}),
+    w^q likewise with T / I; then F^{q-1} <- F^q and the predictor of the next sub-step."""
+    xp, up, wp, um, wm, fnew, tnew = (scratch[0], scratch[1], scratch[2], scratch[3], scratch[4],
+                                      scratch[5], scratch[6])  # fmt: skip
+    for i in prange(x.shape[0]):
+        if correct:
+            for a in range(3):
+                un = u[i, a] + dv[i, a] + 0.5 * h * (fnew[i, a] + force[i, a]) * minv[i]
+                x[i, a] += 0.5 * h * (u[i, a] + un) * (minv[i] > 0.0)
+                u[i, a] = un
+                w[i, a] += dw[i, a] + 0.5 * h * (tnew[i, a] + torque[i, a]) * iinv[i]
+                force[i, a] = fnew[i, a]
+                torque[i, a] = tnew[i, a]
+            _wrap(x, i, lengths, periodic)
+        if predict:
+            _predict(i, x, u, w, dv, dw, force, torque, minv, iinv, h, xp, up, wp, um, wm, x_ref,
+                     lengths, periodic, lim2, moved)  # fmt: skip
+
+
+@njit(cache=True)
 def _substeps(
     x: np.ndarray,
     u: np.ndarray,
@@ -544,20 +655,9 @@ def _substeps(
     fnew = scratch[5]
     tnew = scratch[6]
     lim2 = 0.25 * skin * skin
+    _correct_and_predict(x, u, w, dv, dw, force, torque, scratch, minv, iinv, h, x_ref, lengths,
+                         periodic, lim2, moved, False, True)  # fmt: skip
     for q in range(n_sub):
-        for i in prange(n):
-            for a in range(3):
-                up[i, a] = u[i, a] + dv[i, a] + h * force[i, a] * minv[i]
-                wp[i, a] = w[i, a] + dw[i, a] + h * torque[i, a] * iinv[i]
-                um[i, a] = 0.5 * (u[i, a] + up[i, a])
-                wm[i, a] = 0.5 * (w[i, a] + wp[i, a])
-                xp[i, a] = x[i, a] + h * um[i, a]
-            _wrap(xp, i, lengths, periodic)
-            d2 = 0.0
-            for a in range(3):
-                d = _min_image(xp[i, a] - x_ref[i, a], lengths[a], periodic[a])
-                d2 += d * d
-            moved[i] = d2 > lim2
         if pairs:
             if not rebuild:
                 for i in range(n):
@@ -580,15 +680,8 @@ def _substeps(
                 rebuild = False
         compute_forces(xp, up, wp, um, wm, radius, minv, nb_index, nb_count, nb_disp, wall_disp,
                        lengths, periodic, walls, pipe, prm, h, fnew, tnew)  # fmt: skip
-        for i in prange(n):
-            for a in range(3):
-                un = u[i, a] + dv[i, a] + 0.5 * h * (fnew[i, a] + force[i, a]) * minv[i]
-                x[i, a] += 0.5 * h * (u[i, a] + un) * (minv[i] > 0.0)
-                u[i, a] = un
-                w[i, a] += dw[i, a] + 0.5 * h * (tnew[i, a] + torque[i, a]) * iinv[i]
-                force[i, a] = fnew[i, a]
-                torque[i, a] = tnew[i, a]
-            _wrap(x, i, lengths, periodic)
+        _correct_and_predict(x, u, w, dv, dw, force, torque, scratch, minv, iinv, h, x_ref,
+                             lengths, periodic, lim2, moved, True, q < n_sub - 1)  # fmt: skip
     return n_sub
 
 
@@ -622,16 +715,14 @@ def _elastic_energy(
                 d2 += d * d
             gap = math.sqrt(d2) - radius[i] - radius[j]
             if gap < 0.0:
-                kn = spring_dashpot(1.0 / sinv, prm[1], prm[0])[0]
-                kt = spring_dashpot(1.0 / (_SEVEN_HALVES * sinv), prm[2], prm[0])[0]
+                kn, kt = prm[9] / sinv, prm[11] / sinv
                 t2 = nb_disp[i, s, 0] ** 2 + nb_disp[i, s, 1] ** 2 + nb_disp[i, s, 2] ** 2
                 ei += 0.5 * (kn * gap * gap + kt * t2)
         if minv[i] > 0.0:
             for k in range(wall_disp.shape[1]):
                 gap = _wall_gap(i, k, x, radius, walls, pipe)[0]
                 if gap < 0.0:
-                    kn = spring_dashpot(1.0 / minv[i], prm[1], prm[0])[0]
-                    kt = spring_dashpot(1.0 / (_SEVEN_HALVES * minv[i]), prm[2], prm[0])[0]
+                    kn, kt = prm[9] / minv[i], prm[11] / minv[i]
                     t2 = wall_disp[i, k, 0] ** 2 + wall_disp[i, k, 1] ** 2 + wall_disp[i, k, 2] ** 2
                     ei += 0.5 * (kn * gap * gap + kt * t2)
         e += ei
@@ -842,10 +933,37 @@ def advance(
     state.prepare(particles, geometry, params)
     state.dv[:] = dv / n_sub
     state.dw[:] = dw / n_sub
-    prm = params.kernel_array()
+    prm = kernel_parameters(params)
     walls = geometry.wall_array()
     pipe = _pipe_array(geometry)
     pairs = n > 1
+    with _threads_for(n):
+        _run_substeps(particles, state, geometry, prm, walls, pipe, dt_stage / n_sub, n_sub, pairs)
+
+
+@contextmanager
+def _threads_for(n: int) -> Iterator[None]:
+    """Runs the kernels on at most n / PARTICLES_PER_THREAD threads (at least one)."""
+    threads = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, n // PARTICLES_PER_THREAD)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(threads)
+
+
+def _run_substeps(
+    particles: Particles,
+    state: ContactState,
+    geometry: Geometry,
+    prm: np.ndarray,
+    walls: np.ndarray,
+    pipe: np.ndarray,
+    h: float,
+    n_sub: int,
+    pairs: bool,
+) -> None:
+    """Calls the compiled sub-step loop, growing the neighbour lists when they overflow."""
     done = 0
     while done < n_sub:
         rebuild = pairs and not state.valid
@@ -855,7 +973,7 @@ def advance(
             state.moved, state.nb_index, state.nb_count, state.nb_disp, state.old_index,
             state.old_count, state.old_disp, state.nb_need, state.wall_disp, state.ref_position,
             state.cell_of, state.cell_start, state.cell_order, state.ncell, geometry.lengths,
-            geometry.periodic, walls, pipe, prm, dt_stage / n_sub, n_sub - done, state.skin,
+            geometry.periodic, walls, pipe, prm, h, n_sub - done, state.skin,
             pairs, rebuild,
         )  # fmt: skip
         if pairs:
@@ -894,14 +1012,14 @@ def elastic_energy(
     """Energy stored in the contact springs, sum (k_n delta_n^2 + k_t |delta_t|^2) / 2 (J)."""
     if len(particles) == 0:
         return 0.0
-    _ensure_neighbours(particles, state, geometry, params)
-    return float(
-        _elastic_energy(
+    with _threads_for(len(particles)):
+        _ensure_neighbours(particles, state, geometry, params)
+        energy = _elastic_energy(
             particles.position, particles.radius, state.minv, state.nb_index, state.nb_count,
             state.nb_disp, state.wall_disp, geometry.lengths, geometry.periodic,
-            geometry.wall_array(), _pipe_array(geometry), params.kernel_array(),
+            geometry.wall_array(), _pipe_array(geometry), kernel_parameters(params),
         )  # fmt: skip
-    )
+    return float(energy)
 
 
 def max_overlaps(
@@ -912,9 +1030,10 @@ def max_overlaps(
     n = len(particles)
     if n == 0:
         return 0.0, 0.0
-    _ensure_neighbours(particles, state, geometry, params)
     out = np.zeros((n, 2))
-    _max_overlaps(particles.position, particles.radius, state.nb_index, state.nb_count,
-                  geometry.lengths, geometry.periodic, geometry.wall_array(),
-                  _pipe_array(geometry), geometry.n_walls, out)  # fmt: skip
+    with _threads_for(n):
+        _ensure_neighbours(particles, state, geometry, params)
+        _max_overlaps(particles.position, particles.radius, state.nb_index, state.nb_count,
+                      geometry.lengths, geometry.periodic, geometry.wall_array(),
+                      _pipe_array(geometry), geometry.n_walls, out)  # fmt: skip
     return float(out[:, 0].max()), float(out[:, 1].max())

@@ -7,7 +7,9 @@ across), so that point (i, j, k) of component c sits at ((i + origin[c, 0]) dx, 
 ``periodic`` is an int8 array of three flags. Along a periodic axis the stencil indices wrap into
 the interior 1..n, so a sphere across the boundary sees its periodic images; along a wall axis
 interpolation may read the ghost layer (index 0 and n + 1, filled by the boundary conditions) and
-spreading writes only to the interior 1..n.
+spreading writes only to the fluid points of the interior (1..n, 1..n-1 for the wall-normal
+component, whose index n is the wall face). ``refresh_ghosts`` then updates the ghost images of
+the boundary points written, so the fields leave with valid ghosts without a full refill.
 
 The regularized delta function is the 3-point kernel of Roma, Peskin & Berger (1999):
 
@@ -34,7 +36,6 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
-from engine.boundary import fill_velocity_ghosts
 from engine.grid import Grid
 from engine.markers import (
     DEFAULT_RETRACTION,
@@ -67,56 +68,47 @@ def roma_delta(r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
 
 
 @njit(inline="always", cache=True)
-def _stencil(x: float, dx: float, origin: float) -> tuple[int, float, float, float]:
-    """First index and the three weights of the kernel about the point nearest to x."""
-    s = x / dx - origin
-    i0 = int(math.floor(s + 0.5))
-    return i0 - 1, _roma(s - i0 + 1.0), _roma(s - i0), _roma(s - i0 - 1.0)
+def _axis(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
+          hi: int) -> tuple[int, int, int, float, float, float]:
+    """Indices and weights of the 3-point kernel along one axis about the point nearest to x.
 
-
-@njit(inline="always", cache=True)
-def _pick(m: int, w0: float, w1: float, w2: float) -> float:
-    if m == 0:
-        return w0
-    if m == 1:
-        return w1
-    return w2
-
-
-@njit(inline="always", cache=True)
-def _index(i: int, n: int, periodic: int, lo: int, hi: int) -> int:
-    """Padded index i wrapped into 1..n along a periodic axis; -1 outside lo..hi otherwise."""
+    Periodic: the indices wrap into 1..n. Otherwise an index outside lo..hi gets weight 0 and is
+    clamped to the nearest index inside (so that it stays next to the marker).
+    """
+    s = x / dx - org
+    c = int(math.floor(s + 0.5))
+    w0, w1, w2 = _roma(s - c + 1.0), _roma(s - c), _roma(s - c - 1.0)
+    i0, i1, i2 = c - 1, c, c + 1
     if periodic:
-        return (i - 1) % n + 1
-    if i < lo or i > hi:
-        return -1
-    return i
+        i0, i1, i2 = (i0 - 1) % n + 1, (i1 - 1) % n + 1, (i2 - 1) % n + 1
+    else:
+        if i0 < lo or i0 > hi:
+            i0, w0 = min(max(i0, lo), hi), 0.0
+        if i1 < lo or i1 > hi:
+            i1, w1 = min(max(i1, lo), hi), 0.0
+        if i2 < lo or i2 > hi:
+            i2, w2 = min(max(i2, lo), hi), 0.0
+    return i0, i1, i2, w0, w1, w2
+
+
+@njit(inline="always", cache=True)
+def _plane(f: NDArray[np.float64], i: int, j0: int, j1: int, j2: int, k0: int, k1: int, k2: int,
+           b0: float, b1: float, b2: float, c0: float, c1: float, c2: float) -> float:
+    return (b0 * (c0 * f[i, j0, k0] + c1 * f[i, j0, k1] + c2 * f[i, j0, k2])
+            + b1 * (c0 * f[i, j1, k0] + c1 * f[i, j1, k1] + c2 * f[i, j1, k2])
+            + b2 * (c0 * f[i, j2, k0] + c1 * f[i, j2, k1] + c2 * f[i, j2, k2]))
 
 
 @njit(inline="always", cache=True)
 def _interp_one(f: NDArray[np.float64], x: float, y: float, z: float, org: NDArray[np.float64],
                 dx: float, periodic: NDArray[np.int8]) -> float:
     nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
-    i0, a0, a1, a2 = _stencil(x, dx, org[0])
-    j0, b0, b1, b2 = _stencil(y, dx, org[1])
-    k0, c0, c1, c2 = _stencil(z, dx, org[2])
-    acc = 0.0
-    for m in range(3):
-        i = _index(i0 + m, nx, periodic[0], 0, nx + 1)
-        if i < 0:
-            continue
-        wa = _pick(m, a0, a1, a2)
-        for n in range(3):
-            j = _index(j0 + n, ny, periodic[1], 0, ny + 1)
-            if j < 0:
-                continue
-            wab = wa * _pick(n, b0, b1, b2)
-            for q in range(3):
-                k = _index(k0 + q, nz, periodic[2], 0, nz + 1)
-                if k < 0:
-                    continue
-                acc += wab * _pick(q, c0, c1, c2) * f[i, j, k]
-    return acc
+    i0, i1, i2, a0, a1, a2 = _axis(x, dx, org[0], nx, periodic[0], 0, nx + 1)
+    j0, j1, j2, b0, b1, b2 = _axis(y, dx, org[1], ny, periodic[1], 0, ny + 1)
+    k0, k1, k2, c0, c1, c2 = _axis(z, dx, org[2], nz, periodic[2], 0, nz + 1)
+    return (a0 * _plane(f, i0, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2)
+            + a1 * _plane(f, i1, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2)
+            + a2 * _plane(f, i2, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2))
 
 
 @njit(parallel=True, cache=True)
@@ -134,27 +126,44 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
 
 
 @njit(inline="always", cache=True)
+def _add_plane(f: NDArray[np.float64], i: int, j0: int, j1: int, j2: int, k0: int, k1: int,
+               k2: int, a: float, b0: float, b1: float, b2: float, c0: float, c1: float,
+               c2: float) -> None:
+    ab = a * b0
+    f[i, j0, k0] += ab * c0
+    f[i, j0, k1] += ab * c1
+    f[i, j0, k2] += ab * c2
+    ab = a * b1
+    f[i, j1, k0] += ab * c0
+    f[i, j1, k1] += ab * c1
+    f[i, j1, k2] += ab * c2
+    ab = a * b2
+    f[i, j2, k0] += ab * c0
+    f[i, j2, k1] += ab * c1
+    f[i, j2, k2] += ab * c2
+
+
+@njit(inline="always", cache=True)
+def _last(n: int, org: float, periodic: int) -> int:
+    """Last interior index that holds fluid: n, except for the wall-normal component along a
+    wall axis, whose index n is the wall face (held at zero)."""
+    if not periodic and org == 0.0:
+        return n - 1
+    return n
+
+
+@njit(inline="always", cache=True)
 def _spread_one(f: NDArray[np.float64], x: float, y: float, z: float, value: float,
                 org: NDArray[np.float64], dx: float, periodic: NDArray[np.int8]) -> None:
     nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
-    i0, a0, a1, a2 = _stencil(x, dx, org[0])
-    j0, b0, b1, b2 = _stencil(y, dx, org[1])
-    k0, c0, c1, c2 = _stencil(z, dx, org[2])
-    for m in range(3):
-        i = _index(i0 + m, nx, periodic[0], 1, nx)
-        if i < 0:
-            continue
-        wa = value * _pick(m, a0, a1, a2)
-        for n in range(3):
-            j = _index(j0 + n, ny, periodic[1], 1, ny)
-            if j < 0:
-                continue
-            wab = wa * _pick(n, b0, b1, b2)
-            for q in range(3):
-                k = _index(k0 + q, nz, periodic[2], 1, nz)
-                if k < 0:
-                    continue
-                f[i, j, k] += wab * _pick(q, c0, c1, c2)
+    hx, hy, hz = (_last(nx, org[0], periodic[0]), _last(ny, org[1], periodic[1]),
+                  _last(nz, org[2], periodic[2]))
+    i0, i1, i2, a0, a1, a2 = _axis(x, dx, org[0], nx, periodic[0], 1, hx)
+    j0, j1, j2, b0, b1, b2 = _axis(y, dx, org[1], ny, periodic[1], 1, hy)
+    k0, k1, k2, c0, c1, c2 = _axis(z, dx, org[2], nz, periodic[2], 1, hz)
+    _add_plane(f, i0, j0, j1, j2, k0, k1, k2, value * a0, b0, b1, b2, c0, c1, c2)
+    _add_plane(f, i1, j0, j1, j2, k0, k1, k2, value * a1, b0, b1, b2, c0, c1, c2)
+    _add_plane(f, i2, j0, j1, j2, k0, k1, k2, value * a2, b0, b1, b2, c0, c1, c2)
 
 
 @njit(parallel=True, cache=True)
@@ -182,6 +191,72 @@ def spread(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64
                 _spread_one(u, x, y, z, c * F[ml, 0], origin[0], dx, periodic)
                 _spread_one(v, x, y, z, c * F[ml, 1], origin[1], dx, periodic)
                 _spread_one(w, x, y, z, c * F[ml, 2], origin[2], dx, periodic)
+
+
+@njit(inline="always", cache=True)
+def _image(i: int, n: int, org: float, periodic: int) -> tuple[int, float]:
+    """Ghost image of interior index i along one axis and its sign, (-1, 0) if none:
+    periodic a[0] = a[n], a[n+1] = a[1]; wall, tangential a[0] = -a[1], a[n+1] = -a[n];
+    wall-normal component: no image (its wall faces and ghosts stay zero)."""
+    if periodic:
+        if i == 1:
+            return n + 1, 1.0
+        if i == n:
+            return 0, 1.0
+        return -1, 0.0
+    if org == 0.0:
+        return -1, 0.0
+    if i == 1:
+        return 0, -1.0
+    if i == n:
+        return n + 1, -1.0
+    return -1, 0.0
+
+
+@njit(inline="always", cache=True)
+def _refresh_point(f: NDArray[np.float64], i: int, j: int, k: int, org: NDArray[np.float64],
+                   periodic: NDArray[np.int8]) -> None:
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+    gi, si = _image(i, nx, org[0], periodic[0])
+    gj, sj = _image(j, ny, org[1], periodic[1])
+    gk, sk = _image(k, nz, org[2], periodic[2])
+    value = f[i, j, k]
+    if gi >= 0:
+        f[gi, j, k] = si * value
+        if gj >= 0:
+            f[gi, gj, k] = si * sj * value
+            if gk >= 0:
+                f[gi, gj, gk] = si * sj * sk * value
+        if gk >= 0:
+            f[gi, j, gk] = si * sk * value
+    if gj >= 0:
+        f[i, gj, k] = sj * value
+        if gk >= 0:
+            f[i, gj, gk] = sj * sk * value
+    if gk >= 0:
+        f[i, j, gk] = sk * value
+
+
+@njit(cache=True)
+def refresh_ghosts(f: NDArray[np.float64], X: NDArray[np.float64], dx: float,
+                   org: NDArray[np.float64], periodic: NDArray[np.int8]) -> None:
+    """After ``spread``: the ghost images (docs/conventions.md) of the boundary points that the
+    markers wrote, so that ghosts valid before spreading are valid after it, as if the whole
+    ghost layer had been refilled (``boundary.fill_ghosts``), at the cost of the few markers near
+    a boundary. Serial: only markers whose stencil reaches a boundary plane do any work."""
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+    for ml in range(X.shape[0]):
+        i0, i1, i2, _, _, _ = _axis(X[ml, 0], dx, org[0], nx, periodic[0], 1, nx)
+        j0, j1, j2, _, _, _ = _axis(X[ml, 1], dx, org[1], ny, periodic[1], 1, ny)
+        k0, k1, k2, _, _, _ = _axis(X[ml, 2], dx, org[2], nz, periodic[2], 1, nz)
+        near = (min(i0, i1, i2) == 1 or max(i0, i1, i2) == nx or min(j0, j1, j2) == 1
+                or max(j0, j1, j2) == ny or min(k0, k1, k2) == 1 or max(k0, k1, k2) == nz)
+        if not near:
+            continue
+        for i in (i0, i1, i2):
+            for j in (j0, j1, j2):
+                for k in (k0, k1, k2):
+                    _refresh_point(f, i, j, k, org, periodic)
 
 
 def slab_layout(shape: tuple[int, int, int], periodic: tuple[bool, bool, bool]) -> tuple[int, int]:
@@ -430,8 +505,8 @@ class ParticleModel:
     particles keep their (zero) velocity, forcing the fluid to rest at their markers, and their
     force is still measured.
 
-    ``stage`` refills the ghost layers of u, v, w after spreading (the divergence of (9) reads
-    them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
+    ``stage`` keeps the ghost layers of u, v, w valid (``refresh_ghosts``; the divergence of (9)
+    reads them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
     """
 
     def __init__(self, grid: Grid, particles: Any, *, rho_f: float, nu: float,
@@ -450,7 +525,6 @@ class ParticleModel:
         self.dx = dx
         self.origin = np.array([grid.offsets(c) for c in range(3)])
         self.periodic = np.array(grid.periodic, dtype=np.int8)
-        self._walled = np.array([not q for q in grid.periodic], dtype=np.int64)
         self.lengths = np.array(grid.lengths)
 
         radius = np.asarray(particles.radius, dtype=np.float64)
@@ -523,7 +597,8 @@ class ParticleModel:
                           self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
                    self.periodic, self._order, self._slab_start)
-            fill_velocity_ghosts(u, v, w, self._walled)
+            for c, f in enumerate((u, v, w)):
+                refresh_ghosts(f, self.X, self.dx, self.origin[c], self.periodic)
         marker_moments(self.marker_force, self.dV, self.offset, self.first, self._ibm_force,
                        self._ibm_torque)
         self._integrals(u, v, w, self._momentum, self._angular)

@@ -8,7 +8,7 @@ the overlap checks; ``settle`` lets the spheres fall into a bed with the contact
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -43,7 +43,7 @@ def _sequential_addition(
     walls by R + clearance) and kept if |x_i - x_j| >= R_i + R_j + clearance for every placed j
     (cell grid of cells at least 2 R_max + clearance wide, minimum image along periodic axes).
     Returns the number placed (stops at the first sphere not placed in max_attempts draws)."""
-    np.random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (Numba has only the legacy generator in nopython code)
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     cap = cell_items.shape[1]
     lo = np.zeros(3)
@@ -67,10 +67,10 @@ def _sequential_addition(
         placed = False
         for _ in range(max_attempts):
             for a in range(3):
-                c[a] = lo[a] + (hi[a] - lo[a]) * np.random.random()
+                c[a] = lo[a] + (hi[a] - lo[a]) * np.random.random()  # noqa: NPY002
             if pipe[0] > 0.0:
-                rr = r_fit * math.sqrt(np.random.random())
-                th = 2.0 * math.pi * np.random.random()
+                rr = r_fit * math.sqrt(np.random.random())  # noqa: NPY002
+                th = 2.0 * math.pi * np.random.random()  # noqa: NPY002
                 c[1] = pipe[1] + rr * math.cos(th)
                 c[2] = pipe[2] + rr * math.sin(th)
             ci = _cell_index(c[0], lengths[0], nx)
@@ -219,38 +219,51 @@ def settle(
     t_max: float,
     *,
     dt: float | None = None,
-    n_sub: int = 10,
+    n_sub: int = 5,
     ke_tol: float = 1e-6,
     check_every: int = 20,
     richardson_zaki: float = 4.65,
+    max_overlap: float = 0.01,
+    restitution: float | None = 0.3,
     state: ContactState | None = None,
 ) -> SettleInfo:
     """Settles the particles (in place) into a bed under gravity, until at rest or ``t_max``.
 
     Each step of length dt (default ``params.fluid_dt``, so a collision lasts the run's N dt)
     is one ``engine.contacts.advance`` stage of ``n_sub`` sub-steps whose fluid increments are
-    the net weight (1 - rho_f / rho_p) g dt and a drag against fluid at rest, implicit over the
+    the net weight g' = (1 - rho_f / rho_p) g and a drag against fluid at rest, implicit over the
     step (stable for any dt):
 
-        u <- (u + g' dt) / (1 + dt / tau),  1/tau = 3 pi mu d (1 + 0.15 Re^0.687) / m / (1 - phi)^(n-1)
-        w <- w / (1 + dt pi mu d^3 / I)
+        u <- (u + g' dt) / (1 + beta dt),   w <- w / (1 + dt pi mu d^3 / I)
+        beta = max(3 pi mu d (1 + 0.15 Re^0.687) / (1 - phi)^(n - 1), m |g'| / v_cap) / m
 
-    with Schiller-Naumann's correction at Re = rho_f |u| d / mu (``fluid_viscosity`` is the
-    dynamic viscosity mu, Pa s) and a Richardson-Zaki hindrance of exponent n =
-    ``richardson_zaki`` at the local solid fraction phi (bins two large diameters wide, phi <=
-    0.6). At rest: kinetic energy below ``ke_tol`` times sum m |g'| d (checked every
-    ``check_every`` steps, where the largest overlap is also recorded)."""
+    Schiller-Naumann's drag at Re = rho_f |u| d / mu (``fluid_viscosity`` is the dynamic
+    viscosity mu, Pa s) with a Richardson-Zaki hindrance of exponent n = ``richardson_zaki`` at
+    the local solid fraction phi (bins two large diameters wide, phi <= 0.6). The floor on the
+    drag caps the fall speed at v_cap (below): a linear spring-dashpot
+    impact at speed v overlaps by at most v T_c / pi, so the transient overlaps stay below
+    ``max_overlap`` times the smallest diameter (the settling is a preparation, its speed is not
+    physics; the factor 1/2 in v_cap = max_overlap pi d_min / (2 T_c) is a margin for spheres
+    that land together). At rest: kinetic energy below ``ke_tol`` times sum m |g'| d (checked every
+    ``check_every`` steps, where the largest overlap is also recorded). ``restitution`` (if not
+    None and lower than the scene's e_n) replaces e_n while settling: the stronger damping brings
+    the bed to rest sooner and with less overshoot; ``n_sub`` sub-steps per step make a
+    collision span N n_sub sub-steps (40 by default)."""
     n = len(particles)
     step = params.fluid_dt if dt is None else float(dt)
     if n == 0:
         return SettleInfo(0.0, 0.0, 0, True, 0.0)
     state = ContactState() if state is None else state
+    if restitution is not None and restitution < params.restitution_normal:
+        params = replace(params, restitution_normal=restitution)
     g = np.asarray(gravity, dtype=np.float64)
     mass, inertia = particles.mass, particles.inertia
     d = 2.0 * particles.radius
     g_net = (1.0 - fluid_density / particles.density)[:, None] * g[None, :]
     e_ref = float(np.sum(mass * np.linalg.norm(g_net, axis=1) * d))
     beta_rot = step * math.pi * fluid_viscosity * d**3 / inertia
+    v_cap = 0.5 * max_overlap * math.pi * float(d.min()) / params.contact_time
+    drag_floor = mass * np.linalg.norm(g_net, axis=1) / v_cap
     width = 4.0 * float(particles.radius.max())
     steps, overlap, ke = 0, 0.0, particles.kinetic_energy()
     at_rest = False
@@ -265,7 +278,7 @@ def settle(
         phi = np.minimum(_local_fraction(particles, geometry, width), 0.6)
         re = fluid_density * np.linalg.norm(u, axis=1) * d / fluid_viscosity
         drag = 3.0 * math.pi * fluid_viscosity * d * (1.0 + 0.15 * re**0.687)
-        beta = step * drag / mass / (1.0 - phi) ** (richardson_zaki - 1.0)
+        beta = step * np.maximum(drag / (1.0 - phi) ** (richardson_zaki - 1.0), drag_floor) / mass
         dv = (u + g_net * step) / (1.0 + beta)[:, None] - u
         w = particles.angular_velocity
         dw = w / (1.0 + beta_rot)[:, None] - w

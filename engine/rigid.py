@@ -244,20 +244,3 @@ class ContactParams:
     def contact_time(self) -> float:
         """T_c = N dt, the duration of every dry collision (21)."""
         return self.stretch_steps * self.fluid_dt
-
-    def kernel_array(self) -> np.ndarray:
-        """The parameters as one float64 array for the kernels (order fixed by
-        ``engine.contacts``): [T_c, e_n, e_t, mu_c, mu_f, lub, eps_sigma, eps_pp_dx, eps_pw_dx]."""
-        return np.array(
-            [
-                self.contact_time,
-                self.restitution_normal,
-                self.restitution_tangential,
-                self.friction,
-                self.viscosity,
-                1.0 if self.lubrication else 0.0,
-                self.eps_sigma,
-                self.eps_pp_dx,
-                self.eps_pw_dx,
-            ]
-        )

@@ -30,8 +30,9 @@ Face = Literal["x-", "x+", "y-", "y+", "z-", "z+"]
 
 RANDOM_CLOSE_PACKING = 0.64
 """Upper bound of the total solid fraction of a scene."""
-RANDOM_PLACEMENT_LIMIT = 0.36
-"""Random sequential addition of spheres jams near 0.38; placing at random stops below that."""
+RANDOM_PLACEMENT_LIMIT = 0.27
+"""Random sequential addition of spheres jams near 0.38 in bulk and earlier against walls (in
+the paper's pipe 30 % already fails); placing at random stops below that."""
 CFL_LIMIT = math.sqrt(3.0)
 """Advective limit of low-storage RK3 with central differences: dt sum_i |u_i| / dx <= sqrt(3)."""
 VISCOUS_LIMIT = 1.65 / 12.0
@@ -309,13 +310,13 @@ class Scene(Model):
                 continue
             r = s.diameter / 2.0
             gap = self.wall_gap(np.asarray(p.position), r)
-            if gap < 0.0:
+            if gap < -1e-9 * r:
                 errors.append((("particles", i, "position"),
                                f"particle at {p.position} overlaps a wall or lies outside the "
                                f"fluid (gap {gap:.3e} m)"))
             for j, (c, rj) in enumerate(zip(centres, radii, strict=True)):
                 d = self.minimum_image(np.asarray(p.position) - c)
-                if np.linalg.norm(d) < r + rj:
+                if np.linalg.norm(d) < (r + rj) * (1.0 - 1e-9):
                     errors.append((("particles", i, "position"),
                                    f"particle {i} overlaps particle {j}"))
             radii.append(r)

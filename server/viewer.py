@@ -243,10 +243,14 @@ def shields_numbers(
         if isinstance(derived, dict)
         else None
     )
-    if isinstance(given, dict):
-        return {s.name: float(given[s.name]) for s in species if s.name in given}
     if isinstance(given, list | tuple) and len(given) == len(species):
-        return {s.name: float(v) for s, v in zip(species, given, strict=True)}
+        given = {s.name: v for s, v in zip(species, given, strict=True)}
+    if isinstance(given, dict):
+        return {
+            s.name: float(given[s.name])
+            for s in species
+            if isinstance(given.get(s.name), int | float)
+        }
     scene = attrs.get("scene") or {}
     fluid = scene.get("fluid") or {}
     rho_f = float(fluid.get("density", 1000.0))
@@ -442,7 +446,7 @@ def bed_surface(
         fluid_frac = np.ones((ny, nz))
     fluid_vol = fluid_frac * hx * hy * dz
 
-    solid = np.zeros((nx, ny, nz))
+    solid = np.zeros(nx * ny * nz)
     if len(positions):
         ix = np.floor(np.mod(positions[:, 0], lx) / hx).astype(np.int64) % nx
         iy = np.clip(np.floor((positions[:, 1] - y_lo) / hy).astype(np.int64), 0, ny - 1)
@@ -454,29 +458,31 @@ def bed_surface(
             lo = z_lo + kk * dz - bottom
             vol = _cap_volume(lo + dz, radii) - _cap_volume(lo, radii)
             ok = (kk >= 0) & (kk < nz) & (vol > 0)
-            np.add.at(solid, (ix[ok], iy[ok], kk[ok]), vol[ok])
+            cell = (ix[ok] * ny + iy[ok]) * nz + kk[ok]
+            solid += np.bincount(cell, weights=vol[ok], minlength=solid.size)
+    solid = solid.reshape(nx, ny, nz)
     with np.errstate(invalid="ignore", divide="ignore"):
         conc = np.where(fluid_vol > 0.05 * hx * hy * dz, solid / fluid_vol, 0.0)
-    kernel = np.ones(4) / 4.0
-    conc = np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 2, conc)
+    # Moving average over four slabs (k - 2 ... k + 1).
+    padded = np.pad(conc, ((0, 0), (0, 0), (2, 2)))
+    csum = np.concatenate([np.zeros((nx, ny, 1)), np.cumsum(padded, axis=2)], axis=2)
+    dense = (csum[:, :, 4:] - csum[:, :, :-4])[:, :, :nz] / 4.0 >= threshold
 
+    # top[..., k]: the highest slab of the dense run through slab k (k itself if not dense).
+    top = np.broadcast_to(np.arange(nz), dense.shape).copy()
+    for k in range(nz - 2, -1, -1):
+        run = dense[:, :, k] & dense[:, :, k + 1]
+        top[:, :, k] = np.where(run, top[:, :, k + 1], k)
     floor = domain.floor(yb)
-    height = np.repeat(floor[None, :], nx, axis=0)
-    has_bed = np.zeros((nx, ny), dtype=bool)
-    dense = conc >= threshold
-    for j in range(ny):
-        start = int(np.searchsorted(zb, floor[j]))
-        reach = int(np.searchsorted(zb, floor[j] + d_ref))
-        for i in range(nx):
-            column = dense[i, j]
-            hits = np.flatnonzero(column[start : reach + 1])
-            if len(hits) == 0:
-                continue
-            k = start + int(hits[0])
-            while k + 1 < nz and column[k + 1]:
-                k += 1
-            height[i, j] = zb[k] + 0.5 * dz
-            has_bed[i, j] = True
+    start = np.searchsorted(zb, floor)
+    reach = np.searchsorted(zb, floor + d_ref)
+    k_idx = np.arange(nz)
+    window = (k_idx[None, :] >= start[:, None]) & (k_idx[None, :] <= reach[:, None])
+    hits = dense & window[None, :, :]
+    has_bed = hits.any(axis=2)
+    first = np.argmax(hits, axis=2)
+    k_top = np.take_along_axis(top, first[:, :, None], axis=2)[:, :, 0]
+    height = np.where(has_bed, zb[k_top] + 0.5 * dz, floor[None, :])
     xb = (np.arange(nx) + 0.5) * hx
     return BedSurface(x=xb, y=yb, height=height, has_bed=has_bed)
 
@@ -705,6 +711,7 @@ class StoreViewer:
         self.server.scene.set_up_direction("+z")
         self.server.scene.world_axes.visible = False
         self.server.scene.configure_environment_map("studio", environment_intensity=0.25)
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.server.gui.configure_theme(
             control_layout="floating",
             control_width="medium",
@@ -788,7 +795,7 @@ class StoreViewer:
         with self._series_folder:
             self.series_note = gui.add_markdown("*no series yet*")
             self.series_plot: viser.GuiUplotHandle | None = None
-        with gui.add_folder("Cross-section concentration", expand_by_default=False):
+        with gui.add_folder("Cross-section concentration"):
             self.stats_note = gui.add_markdown("*no statistics yet*")
             self._stats_folder = gui.add_folder("maps")
             self.stats_images: list[viser.GuiImageHandle] = []
@@ -965,7 +972,7 @@ class StoreViewer:
             frame = int(min(max(frame, 0), self.n_frames - 1))
             pos, vel = self.reader.frame(frame)
             self.current = frame
-            self._push(pos, vel)
+            self.push_frame(pos, vel)
             self._update_info()
 
     def redraw(self) -> None:
@@ -973,7 +980,7 @@ class StoreViewer:
         if self.current >= 0:
             self.show_frame(self.current)
 
-    def _push(self, pos: FloatArray, vel: FloatArray) -> None:
+    def push_frame(self, pos: FloatArray, vel: FloatArray) -> None:
         """Send a frame's particles (and bed surface) to the clients."""
         self._ensure_meshes()
         scene = self.server.scene
@@ -1138,7 +1145,16 @@ class StoreViewer:
         if self.series_plot is not None:
             self.series_plot.remove()
         with self._series_folder:
-            self.series_plot = self.server.gui.add_uplot(data, series, aspect=1.6)
+            self.series_plot = self.server.gui.add_uplot(
+                data,
+                series,
+                scales={"x": {"time": False}},
+                axes=(
+                    {"label": series[0]["label"]},
+                    {"label": "u_x / U_b" if self.u_bulk > 0 else "u_x (m/s)"},
+                ),
+                aspect=1.6,
+            )
 
     def _update_stats(self) -> None:
         conc = self.reader.stats("concentration")

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from engine import ibm
+from engine.boundary import fill_velocity_ghosts
 from engine.grid import Grid
 from engine.markers import (
     marker_count,
@@ -149,6 +150,33 @@ def test_parallel_spreading_matches_serial() -> None:
     serial = _spread(grid, X, F, dV, serial=True)
     for a, b in zip(parallel, serial, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("walls", [(), ("y-", "y+", "z-", "z+"), ("x-", "x+", "z-", "z+")])
+def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
+    """Spreading near every boundary, then ``refresh_ghosts``, leaves the same fields as a full
+    ``fill_velocity_ghosts``; wall faces of the normal component stay zero."""
+    grid = Grid((20, 16, 12), DX, walls)
+    walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    rng = np.random.default_rng(8)
+    fields = [rng.normal(size=grid.padded) for _ in range(3)]
+    fill_velocity_ghosts(*fields, walled)
+    centres = [[0.25, 0.25, 0.25], [1.85, 1.45, 1.05], [1.0, 0.8, 0.6], [0.02, 1.58, 0.9]]
+    X = np.concatenate([_sphere_markers(np.array(c), 0.25, 80) for c in centres])
+    F = rng.normal(size=X.shape)
+    dV = np.full(len(X), DX**3)
+    axis, n_slabs = ibm.slab_layout(grid.shape, grid.periodic)
+    order = np.empty(len(X), dtype=np.int64)
+    start = np.empty(n_slabs + 1, dtype=np.int64)
+    ibm.sort_into_slabs(X, axis, DX, grid.shape[axis], int(periodic[axis]), n_slabs, order, start)
+    ibm.spread(*fields, X, F, dV, 1.0, DX, _origin(), periodic, order, start)
+    for c, f in enumerate(fields):
+        ibm.refresh_ghosts(f, X, DX, _origin()[c], periodic)
+    refilled = [f.copy() for f in fields]
+    fill_velocity_ghosts(*refilled, walled)
+    for a, b in zip(fields, refilled, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_slab_colouring_separates_writes() -> None:

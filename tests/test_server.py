@@ -350,7 +350,7 @@ def test_server_restart_mid_job(tmp_path: Path):
         job_id = submit(http, tiny_scene(steps=600, name="restarted"))
         store = srv.store(job_id)
         wait_for(http, job_id, lambda i: i["progress"] >= 15 and has_checkpoint(store))
-        assert srv.stop(signal.SIGTERM) == 0
+        assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)  # uvicorn re-raises it
     assert srv.db(job_id)["status"] == "accepted"  # handed back to the queue, checkpointed
 
     srv.start()
@@ -372,7 +372,9 @@ def test_server_restart_mid_job(tmp_path: Path):
         assert info["status"] == "successful", info["message"]
         assert info["step"] == 600 and info["restarts"] == 0
     srv.stop()
-    assert len(final_data(store)["time"]) == len(zarr.open_group(str(store))["step"])
+    frames = final_data(store)["time"]
+    assert np.all(np.diff(frames) > 0), "frames repeat after a resume"
+    assert zarr.open_group(str(store), mode="r").attrs["status"] == "finished"
 
 
 @pytest.mark.timeout(240)
@@ -382,8 +384,11 @@ def test_dask_local_cluster_runs_a_job(tmp_path: Path):
     env = {"NUMBA_CACHE_DIR": str(NUMBA_CACHE)}
     os.environ.update(env)  # the Dask worker runs in this process
     with LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None,
-        scheduler_port=0,
+        n_workers=1,
+        threads_per_worker=1,
+        processes=False,
+        protocol="tcp",
+        dashboard_address=None,
     ) as cluster:
         srv = ServerProcess(tmp_path / "data", workers=1, dask=cluster.scheduler_address).start()
         try:
@@ -400,7 +405,9 @@ def test_dask_local_cluster_runs_a_job(tmp_path: Path):
 @pytest.mark.timeout(240)
 def test_openapi_fuzzing_finds_no_server_errors(server: ServerProcess):
     import schemathesis
-    from hypothesis import HealthCheck, settings
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    from schemathesis import GenerationMode
     from schemathesis.checks import not_a_server_error
 
     headers = {"Authorization": f"Bearer {TOKEN}"}
@@ -410,11 +417,15 @@ def test_openapi_fuzzing_finds_no_server_errors(server: ServerProcess):
         if op.path.endswith("/events"):
             continue  # streams until the job ends; its 404 and 401 answers are covered above
 
+        cases = st.one_of(op.as_strategy(mode) for mode in GenerationMode)
+
         @settings(
-            max_examples=15, deadline=None, database=None,
+            max_examples=20,
+            deadline=None,
+            database=None,
             suppress_health_check=list(HealthCheck),
         )
-        @schemathesis.given(case=op.as_strategy())
+        @given(case=cases)
         def check(case: Any) -> None:
             response = case.call(headers=headers, timeout=30)
             case.validate_response(response, checks=[not_a_server_error])

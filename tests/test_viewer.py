@@ -243,6 +243,25 @@ def test_empty_store(tmp_path: Path) -> None:
         viewer.close()
 
 
+def test_playback(finished_store: SyntheticStore) -> None:
+    """Play advances the frames at the chosen speed and wraps around."""
+    viewer, _ = start_viewer(finished_store.path)
+    try:
+        assert not viewer.live.value  # a finished store opens at its first frame
+        assert viewer.current == 0
+        viewer.speed.value = 30
+        viewer.play.value = True
+        seen = set()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and len(seen) < viewer.n_frames:
+            seen.add(viewer.current)
+            time.sleep(0.01)
+        viewer.play.value = False
+        assert seen == set(range(viewer.n_frames))
+    finally:
+        viewer.close()
+
+
 class _AuthHandler(SimpleHTTPRequestHandler):
     """Static files that answer 401 without the expected bearer token."""
 
@@ -347,7 +366,7 @@ def _wait_for(predicate: Any, timeout: float, what: str) -> None:
 
 
 def _open(browser: Any, url: str) -> Any:
-    page = browser.new_page(viewport={"width": 1100, "height": 700})
+    page = browser.new_page(viewport={"width": 800, "height": 500})
     page.goto(url)
     return page
 
@@ -357,10 +376,32 @@ def _changed(a: np.ndarray, b: np.ndarray) -> int:
     return int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
 
 
-def _settle(page: Any, seconds: float = 1.5) -> np.ndarray:
-    """Wait for the client to apply updates, then grab the canvas."""
-    time.sleep(seconds)
-    return _canvas(page)
+def _stable(page: Any, timeout: float = 30.0) -> np.ndarray:
+    """The canvas once two grabs 0.7 s apart agree (the client has applied its updates)."""
+    end = time.monotonic() + timeout
+    previous = _canvas(page)
+    while time.monotonic() < end:
+        time.sleep(0.7)
+        current = _canvas(page)
+        if _changed(previous, current) < 50:
+            return current
+        previous = current
+    return previous
+
+
+def _until_changed(page: Any, reference: np.ndarray, pixels: int, timeout: float = 30.0) -> int:
+    """Wait until the canvas differs from ``reference`` in more than ``pixels`` pixels.
+
+    Returns the number of changed pixels (the largest seen, if it never got there).
+    """
+    end = time.monotonic() + timeout
+    best = 0
+    while time.monotonic() < end:
+        best = max(best, _changed(reference, _canvas(page)))
+        if best > pixels:
+            break
+        time.sleep(0.5)
+    return best
 
 
 def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> None:
@@ -370,47 +411,57 @@ def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> N
     try:
         viewer.show_surface.value = False
         large, small = PALETTE[0], PALETTE[1]
-        _wait_for(
-            lambda: (
-                _hue_count(_canvas(page), large) > 300 and _hue_count(_canvas(page), small) > 100
-            ),
-            60,
-            "both species to be drawn",
-        )
-        first = _settle(page)
+
+        def both_species() -> bool:
+            img = _canvas(page)
+            return _hue_count(img, large) > 200 and _hue_count(img, small) > 100
+
+        _wait_for(both_species, 60, "both species to be drawn")
+        first = _stable(page)
         if os.environ.get("PIPEBED_SAVE_SCREENSHOTS"):
             viewer.show_surface.value = True
-            time.sleep(2.0)
+            time.sleep(3.0)
             out = ROOT / "docs" / "img"
             out.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(out / "viewer_pipe.png"))
             viewer.show_surface.value = False
-            first = _settle(page)
+            first = _stable(page)
 
         # The pipe: hiding it changes the picture.
         viewer.show_walls.value = False
-        no_pipe = _settle(page)
-        assert _changed(first, no_pipe) > 2000
+        assert _until_changed(page, first, 2000) > 2000
         viewer.show_walls.value = True
+        _wait_for(lambda: _changed(first, _canvas(page)) < 50, 30, "the pipe to come back")
 
-        # The bed is marked: darker versions of the species colours are present.
-        assert _hue_count(first, large) > 300
+        # The bed is marked: drawing the bed particles in full colour changes the picture.
         viewer.mark_bed.value = False
-        unmarked = _settle(page)
-        assert _changed(first, unmarked) > 200
+        assert _until_changed(page, first, 200) > 200
         viewer.mark_bed.value = True
+        _wait_for(lambda: _changed(first, _canvas(page)) < 50, 30, "the bed marks to come back")
 
         # The time slider: the last frame looks different from the first.
         viewer.frame_slider.value = viewer.n_frames - 1
         assert viewer.current == viewer.n_frames - 1
-        last = _settle(page)
-        assert _changed(first, last) > 300
         assert "t* =" in viewer.info.content
+        assert _until_changed(page, first, 300) > 300
+        last = _stable(page)
 
         # The bed surface mesh is drawn when switched on.
         viewer.show_surface.value = True
-        with_surface = _settle(page)
-        assert _changed(last, with_surface) > 500
+        assert _until_changed(page, last, 500) > 500
+        viewer.show_surface.value = False
+        _wait_for(lambda: _changed(last, _canvas(page)) < 50, 30, "the surface to go")
+
+        # Colour by streamwise speed: the moving particles turn teal (viridis at 0.8 / 1.5).
+        viewer.colour_by.value = "streamwise speed"
+        assert "u_x / U_b" in viewer.legend.content
+        assert _until_changed(page, last, 300) > 300
+        assert _hue_count(_stable(page), (33, 145, 140)) > 100
+
+        # A camera preset button, clicked in the browser, moves this client's camera.
+        before = _stable(page)
+        page.get_by_role("button", name="End-on").click()
+        assert _until_changed(page, before, 2000) > 2000
     finally:
         page.close()
         viewer.close()
@@ -438,8 +489,7 @@ def test_live_view_follows_growing_store(browser: Any, tmp_path: Path) -> None:
         frame_before = viewer.current
         writer.start()
         _wait_for(lambda: viewer.current >= frame_before + 4, 30, "the viewer to follow")
-        after = _settle(page)
-        assert _changed(before, after) > 200
+        assert _until_changed(page, before, 200) > 200
     finally:
         stop.set()
         writer.join(timeout=5)

@@ -1,0 +1,159 @@
+"""Reference problems with known answers (shared/reference/validation.md), shared by the tests,
+the validation scripts under benchmarks/ and the speed-accuracy study.
+
+Each function builds a scene, runs it and returns measured errors; none of them asserts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .pressure import divergence
+from .scene import Scene
+from .simulation import Simulation
+
+
+def fitted_order(h: list[float], err: list[float]) -> float:
+    """Least-squares slope of log(err) against log(h)."""
+    return float(np.polyfit(np.log(h), np.log(err), 1)[0])
+
+
+@dataclass(frozen=True)
+class TaylorGreen:
+    dx: float
+    dt: float
+    error: float
+    max_divergence: float
+    u: np.ndarray
+
+
+def taylor_green(n: int, nu: float, t_end: float, dt: float, amplitude: float = 1e-6
+                 ) -> TaylorGreen:
+    """Low-Reynolds Taylor-Green vortex in a 2 pi periodic box, u = U sin x cos y cos z,
+    v = -U cos x sin y cos z, w = 0, decaying as exp(-3 nu t). Returns the max error of u
+    relative to U and the largest |div u| dx / U after any step."""
+    length = 2.0 * math.pi
+    scene = Scene.model_validate({
+        "fluid": {"density": 1.0, "kinematic_viscosity": nu},
+        "domain": {"kind": "periodic", "size": [length] * 3},
+        "gravity": [0.0, 0.0, 0.0],
+        "numerics": {"dx": length / n, "dt": dt},
+        "run": {"t_end": t_end},
+    })
+    sim = Simulation(scene)
+    g = sim.grid
+    x, y, z = np.meshgrid(*[g.coordinates(0, a) for a in range(3)], indexing="ij")
+    sim.u[:] = amplitude * np.sin(x) * np.cos(y) * np.cos(z)
+    exact_shape = np.sin(x) * np.cos(y) * np.cos(z)
+    x, y, z = np.meshgrid(*[g.coordinates(1, a) for a in range(3)], indexing="ij")
+    sim.v[:] = -amplitude * np.cos(x) * np.sin(y) * np.cos(z)
+    div = np.zeros(g.shape)
+    worst = 0.0
+    while sim.proceed():
+        sim.step()
+        divergence(sim.u, sim.v, sim.w, g.dx, 1.0, div)
+        worst = max(worst, float(np.abs(div).max() * g.dx / amplitude))
+    exact = amplitude * exact_shape * math.exp(-3.0 * nu * sim.t)
+    inner = (slice(1, -1),) * 3
+    err = float(np.abs(sim.u[inner] - exact[inner]).max() / amplitude)
+    return TaylorGreen(g.dx, dt, err, worst, sim.u.copy())
+
+
+def settle_plug(scene: Scene, relative_change: float = 1e-7, check_every: int = 100
+                ) -> Simulation:
+    """Start from a uniform plug at the bulk velocity and run until the velocity changes by
+    less than ``relative_change`` (of U_b) over ``check_every`` steps."""
+    sim = Simulation(scene)
+    sim.u[:] = scene.flow.bulk_velocity
+    sim.step()
+    prev = sim.u.copy()
+    while sim.proceed():
+        sim.run_steps(check_every)
+        change = np.abs(sim.u - prev).max() / abs(scene.flow.bulk_velocity)
+        prev[:] = sim.u
+        if change < relative_change:
+            return sim
+    raise RuntimeError(f"no steady state by t = {sim.t}: change {change:.2e}")
+
+
+@dataclass(frozen=True)
+class PipeResult:
+    cells_per_diameter: float
+    l2_error: float
+    pressure_gradient_ratio: float
+    flow_rate_error: float
+    steps: int
+
+
+def pipe_profile_error(sim: Simulation) -> float:
+    """L2 error of the x-averaged axial velocity at the fluid points against
+    u = 2 U_b (1 - (r/R)^2), relative to U_b."""
+    g, wall = sim.grid, sim.wall
+    pts = wall.points[0]
+    y = g.coordinates(0, 1)[pts.fluid_j] - wall.centre[0]
+    z = g.coordinates(0, 2)[pts.fluid_k] - wall.centre[1]
+    u_b = sim.scene.flow.bulk_velocity
+    exact = 2.0 * u_b * (1.0 - (y**2 + z**2) / wall.radius**2)
+    numeric = sim.u[1:-1][:, pts.fluid_j, pts.fluid_k].mean(axis=0)
+    return float(np.sqrt(np.mean((numeric - exact) ** 2)) / u_b)
+
+
+def poiseuille_pipe(base: Scene, cells_per_diameter: float, relative_change: float = 1e-7
+                    ) -> PipeResult:
+    """Steady laminar pipe flow of ``base`` (a particle-free pipe scene) at D/dx cells."""
+    d = base.domain.diameter
+    dx = d / cells_per_diameter
+    data = base.model_dump(exclude_none=True)
+    data["numerics"] = {k: v for k, v in data.get("numerics", {}).items()
+                        if k not in ("dx", "cells_per_diameter")} | {"dx": dx}
+    data["domain"]["length"] = 2 * dx
+    data["run"] = {"t_end": 50.0 * (d / 2) ** 2 / base.fluid.kinematic_viscosity}
+    scene = Scene.model_validate(data)
+    sim = settle_plug(scene, relative_change)
+    mu = scene.fluid.dynamic_viscosity
+    u_b = scene.flow.bulk_velocity
+    return PipeResult(
+        cells_per_diameter=d / sim.grid.dx,
+        l2_error=pipe_profile_error(sim),
+        pressure_gradient_ratio=sim.pressure_gradient() / (-32.0 * mu * u_b / d**2),
+        flow_rate_error=sim.flow_rate() / (u_b * math.pi * d**2 / 4.0) - 1.0,
+        steps=sim.step_count,
+    )
+
+
+@dataclass(frozen=True)
+class ChannelResult:
+    cells: int
+    l2_error: float
+    pressure_gradient_ratio: float
+    flow_rate_error: float
+
+
+def plane_channel(axis: str, cells: int, height: float = 1e-3, nu: float = 1e-6,
+                  u_b: float = 1e-3) -> ChannelResult:
+    """Plane Poiseuille flow between box walls at the two faces of ``axis`` ("y" or "z"):
+    u = 6 U_b eta (1 - eta), -dp/dx = 12 mu U_b / H^2."""
+    a = " yz".index(axis)
+    size = [4 * height / cells] * 3
+    size[a] = height
+    scene = Scene.model_validate({
+        "fluid": {"density": 1000.0, "kinematic_viscosity": nu},
+        "domain": {"kind": "box", "size": size, "walls": [f"{axis}-", f"{axis}+"]},
+        "flow": {"bulk_velocity": u_b}, "gravity": [0, 0, 0],
+        "numerics": {"dx": height / cells, "cfl": 0.5},
+        "run": {"t_end": 20.0 * height**2 / nu},
+    })
+    sim = settle_plug(scene, relative_change=1e-9)
+    eta = sim.grid.coordinates(0, a)[1:-1] / height
+    exact = 6.0 * u_b * eta * (1.0 - eta)
+    profile = sim.u[1:-1, 1:-1, 1:-1].mean(axis=(0, 2) if a == 1 else (0, 1))
+    return ChannelResult(
+        cells=cells,
+        l2_error=float(np.sqrt(np.mean((profile - exact) ** 2)) / u_b),
+        pressure_gradient_ratio=sim.pressure_gradient() / (-12.0 * 1000.0 * nu * u_b
+                                                           / height**2),
+        flow_rate_error=sim.flow_rate() / (u_b * height * size[3 - a]) - 1.0,
+    )

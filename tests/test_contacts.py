@@ -1,0 +1,313 @@
+"""Collisions and lubrication (method.md sections 6, 7; reference/validation.md, Collisions)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
+from engine.placement import random_positions
+from engine.rigid import ContactParams, Geometry, Particles
+
+ALPHA = np.array([32.0, 25.0, 45.0]) / 60.0
+BETA = np.array([0.0, -17.0, -25.0]) / 60.0
+ZETA = ALPHA + BETA
+N_SUB = 50
+DT = 1.0e-4
+_SEVEN_HALVES = 3.5  # 1 + 1/K^2, K^2 = 2/5
+
+
+def substeps(dt: float = DT) -> Iterator[float]:
+    """Sub-step lengths of method.md section 7: stages zeta_k dt, 50 sub-steps each."""
+    while True:
+        for z in ZETA:
+            for _ in range(N_SUB):
+                yield z * dt / N_SUB
+
+
+def dry(**kw: float) -> ContactParams:
+    return ContactParams(fluid_dt=DT, lubrication=False, **kw)
+
+
+def collide(
+    p: Particles, geometry: Geometry, params: ContactParams, probe: int = 0
+) -> tuple[float, ContactState]:
+    """Advances sub-step by sub-step (one ``advance`` call each, the same arithmetic as a call
+    with 50 sub-steps) until the contact force on ``probe`` has come and gone; returns its
+    duration (sum of the sub-steps with a nonzero force)."""
+    state = ContactState()
+    duration, started = 0.0, False
+    for k, h in enumerate(substeps()):
+        advance(p, state, geometry, params, None, None, h, 1)
+        touching = bool(np.any(state.force[probe] != 0.0))
+        if touching:
+            duration += h
+            started = True
+        elif started:
+            return duration, state
+        assert k < 200_000, "no collision"
+    raise AssertionError
+
+
+def wall_box() -> Geometry:
+    return Geometry.box([0.01, 0.01, 0.01], ["z-"])
+
+
+def sphere_above_wall(v: np.ndarray, radius: float = 5e-4, gap: float = 1e-7) -> Particles:
+    return Particles.create([[0.005, 0.005, radius + gap]], radius, 2500.0, velocity=[v])
+
+
+def normal_impulse_per_mass(v0: float, params: ContactParams) -> float:
+    """The analytic |F_n| impulse over the dry linear spring-dashpot contact, per unit m_e:
+    delta = v0 / omega_d exp(-gamma t) sin(omega_d t), f / m_e = omega_0^2 delta + 2 gamma delta'
+    on 0 <= t <= T_c (omega_d = pi / T_c, gamma = -ln e_n / T_c), integrated by quadrature."""
+    tc = params.contact_time
+    gamma = -math.log(params.restitution_normal) / tc
+    wd = math.pi / tc
+    t = np.linspace(0.0, tc, 200_001)
+    delta = v0 / wd * np.exp(-gamma * t) * np.sin(wd * t)
+    ddelta = v0 * np.exp(-gamma * t) * (np.cos(wd * t) - gamma / wd * np.sin(wd * t))
+    f = (wd**2 + gamma**2) * delta + 2.0 * gamma * ddelta
+    return float(np.trapezoid(np.abs(f), t))
+
+
+@pytest.mark.parametrize("e_n", [0.97, 0.5])
+@pytest.mark.parametrize("speed", [0.01, 0.1, 1.0])
+def test_dry_normal_impact_on_wall(speed: float, e_n: float) -> None:
+    params = dry(restitution_normal=e_n)
+    p = sphere_above_wall(np.array([0.0, 0.0, -speed]), gap=0.5 * speed * DT / N_SUB)
+    duration, _ = collide(p, wall_box(), params)
+    assert abs(p.velocity[0, 2] / speed - e_n) < 1e-3
+    assert abs(duration / params.contact_time - 1.0) < 0.05
+    assert np.allclose(p.angular_velocity, 0.0)
+
+
+def test_stage_calls_equal_sub_step_calls() -> None:
+    """One call with 50 sub-steps per stage is the same arithmetic as 50 calls of one."""
+    params = dry()
+    runs = []
+    for per_stage in (True, False):
+        p = sphere_above_wall(np.array([0.05, 0.0, -0.1]))
+        state = ContactState()
+        for _ in range(12):
+            for z in ZETA:
+                if per_stage:
+                    advance(p, state, wall_box(), params, None, None, z * DT, N_SUB)
+                else:
+                    for _ in range(N_SUB):
+                        advance(p, state, wall_box(), params, None, None, z * DT / N_SUB, 1)
+        runs.append(np.concatenate([p.position[0], p.velocity[0], p.angular_velocity[0]]))
+    assert runs[0][5] > 0.0  # it bounced
+    assert np.allclose(runs[0], runs[1], rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("speed", [0.02, 0.2, 2.0])
+def test_dry_normal_impact_unequal_spheres(speed: float) -> None:
+    """A 1 mm glass sphere meets a 0.5 mm steel sphere head-on (mass ratio 2.5)."""
+    params = dry()
+    r1, r2 = 5e-4, 2.5e-4
+    gap = 0.5 * speed * DT / N_SUB
+    x = [[0.004, 0.005, 0.005], [0.004 + r1 + r2 + gap, 0.005, 0.005]]
+    p = Particles.create(x, [r1, r2], [2500.0, 8000.0], velocity=[[0.3 * speed, 0, 0],
+                                                                    [-0.7 * speed, 0, 0]])
+    momentum = p.mass @ p.velocity
+    duration, _ = collide(p, Geometry.periodic([0.01, 0.01, 0.01]), params)
+    relative = p.velocity[1, 0] - p.velocity[0, 0]
+    assert abs(relative / speed - params.restitution_normal) < 1e-3
+    assert abs(duration / params.contact_time - 1.0) < 0.05
+    assert np.allclose(p.mass @ p.velocity, momentum, rtol=0.0, atol=1e-12 * np.abs(momentum).max())
+
+
+def test_fixed_sphere_is_an_obstacle() -> None:
+    params = dry()
+    r = 5e-4
+    x = [[0.005, 0.005, 0.005], [0.005, 0.005, 0.005 + 2 * r + 1e-7]]
+    p = Particles.create(x, r, 2500.0, velocity=[[0, 0, 0], [0, 0, -0.1]], fixed=[True, False])
+    seen = []
+    state = ContactState()
+    for h, _ in zip(substeps(), range(3000), strict=False):
+        advance(p, state, Geometry.periodic([0.01, 0.01, 0.01]), params, None, None, h, 1)
+        seen.append(state.force[0, 2])
+    assert p.velocity[1, 2] / 0.1 == pytest.approx(params.restitution_normal, abs=1e-3)
+    assert np.all(p.position[0] == x[0]) and np.all(p.velocity[0] == 0.0)
+    assert min(seen) < 0.0  # the fixed sphere's contact force is measured (pushed down)
+
+
+@pytest.mark.parametrize("ratio", [3.0, 6.0])
+def test_oblique_impact_gross_sliding(ratio: float) -> None:
+    """Gross sliding throughout: the friction impulse is mu_c times the |F_n| impulse, the
+    contact-point velocity falls by (1 + 1/K^2) = 7/2 times the centre's change."""
+    params = dry()
+    vn = 0.1
+    p = sphere_above_wall(np.array([ratio * vn, 0.0, -vn]))
+    collide(p, wall_box(), params)
+    m, r, inertia = p.mass[0], p.radius[0], p.inertia[0]
+    jn = m * normal_impulse_per_mass(vn, params)
+    dvt = -params.friction * jn / m
+    assert abs((p.velocity[0, 0] - ratio * vn) / dvt - 1.0) < 0.02
+    assert abs(p.angular_velocity[0, 1] / (r * params.friction * jn / inertia) - 1.0) < 0.02
+    slip = p.velocity[0, 0] - r * p.angular_velocity[0, 1]
+    assert abs((slip - ratio * vn) / (_SEVEN_HALVES * dvt) - 1.0) < 0.02
+    assert abs(p.velocity[0, 1]) < 1e-12
+
+
+
+@pytest.mark.parametrize("e_t", [0.34, 0.8])
+def test_oblique_impact_sticking(e_t: float) -> None:
+    """Sticking throughout (large mu_c): the tangential spring-dashpot of (23)-(25), with the
+    same period as the normal one, reverses the contact-point velocity: c_out = -e_t c_in."""
+    params = dry(friction=100.0, restitution_tangential=e_t)
+    vt, vn = 0.02, 0.1
+    p = sphere_above_wall(np.array([vt, 0.0, -vn]))
+    collide(p, wall_box(), params)
+    m, r, inertia = p.mass[0], p.radius[0], p.inertia[0]
+    slip = p.velocity[0, 0] - r * p.angular_velocity[0, 1]
+    assert abs(slip / vt + e_t) < 0.02
+    dvt = -(1.0 + e_t) * vt / _SEVEN_HALVES
+    assert abs((p.velocity[0, 0] - vt) / dvt - 1.0) < 0.02
+    assert abs(p.angular_velocity[0, 1] / (-r * m * dvt / inertia) - 1.0) < 0.02
+
+
+def test_dry_gas_never_gains_energy() -> None:
+    """500 spheres (two sizes) in a closed box, e_n = 0.9, friction: kinetic + elastic energy
+    never rises from one RK stage to the next, and collisions do dissipate it."""
+    size = [9.0e-3, 9.0e-3, 9.0e-3]
+    geometry = Geometry.box(size, ["x-", "x+", "y-", "y+", "z-", "z+"])
+    pos, species = random_positions(geometry, [1e-3, 5e-4], [250, 250], seed=3)
+    rng = np.random.default_rng(4)
+    p = Particles.create(pos, np.array([5e-4, 2.5e-4])[species], 2500.0, species=species,
+                         velocity=rng.normal(0.0, 0.1, (500, 3)),
+                         angular_velocity=rng.normal(0.0, 100.0, (500, 3)))  # fmt: skip
+    params = dry(restitution_normal=0.9)
+    state = ContactState()
+    energy = [p.kinetic_energy() + elastic_energy(p, state, geometry, params)]
+    for _ in range(40):
+        for z in ZETA:
+            advance(p, state, geometry, params, None, None, z * DT, N_SUB)
+            energy.append(p.kinetic_energy() + elastic_energy(p, state, geometry, params))
+    energy = np.array(energy)
+    assert np.all(np.diff(energy) <= 1e-9 * energy[0])
+    assert energy[-1] < 0.97 * energy[0]
+    assert np.all(p.position > 0.0) and np.all(p.position < size[0])
+
+
+def lambda_pp(eps: float) -> float:
+    return 1 / (2 * eps) - 9 / 20 * math.log(eps) - 3 / 56 * eps * math.log(eps)
+
+
+def lambda_pw(eps: float) -> float:
+    return 1 / eps - 1 / 5 * math.log(eps) - 1 / 21 * eps * math.log(eps)
+
+
+@pytest.mark.parametrize("eps", [-0.01, 0.0002, 0.001, 0.003, 0.01, 0.02, 0.024, 0.03, 0.07, 0.1])
+def test_lubrication_factor_formula(eps: float) -> None:
+    """(17)-(19), with the regularisation below eps_sigma and no correction beyond eps_dx."""
+    for wall, lam, eps_dx in ((False, lambda_pp, 0.025), (True, lambda_pw, 0.075)):
+        if eps < 0.0 or eps >= eps_dx:
+            expected = 0.0
+        else:
+            expected = lam(max(eps, 0.001)) - lam(eps_dx)
+        assert lubrication_factor(eps, 0.001, eps_dx, wall) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("eps", [0.0005, 0.005, 0.05])
+def test_lubrication_force_on_sphere_near_wall(eps: float) -> None:
+    params = ContactParams(fluid_dt=DT, viscosity=2e-3)
+    r, v = 5e-4, 0.01
+    p = sphere_above_wall(np.array([0.0, 0.0, -v]), r, gap=eps * r)
+    state = ContactState()
+    advance(p, state, wall_box(), params, None, None, 1e-12, 1)
+    expected = 6 * math.pi * 2e-3 * r * v * (lambda_pw(max(eps, 0.001)) - lambda_pw(0.075))
+    assert state.force[0, 2] == pytest.approx(expected, rel=1e-6)
+    assert np.allclose(state.force[0, :2], 0.0) and np.allclose(state.torque, 0.0)
+
+
+@pytest.mark.parametrize("eps", [0.0005, 0.005, 0.02, 0.03])
+def test_lubrication_force_between_unequal_spheres(eps: float) -> None:
+    """eps = gap / R_ij with R_ij = 2 R_1 R_2 / (R_1 + R_2), prefactor 6 pi mu R_ij."""
+    params = ContactParams(fluid_dt=DT, viscosity=1e-3)
+    r1, r2 = 5e-4, 2.5e-4
+    r12 = 2 * r1 * r2 / (r1 + r2)
+    x = [[0.004, 0.005, 0.005], [0.004 + r1 + r2 + eps * r12, 0.005, 0.005]]
+    p = Particles.create(x, [r1, r2], 2500.0, velocity=[[0.01, 0, 0], [-0.02, 0, 0]])
+    state = ContactState()
+    advance(p, state, Geometry.periodic([0.01, 0.01, 0.01]), params, None, None, 1e-12, 1)
+    lam = 0.0 if eps >= 0.025 else lambda_pp(max(eps, 0.001)) - lambda_pp(0.025)
+    expected = -6 * math.pi * 1e-3 * r12 * 0.03 * lam
+    assert state.force[0, 0] == pytest.approx(expected, rel=1e-6, abs=1e-18)
+    assert state.force[1, 0] == -state.force[0, 0]
+
+
+def test_lubrication_slows_approach_to_wall() -> None:
+    r, v = 5e-4, 0.05
+    speeds = {}
+    for lub in (False, True):
+        params = ContactParams(fluid_dt=DT, lubrication=lub)
+        p = sphere_above_wall(np.array([0.0, 0.0, -v]), r, gap=0.07 * r)
+        state = ContactState()
+        for h in substeps():
+            advance(p, state, wall_box(), params, None, None, h, 1)
+            if p.position[0, 2] - r < 0.002 * r or p.velocity[0, 2] >= 0.0:
+                break
+        speeds[lub] = -p.velocity[0, 2]
+    assert speeds[False] == pytest.approx(v, rel=1e-12)
+    assert speeds[True] < 0.9 * speeds[False]
+
+
+def test_disabled_contacts_integrate_fluid_increments_only() -> None:
+    params = ContactParams(fluid_dt=DT, enabled=False)
+    x = np.array([[0.0099, 0.005, 0.005], [0.0099, 0.005, 0.0055]])  # overlapping on purpose
+    p = Particles.create(x, 5e-4, 2500.0, velocity=[[0.5, 0, 0], [0, 0, 0]])
+    dv = np.array([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]])
+    dw = np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 0.0]])
+    dt = 2e-4
+    advance(p, ContactState(), Geometry.periodic([0.01, 0.01, 0.01]), params, dv, dw, dt, 50)
+    assert p.position[0, 0] == pytest.approx(0.0099 + dt * (0.5 + 0.05) - 0.01, abs=1e-15)
+    assert p.position[1, 1] == pytest.approx(0.005 + dt * 0.1, abs=1e-15)
+    assert np.allclose(p.velocity, [[0.6, 0, 0], [0, 0.2, 0]])
+    assert np.allclose(p.angular_velocity, dw)
+
+
+def test_fluid_increments_match_closed_form_without_contacts() -> None:
+    """Far from walls and each other the sub-stepped (34), (35) reduce to the same closed form."""
+    params = ContactParams(fluid_dt=DT)
+    p = Particles.create([[0.005, 0.005, 0.005]], 5e-4, 2500.0, velocity=[[0.01, 0, 0]])
+    advance(p, ContactState(), wall_box(), params, np.array([[0.0, 0.0, -0.02]]), None, 1e-3, 50)
+    assert p.position[0] == pytest.approx([0.005 + 1e-5, 0.005, 0.005 - 1e-5], abs=1e-15)
+    assert p.velocity[0] == pytest.approx([0.01, 0.0, -0.02], abs=1e-15)
+
+
+def test_checkpoint_restart_is_exact() -> None:
+    size = [6e-3, 6e-3, 6e-3]
+    geometry = Geometry.box(size, ["z-", "z+"])
+    pos, species = random_positions(geometry, [1e-3], [60], seed=5)
+    rng = np.random.default_rng(6)
+    p = Particles.create(pos, 5e-4, 2500.0, velocity=rng.normal(0, 0.1, (60, 3)))
+    params = ContactParams(fluid_dt=DT)
+    state = ContactState()
+    g = np.array([0.0, 0.0, -9.81 * DT])
+    for z in ZETA:
+        advance(p, state, geometry, params, None, None, z * DT, N_SUB, gravity_dv=z * g)
+    p2 = p.copy()
+    state2 = ContactState.from_arrays({k: v.copy() for k, v in state.to_arrays().items()})
+    for _ in range(5):
+        for z in ZETA:
+            advance(p, state, geometry, params, None, None, z * DT, N_SUB, gravity_dv=z * g)
+            advance(p2, state2, geometry, params, None, None, z * DT, N_SUB, gravity_dv=z * g)
+    assert np.array_equal(p.position, p2.position)
+    assert np.array_equal(p.angular_velocity, p2.angular_velocity)
+    assert np.array_equal(state.force, state2.force)
+
+
+def test_periodic_wrap_and_pipe_wall() -> None:
+    geometry = Geometry.pipe(0.02, 0.006, 0.005)
+    params = dry()
+    r = 5e-4
+    p = Particles.create([[0.0199, 0.003, 0.003 - 0.0025 + r + 1e-6]], r, 2500.0,
+                         velocity=[[1.0, 0.0, -0.1]])  # fmt: skip
+    collide(p, geometry, params)
+    assert 0.0 <= p.position[0, 0] < 0.02
+    assert p.velocity[0, 2] == pytest.approx(0.1 * params.restitution_normal, rel=2e-3)

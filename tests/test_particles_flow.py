@@ -1,0 +1,189 @@
+"""Particles coupled to the flow through ``Simulation`` (method.md sections 2, 3, 5).
+
+References: Zick & Homsy (1982) for the drag of a simple cubic array
+(shared/reference/validation.md); the others are exact properties (Galilean invariance, symmetry,
+a neutrally buoyant sphere at rest).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from engine.ibm import ParticleModel
+from engine.rigid import Particles
+from engine.scene import Scene, apply_overrides
+from engine.simulation import Simulation
+
+SCENES = Path(__file__).resolve().parents[2] / "shared" / "scenes"
+if not SCENES.exists():
+    SCENES = Path("/work/shared/scenes")
+K_ZICK_HOMSY = 2.810  # phi = 0.064
+
+
+def simulation(data: dict[str, Any], overrides: list[str] | None = None) -> Simulation:
+    """Simulation of a scene with hand-placed particles.
+
+    Uses the engine's own particle set-up when it exists; otherwise builds the particle-free
+    simulation on the same grid and time step and attaches the particles and ``ParticleModel``.
+    """
+    data = apply_overrides(data, overrides or [])
+    scene = Scene.model_validate(data)
+    if importlib.util.find_spec("engine.particles_setup") is not None:
+        return Simulation(scene)
+    d = scene.derived()
+    bare = {k: v for k, v in data.items() if k not in ("species", "particles")}
+    bare["numerics"] = {"dx": d.dx, "dt": d.dt}
+    sim = Simulation(Scene.model_validate(bare))
+    assert sim.grid.shape == tuple(d.grid)
+    sim.derived = d
+    index = {s.name: i for i, s in enumerate(scene.species)}
+    placed = scene.particles
+    species = [scene.species[index[p.species]] for p in placed]
+    sim.particles = Particles.create(
+        np.array([p.position for p in placed]),
+        np.array([0.5 * s.diameter for s in species]),
+        np.array([s.density for s in species]),
+        np.array([index[p.species] for p in placed]),
+        np.array([p.velocity for p in placed], dtype=float),
+        np.array([p.angular_velocity for p in placed], dtype=float),
+        np.array([p.fixed for p in placed]),
+    )
+    sim.particle_model = ParticleModel(
+        sim.grid, sim.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
+        gravity=scene.gravity, n_markers=scene.numerics.markers, retraction=d.marker_retraction,
+        forcing_iterations=d.forcing_iterations)
+    return sim
+
+
+def drag_coefficient(cells: int) -> float:
+    """K = F / (6 pi mu a U) of the Zick & Homsy array, run until steady."""
+    data = tomllib.loads((SCENES / "stokes_array.toml").read_text())
+    sim = simulation(data, [f"numerics.cells_per_diameter={cells}", "run.steps=100000",
+                            "run.t_end=1.0"])
+    scene = sim.scene
+    mu = scene.fluid.density * scene.fluid.kinematic_viscosity
+    a, u_s = 0.5e-3, 1.0e-3
+    k_old = math.inf
+    for _ in range(200):
+        sim.run_steps(25)
+        k = sim.particle_model.hydrodynamic_force[0, 0] / (6.0 * math.pi * mu * a * u_s)
+        if abs(k - k_old) < 1e-5 * k:
+            break
+        k_old = k
+    else:
+        pytest.fail("the drag did not become steady")
+    np.testing.assert_allclose(sim.particles.position[0], 1.0075e-3)
+    return k
+
+
+def test_stokes_array_drag_converges() -> None:
+    """Zick & Homsy, phi = 0.064: the error shrinks from 8 to 12 cells per diameter (16 in the
+    slow test); measured K = 2.922 (+4.0 %) and 2.846 (+1.3 %)."""
+    err = [abs(drag_coefficient(c) / K_ZICK_HOMSY - 1.0) for c in (8, 12)]
+    assert err[0] < 0.06
+    assert err[1] < 0.7 * err[0]
+
+
+@pytest.mark.slow
+def test_stokes_array_drag_at_16_cells() -> None:
+    """Measured K = 2.822 (+0.42 %)."""
+    assert drag_coefficient(16) == pytest.approx(K_ZICK_HOMSY, rel=0.05)
+
+
+def _box(density_ratio: float, *, kind: str = "box", flow: float | None = None,
+         gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
+         velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
+         spin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict[str, Any]:
+    """One sphere (d = 1 mm, 8 cells) in a 3 x 3 x 4 mm box of a viscous liquid."""
+    size = [3e-3, 3e-3, 4e-3]
+    domain: dict[str, Any] = {"kind": kind, "size": size}
+    if kind == "box":
+        domain["walls"] = ["x-", "x+", "y-", "y+", "z-", "z+"]
+    data: dict[str, Any] = {
+        "name": "sphere", "domain": domain, "gravity": list(gravity),
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-4},
+        "species": [{"name": "s", "diameter": 1e-3, "density": 1000.0 * density_ratio}],
+        "particles": [{"species": "s", "position": [0.5 * x for x in size],
+                       "velocity": list(velocity), "angular_velocity": list(spin)}],
+        "collisions": {"enabled": False},
+        "numerics": {"cells_per_diameter": 8},
+        "run": {"steps": 100000},
+    }
+    if flow is not None:
+        data["flow"] = {"bulk_velocity": flow}
+    return data
+
+
+def _history(sim: Simulation, n: int) -> np.ndarray:
+    out = []
+    for _ in range(n):
+        sim.step()
+        p = sim.particles
+        out.append(np.concatenate((p.velocity[0], p.angular_velocity[0])))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("ratio", [0.5, 1.0, 1.05, 2.5, 10.0, 100.0])
+def test_settling_sphere_is_stable(ratio: float) -> None:
+    """A sphere released from rest in a closed box: finite, no growing oscillation around a
+    smoothed signal, moving the way its net weight points, no spurious spin; at ratio 1 it stays
+    at rest exactly."""
+    sim = simulation(_box(ratio))
+    h = _history(sim, 100)
+    assert np.isfinite(h).all()
+    w = h[:, 2]
+    if ratio == 1.0:
+        np.testing.assert_array_equal(h, 0.0)
+        np.testing.assert_allclose(sim.particles.position[0], [1.5e-3, 1.5e-3, 2e-3], rtol=0)
+        return
+    scale = np.abs(w).max()
+    assert np.sign(w[-1]) == np.sign(1.0 - ratio)
+    # after a start-up transient of a few steps (strongest at low ratios) it accelerates
+    # monotonically
+    assert np.all(np.abs(w[11:]) >= np.abs(w[10:-1]))
+    residual = np.abs(w - savgol_filter(w, 21, 3))[10:-10]
+    half = residual.size // 2
+    assert residual.max() < 2e-2 * scale
+    assert residual[half:].max() <= residual[:half].max() + 1e-5 * scale  # decays, never grows
+    radius = 0.5e-3
+    assert np.abs(h[:, 3:]).max() * radius < 5e-3 * scale
+    assert np.abs(h[:, :2]).max() < 5e-3 * scale
+
+
+def test_neutrally_buoyant_sphere_moves_with_uniform_flow() -> None:
+    """Galilean invariance: a sphere of density ratio 1 carried by a uniform flow through a
+    periodic box keeps the flow's velocity and disturbs nothing."""
+    u_b = 0.01
+    sim = simulation(_box(1.0, kind="periodic", flow=u_b, velocity=(u_b, 0.0, 0.0)))
+    x0 = sim.particles.position[0, 0]
+    h = _history(sim, 60)
+    np.testing.assert_allclose(h[:, 0], u_b, rtol=2e-3)
+    assert np.abs(h[:, 1:3]).max() < 2e-3 * u_b
+    assert np.abs(h[:, 3:]).max() * 0.5e-3 < 2e-3 * u_b
+    travelled = sim.particles.position[0, 0] - x0
+    assert travelled == pytest.approx(u_b * sim.t, rel=2e-3)
+    assert np.abs(sim.u[1:-1, 1:-1, 1:-1] - u_b).max() < 1e-2 * u_b
+
+
+def test_spinning_sphere_keeps_no_spurious_rotation() -> None:
+    """A sphere spun about z in quiescent fluid: the spin decays monotonically, and neither a
+    rotation about x, y nor a translation appears."""
+    omega = 10.0
+    sim = simulation(_box(2.5, gravity=(0.0, 0.0, 0.0), spin=(0.0, 0.0, omega)))
+    # the scene's velocity scale ignores the spin of hand-placed particles; give the guard one
+    sim.derived = dataclasses.replace(sim.derived, velocity_scale=omega * 0.5e-3)
+    h = _history(sim, 60)
+    wz = h[:, 5]
+    assert np.all(np.diff(wz) < 0.0)
+    assert 0.0 < wz[-1] < omega
+    assert np.abs(h[:, 3:5]).max() < 1e-3 * omega
+    assert np.abs(h[:, :3]).max() < 1e-3 * omega * 0.5e-3

@@ -1,0 +1,175 @@
+"""Running scenes into stores: the paper cases end to end, the store contract, resume, stats."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+import zarr
+
+from engine import Cancelled, Scene, run
+from engine.stats import ParticleStatistics, bed_height
+
+COARSE = ["numerics.cells_per_diameter=6", "run.steps=150", "run.output_interval=2e-3",
+          "run.average_from_t_star=0.0"]
+
+
+def open_group(store: Path, group: str | None = None) -> xr.Dataset:
+    return xr.open_zarr(store, group=group, consolidated=False)
+
+
+@pytest.mark.parametrize("case", ["case1", "case2", "case3"])
+def test_paper_case_runs_and_store_follows_the_contract(scenes_dir, tmp_path, case):
+    scene = Scene.from_file(scenes_dir / f"{case}.toml", COARSE)
+    out = tmp_path / f"{case}.zarr"
+    summary = run(scene, out)
+    assert summary["steps"] == 150
+    root = open_group(out)
+    n = root.sizes["frame"]
+    assert n >= 3 and "time" in root and "step" in root
+    attrs = zarr.open_group(str(out), mode="r").attrs
+    assert attrs["scene"]["name"] == case and attrs["status"] == "finished"
+    assert {"fluid", "pipe_wall", "flow_rate_control", "ibm", "particle_contacts"} <= set(
+        attrs["models"])
+    assert attrs["code_version"] and attrs["units"]["position"] == "m"
+    particles = open_group(out, "particles")
+    n_p = sum(scene.derived().counts_random.values())
+    for name in ("position", "velocity", "angular_velocity", "hydrodynamic_force"):
+        assert particles[name].dims == ("frame", "particle", "xyz")
+        assert particles[name].shape == (n, n_p, 3)
+        assert np.isfinite(particles[name].values).all()
+    assert particles["diameter"].dims == ("particle",)
+    assert particles["species"].dims == ("particle",)
+    series = open_group(out, "series")
+    names = {"pressure_gradient", "flow_rate", "kinetic_energy", "bed_height", "particle_flux"}
+    names |= {f"mean_velocity_{s.name}" for s in scene.species}
+    assert names <= set(series.data_vars)
+    assert all(series[v].sizes["frame"] == n for v in series.data_vars)
+    q = series["flow_rate"].values[1:]
+    target = scene.flow.bulk_velocity * math.pi * scene.domain.diameter**2 / 4.0
+    assert np.abs(q / target - 1.0).max() < 1e-10
+    stats = open_group(out, "stats")
+    assert stats["concentration"].dims == ("species", "y", "z")
+    assert stats["concentration"].shape == (len(scene.species), 36, 36)
+    assert stats["streamwise_velocity"].dims == ("species", "y", "z")
+    pos = particles["position"].values[-1]
+    r = np.hypot(pos[:, 1] - 3e-3, pos[:, 2] - 3e-3) + particles["diameter"].values / 2
+    assert r.max() < 2.5e-3 * 1.01, "a particle left the pipe"
+
+
+def test_chord_maps_integrate_to_the_particle_volume_and_velocity():
+    dx, length = 1e-4, 2e-3
+    stats = ParticleStatistics(2, (40, 40), dx, length, vertical=2, strip=1e-3, floor=0.0)
+    pos = np.array([[1e-3, 2e-3, 2e-3], [0.5e-3, 1.2e-3, 3e-3]])
+    vel = np.array([[0.3, 0, 0], [0.1, 0, 0]])
+    radius = np.array([5e-4, 2.5e-4])
+    species = np.array([0, 1], dtype=np.int32)
+    stats.sample(pos, vel, radius, species, accumulate=True)
+    for s in range(2):
+        volume = stats.concentration[s].sum() * dx * dx * length
+        assert volume == pytest.approx(4 / 3 * math.pi * radius[s] ** 3, rel=2e-3)
+    u = stats.mean_streamwise_velocity()
+    assert np.nanmax(np.abs(u[0] - 0.3)) < 1e-12 and np.nanmax(np.abs(u[1] - 0.1)) < 1e-12
+    assert np.isnan(u[0, 0, 0])
+
+
+def test_bed_height_of_a_layer():
+    """A layer of solid fraction 0.5 up to 1.3 mm above the floor, dilute above."""
+    dx = 1e-4
+    total = np.zeros((30, 30))
+    z = (np.arange(30) + 0.5) * dx
+    total[:, z < 1.3e-3] = 0.5
+    total[:, (z > 1.3e-3) & (z < 2e-3)] = 0.05
+    assert bed_height(total, dx, 2, 1e-3, 0.0) == pytest.approx(1.3e-3, abs=1e-9)
+    assert bed_height(total.T.copy(), dx, 1, 1e-3, 2e-4) == pytest.approx(1.1e-3, abs=1e-9)
+    assert bed_height(np.zeros((30, 30)), dx, 2, 1e-3, 0.0) == 0.0
+
+
+def read_all(store: Path) -> dict[str, np.ndarray]:
+    g = zarr.open_group(str(store), mode="r")
+    out = {}
+
+    def walk(group, prefix):
+        for name, arr in group.arrays():
+            out[prefix + name] = arr[...]
+        for name, sub in group.groups():
+            if name != "checkpoint":
+                walk(sub, prefix + name + "/")
+    walk(g, "")
+    return out
+
+
+def small_case(scenes_dir: Path, steps: int = 40) -> Scene:
+    return Scene.from_file(scenes_dir / "case3.toml", [
+        "numerics.cells_per_diameter=5", f"run.steps={steps}", "run.output_interval=1e-3",
+        "run.field_interval=2e-3", "run.average_from_t_star=0.0"])
+
+
+def test_resume_is_bit_identical(scenes_dir, tmp_path):
+    scene = small_case(scenes_dir)
+    run(scene, tmp_path / "whole.zarr")
+    calls = {"n": 0}
+
+    def stop_halfway() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 21
+
+    with pytest.raises(Cancelled):
+        run(scene, tmp_path / "split.zarr", should_stop=stop_halfway)
+    assert zarr.open_group(str(tmp_path / "split.zarr")).attrs["status"] == "cancelled"
+    run(scene, tmp_path / "split.zarr", resume=True)
+    whole, split = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "split.zarr")
+    assert whole.keys() == split.keys()
+    for key in whole:
+        np.testing.assert_array_equal(whole[key], split[key], err_msg=key)
+
+
+def test_existing_store_is_refused_and_resume_needs_a_store(scenes_dir, tmp_path):
+    scene = small_case(scenes_dir, steps=2)
+    run(scene, tmp_path / "a.zarr")
+    with pytest.raises(FileExistsError):
+        run(scene, tmp_path / "a.zarr")
+    run(scene, tmp_path / "a.zarr", overwrite=True)
+    with pytest.raises(FileNotFoundError):
+        run(scene, tmp_path / "missing.zarr", resume=True)
+    other = small_case(scenes_dir, steps=3)
+    with pytest.raises(ValueError):
+        run(other, tmp_path / "a.zarr", resume=True)
+
+
+def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):
+    """SIGKILL a `pipebed run` after its first checkpoint, resume it, compare with an unbroken run."""
+    scene_file = tmp_path / "scene.json"
+    scene = small_case(scenes_dir, steps=60)
+    scene_file.write_text(scene.to_json())
+    env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
+    cmd = [sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet",
+           "--set", "run.checkpoint_interval=0.5"]
+    subprocess.run(cmd + ["--out", str(tmp_path / "whole.zarr")], check=True, env=env,
+                   capture_output=True)
+    proc = subprocess.Popen(cmd + ["--out", str(tmp_path / "killed.zarr")], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    ckpt = tmp_path / "killed.zarr" / "checkpoint" / "zarr.json"
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ckpt.exists() and '"current"' in ckpt.read_text():
+            break
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be killed")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert xr.open_zarr(tmp_path / "killed.zarr", consolidated=False).sizes["frame"] >= 1
+    subprocess.run(cmd + ["--out", str(tmp_path / "killed.zarr"), "--resume"], check=True,
+                   env=env, capture_output=True)
+    whole, killed = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "killed.zarr")
+    for key in whole:
+        np.testing.assert_array_equal(whole[key], killed[key], err_msg=key)
