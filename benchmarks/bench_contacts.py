@@ -7,8 +7,11 @@ random velocities of 1 cm/s, in a triply periodic box; the paper's collision par
 
 - ``advance``: one RK stage of 50 sub-steps through ``engine.contacts.advance`` (predictor,
   forces, corrector, and the Verlet-list rebuilds it needed), per sub-step;
-- ``forces``: the force loop alone (``compute_forces``), per call;
-- ``search``: one neighbour-list build from scratch (``build_neighbours``), per call.
+- ``forces``: the force loop alone (``compute_forces``), per call (blocks of 50 calls);
+- ``search``: one neighbour-list build from scratch (``build_neighbours``), per call (blocks of
+  10 calls).
+
+Each figure is the best of a few repeated blocks (the machine is shared).
 
 Run: ``NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_contacts.py``
 """
@@ -87,12 +90,19 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
                          state.cell_order, state.old_index, state.old_count,
                          state.nb_need)  # fmt: skip
 
+    def block(fn: object, calls: int) -> object:
+        def run() -> None:
+            for _ in range(calls):
+                fn()
+
+        return run
+
     with _threads_for(n):
         threads = numba.get_num_threads()
         forces()
         search()
-        t_forces = best_of(forces, 3 * repeat)
-        t_search = best_of(search, 3 * repeat)
+        t_forces = best_of(block(forces, n_sub), repeat) / n_sub
+        t_search = best_of(block(search, 10), repeat) / 10
     contacts = int(np.count_nonzero(np.any(state.nb_disp != 0.0, axis=2))) / n
     return {
         "n": n,

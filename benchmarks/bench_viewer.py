@@ -3,13 +3,15 @@
 For each size a synthetic pipe store is written (docs/conventions.md layout), a
 :class:`server.viewer.StoreViewer` is opened on it and one websocket client is connected that
 reads and discards everything the viewer sends (so that the messages are really serialised and
-sent). Then, per size, it times
+sent). Then, per size and for one copy of the particles and for three (the periodic images):
 
-- ``push``: :meth:`StoreViewer.push_frame` on frames already in memory (bed test, colours,
-  bed surface, batched-mesh position and colour updates), with and without the periodic images;
-- ``frame``: :meth:`StoreViewer.show_frame` (the above plus reading the frame from zarr);
-
-and reports frames per second and the bytes the client received per frame.
+- ``push/s``: 1 / the time :meth:`StoreViewer.push_frame` takes on a frame already in memory
+  (bed test, colours, bed surface, batched-mesh position and colour updates queued);
+- ``delivered/s``: frames per second when each frame is pushed and then awaited until the
+  client has received its position update (push + serialise + compress + send);
+- ``MB/frame``: bytes received by the client per frame (zstd-compressed by viser);
+- ``show_frame/s``: :meth:`StoreViewer.show_frame` (reading the frame from zarr, then the push),
+  back to back without waiting for the client.
 
 Run: ``.venv/bin/python benchmarks/bench_viewer.py [--sizes 1000 10000 100000] [--frames 20]``
 """
@@ -153,7 +155,7 @@ class Drain:
         self.ws.close()
 
 
-def bench(n: int, n_frames: int, duration: float, workdir: Path) -> dict[str, float]:
+def bench(n: int, n_frames: int, repeats: int, workdir: Path) -> dict[str, float]:
     """Rates for one size."""
     path = workdir / f"bench_{n}.zarr"
     write_store(path, n, n_frames)
@@ -172,19 +174,24 @@ def bench(n: int, n_frames: int, duration: float, workdir: Path) -> dict[str, fl
             key = "images" if images else "single"
             viewer.show_images.value = images
             drain.wait_quiet()
-            bytes0, frames0 = drain.bytes, drain.frames
-            pushed = 0
+            bytes0 = drain.bytes
+            push_time = 0.0
             t0 = time.perf_counter()
-            while time.perf_counter() - t0 < duration:
-                pos, vel = data[pushed % n_frames]
+            for k in range(repeats):
+                # Frame 0 is on screen already: start at 1 so that every push changes it.
+                pos, vel = data[(k + 1) % n_frames]
+                frames0 = drain.frames
+                t_push = time.perf_counter()
                 viewer.push_frame(pos, vel)
-                pushed += 1
+                push_time += time.perf_counter() - t_push
+                deadline = time.perf_counter() + 30.0
+                while drain.frames == frames0 and time.perf_counter() < deadline:
+                    time.sleep(0.001)
             elapsed = time.perf_counter() - t0
             drain.wait_quiet()
-            delivered = max(drain.frames - frames0, 1)
-            out[f"{key}_push_fps"] = pushed / elapsed
-            out[f"{key}_delivered_fps"] = (drain.frames - frames0) / elapsed
-            out[f"{key}_mb"] = (drain.bytes - bytes0) / delivered / 1e6
+            out[f"{key}_push_fps"] = repeats / push_time
+            out[f"{key}_delivered_fps"] = repeats / elapsed
+            out[f"{key}_mb"] = (drain.bytes - bytes0) / repeats / 1e6
         t0 = time.perf_counter()
         for i in range(n_frames):
             viewer.show_frame(i)
@@ -201,7 +208,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     parser.add_argument("--frames", type=int, default=10, help="frames in the store")
-    parser.add_argument("--seconds", type=float, default=4.0, help="pushing time per case")
+    parser.add_argument("--repeats", type=int, default=20, help="frames pushed per case")
     args = parser.parse_args()
     workdir = Path(tempfile.mkdtemp(prefix="bench_viewer_"))
     print(
@@ -211,12 +218,12 @@ def main() -> None:
     )
     print(
         "| particles | push/s, 1 copy | delivered/s | MB/frame | push/s, 3 copies "
-        "| delivered/s | MB/frame | show_frame/s (zarr read, 3 copies) |"
+        "| delivered/s | MB/frame | show_frame/s (3 copies, zarr read, not awaited) |"
     )
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     try:
         for n in args.sizes:
-            r = bench(n, args.frames, args.seconds, workdir)
+            r = bench(n, args.frames, args.repeats, workdir)
             print(
                 f"| {n} | {r['single_push_fps']:.1f} | {r['single_delivered_fps']:.1f} "
                 f"| {r['single_mb']:.3f} | {r['images_push_fps']:.1f} "

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
+import zarr
 
 from engine import Scene, run
 from engine.plots import plot_store
@@ -50,8 +50,12 @@ def main() -> None:
     ap.add_argument("--average-from", type=float, default=20.0)
     ap.add_argument("--dt-factor", type=float, default=1.0,
                     help="multiply the paper's dt (the coarse grid allows a larger one)")
+    ap.add_argument("--substeps", type=int, default=50, help="particle sub-steps per stage")
     ap.add_argument("--out", type=Path, default=ROOT / "runs")
+    ap.add_argument("--cases", default="case1,case2,case3",
+                    help="the cases to run now (the others are read from their stores)")
     args = ap.parse_args()
+    to_run = set(args.cases.split(",")) if args.cases else set()
     args.out.mkdir(parents=True, exist_ok=True)
     img = ROOT / "docs" / "img"
     img.mkdir(parents=True, exist_ok=True)
@@ -60,18 +64,27 @@ def main() -> None:
         scene = Scene.from_file(SCENES / f"{case}.toml", [
             f"numerics.cells_per_diameter={args.cells}", f"run.t_star_end={args.t_star}",
             f"run.average_from_t_star={args.average_from}",
-            f"numerics.dt={8.154e-5 * args.dt_factor}"])
+            f"numerics.dt={8.154e-5 * args.dt_factor}",
+            f"numerics.particle_substeps={args.substeps}"])
         scenes[case] = scene
         store = args.out / f"{case}.zarr"
-        t0 = time.perf_counter()
-        summary = run(scene, store, overwrite=True)
-        walls[case] = time.perf_counter() - t0
-        plot_store(store, img)
+        if case in to_run:
+            run(scene, store, overwrite=True)
+        if case in to_run or args.cases == "":
+            plot_store(store, img)
+        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+        if attrs.get("status") != "finished":
+            print(f"{case}: {store} is not finished ({attrs.get('status')}); skipped")
+            continue
+        summary = attrs["summary"]
+        walls[case] = summary["wall_s"]
         results[case] = averaged(store, args.average_from, scene.flow.bulk_velocity,
                                  scene.domain.diameter)
         results[case]["summary"] = summary
         print(case, json.dumps(results[case], default=str))
 
+    if len(results) < 3:
+        return
     c1, c2, c3 = results["case1"], results["case2"], results["case3"]
     u1, u2, u3 = (c["mean_velocity_large"] for c in (c1, c2, c3))
     ub1, ub2 = scenes["case1"].flow.bulk_velocity, scenes["case2"].flow.bulk_velocity
@@ -90,7 +103,9 @@ def main() -> None:
     lines = ["# The paper's pipe cases", "",
              f"Command: `.venv/bin/python benchmarks/paper_cases.py --cells {args.cells:g} "
              f"--t-star {args.t_star:g} --average-from {args.average_from:g} "
-             f"--dt-factor {args.dt_factor:g}` on the 2-core development machine.", "",
+             f"--dt-factor {args.dt_factor:g} --substeps {args.substeps}` on the 2-core "
+             "development machine (one process per case, `--cases caseN`, then `--cases ''` "
+             "to assemble this page from the stores).", "",
              f"{args.cells:g} cells per large diameter (the paper: 16-20), t* up to "
              f"{args.t_star:g} (the paper: 300), averages over t* >= {args.average_from:g} "
              "(the paper: 200 D/U_b after development). Shields numbers tau_w / ((rho_p - rho_f) "

@@ -84,8 +84,8 @@ def main() -> None:
               "| n | max error / U | max div dx / U |", "| --- | --- | --- |"]
     lines += [f"| {round(2 * math.pi / r.dx)} | {r.error:.3e} | {r.max_divergence:.1e} |"
               for r in tg]
-    lines += ["", f"Spatial order: **{fitted_order([r.dx for r in tg], [r.error for r in tg]):.2f}**.",
-              ""]
+    order = fitted_order([r.dx for r in tg], [r.error for r in tg])
+    lines += ["", f"Spatial order: **{order:.2f}**.", ""]
     n = 16
     dx = 2 * math.pi / n
     ref = taylor_green(n, nu, 0.2, 0.0025 * dx * dx).u

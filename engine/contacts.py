@@ -75,12 +75,18 @@ def lambda_pw(eps: float) -> float:
 def lubrication_factor(eps: float, eps_sigma: float, eps_dx: float, wall: bool) -> float:
     """dF_lub / (-6 pi mu R u_n) of eq. (17): lambda(max(eps, eps_sigma)) - lambda(eps_dx) for
     0 <= eps < eps_dx, zero otherwise; lambda = lambda_pw (19) for a wall, lambda_pp (18) else."""
+    return _lubrication(eps, eps_sigma, eps_dx, lambda_pw(eps_dx) if wall else lambda_pp(eps_dx),
+                        wall)  # fmt: skip
+
+
+@njit(cache=True)
+def _lubrication(eps: float, eps_sigma: float, eps_dx: float, lambda_dx: float, wall: bool
+                 ) -> float:  # fmt: skip
+    """(17) with lambda(eps_dx) = ``lambda_dx`` given (the kernels precompute it)."""
     if eps < 0.0 or eps >= eps_dx:
         return 0.0
     e = max(eps, eps_sigma)
-    if wall:
-        return lambda_pw(e) - lambda_pw(eps_dx)
-    return lambda_pp(e) - lambda_pp(eps_dx)
+    return (lambda_pw(e) if wall else lambda_pp(e)) - lambda_dx
 
 
 @njit(cache=True)
@@ -92,8 +98,8 @@ def spring_dashpot(m_e: float, restitution: float, contact_time: float) -> tuple
 
 def kernel_parameters(params: ContactParams) -> np.ndarray:
     """The parameters as one float64 array for the kernels: [T_c, e_n, e_t, mu_c, mu, lubrication,
-    eps_sigma, eps_pp_dx, eps_pw_dx, k_n / m_e, eta_n / m_e, k_t / m_e, eta_t / m_e]
-    (k, eta of (21), (24), (25) per unit m_e)."""
+    eps_sigma, eps_pp_dx, eps_pw_dx, k_n / m_e, eta_n / m_e, k_t / m_e, eta_t / m_e,
+    lambda_pp(eps_pp_dx), lambda_pw(eps_pw_dx)] (k, eta of (21), (24), (25) per unit m_e)."""
     tc = params.contact_time
     kn, etan = spring_dashpot(1.0, params.restitution_normal, tc)
     kt, etat = spring_dashpot(1.0 / _SEVEN_HALVES, params.restitution_tangential, tc)
@@ -112,6 +118,8 @@ def kernel_parameters(params: ContactParams) -> np.ndarray:
             etan,
             kt,
             etat,
+            lambda_pp(params.eps_pp_dx),
+            lambda_pw(params.eps_pw_dx),
         ]
     )
 
@@ -230,7 +238,7 @@ def _pair(
     vz = u[a, 2] - u[b, 2] + ox * ny - oy * nx
     un = vx * nx + vy * ny + vz * nz
     if gap >= 0.0:
-        c = lubrication_factor(gap / rab, prm[6], prm[7], False)
+        c = _lubrication(gap / rab, prm[6], prm[7], prm[13], False)
         c *= -6.0 * math.pi * prm[4] * rab * un
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / sinv
@@ -310,7 +318,8 @@ def _wall(
     vz = u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx)
     un = vx * nx + vy * ny + vz * nz
     if gap >= 0.0:
-        c = -6.0 * math.pi * prm[4] * ri * un * lubrication_factor(gap / ri, prm[6], prm[8], True)
+        c = _lubrication(gap / ri, prm[6], prm[8], prm[14], True)
+        c *= -6.0 * math.pi * prm[4] * ri * un
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / minv[i]
     kn, etan, kt, etat = me * prm[9], me * prm[10], me * prm[11], me * prm[12]

@@ -417,30 +417,47 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
             ilo, ihi = _range(centre[p, 0], R, dx, org[0], nx, periodic[0])
             jlo, jhi = _range(centre[p, 1], R, dx, org[1], ny, periodic[1])
             klo, khi = _range(centre[p, 2], R, dx, org[2], nz, periodic[2])
+            band2 = (R + 0.8660254037844387 * dx) ** 2
+            s0 = sx = sy = sz = 0.0
             for i in range(ilo, ihi + 1):
                 rx = (i + org[0]) * dx - centre[p, 0]
                 iw = (i - 1) % nx + 1
                 for j in range(jlo, jhi + 1):
                     ry = (j + org[1]) * dx - centre[p, 1]
+                    r2 = rx * rx + ry * ry
+                    if r2 >= band2:
+                        continue
                     jw = (j - 1) % ny + 1
-                    for k in range(klo, khi + 1):
+                    half = math.sqrt(band2 - r2)
+                    k0 = max(klo, int(math.ceil((centre[p, 2] - half) / dx - org[2])))
+                    k1 = min(khi, int(math.floor((centre[p, 2] + half) / dx - org[2])))
+                    for k in range(k0, k1 + 1):
                         rz = (k + org[2]) * dx - centre[p, 2]
                         alpha = _fraction(rx, ry, rz, R, h)
                         if alpha == 0.0:
                             continue
-                        q = f[iw, jw, (k - 1) % nz + 1] * alpha * vol
-                        if c == 0:
-                            m0 += q
-                            a1 += rz * q
-                            a2 -= ry * q
-                        elif c == 1:
-                            m1 += q
-                            a2 += rx * q
-                            a0 -= rz * q
-                        else:
-                            m2 += q
-                            a0 += ry * q
-                            a1 -= rx * q
+                        kw = k
+                        if kw < 1:
+                            kw += nz
+                        elif kw > nz:
+                            kw -= nz
+                        q = f[iw, jw, kw] * alpha
+                        s0 += q
+                        sx += rx * q
+                        sy += ry * q
+                        sz += rz * q
+            if c == 0:
+                m0 += s0 * vol
+                a1 += sz * vol
+                a2 -= sy * vol
+            elif c == 1:
+                m1 += s0 * vol
+                a2 += sx * vol
+                a0 -= sz * vol
+            else:
+                m2 += s0 * vol
+                a0 += sy * vol
+                a1 -= sx * vol
         momentum[p, 0], momentum[p, 1], momentum[p, 2] = m0, m1, m2
         angular[p, 0], angular[p, 1], angular[p, 2] = a0, a1, a2
 

@@ -157,3 +157,41 @@ def plane_channel(axis: str, cells: int, height: float = 1e-3, nu: float = 1e-6,
                                                            / height**2),
         flow_rate_error=sim.flow_rate() / (u_b * height * size[3 - a]) - 1.0,
     )
+
+
+ZICK_HOMSY_K = {0.027: 2.008, 0.064: 2.810, 0.125: 4.292}
+"""Zick & Homsy (1982), table 2: K = F / (6 pi mu a U) of a simple cubic array of spheres."""
+
+
+@dataclass(frozen=True)
+class StokesArrayResult:
+    cells_per_diameter: float
+    drag_coefficient: float
+    steps: int
+
+
+def stokes_array_drag(base: Scene, cells_per_diameter: float, overrides: list[str] | None = None,
+                      tolerance: float = 1e-5, max_steps: int = 20000) -> StokesArrayResult:
+    """K = F_x / (6 pi mu a U) of the fixed sphere of ``base`` (shared/scenes/stokes_array.toml),
+    U the superficial velocity (the bulk velocity over the whole box), run until K changes by
+    less than ``tolerance`` (relative) over 25 steps."""
+    data = base.model_dump(exclude_none=True)
+    data["numerics"] = {k: v for k, v in data.get("numerics", {}).items() if k != "dx"}
+    data["numerics"]["cells_per_diameter"] = cells_per_diameter
+    data["run"] = {"steps": max_steps}
+    from .scene import apply_overrides
+
+    scene = Scene.model_validate(apply_overrides(data, overrides or []))
+    sim = Simulation(scene)
+    mu = scene.fluid.dynamic_viscosity
+    a = scene.species[0].diameter / 2.0
+    u_s = scene.flow.bulk_velocity
+    k_old = math.inf
+    k = math.nan
+    while sim.proceed():
+        sim.run_steps(25)
+        k = sim.particle_model.hydrodynamic_force[0, 0] / (6.0 * math.pi * mu * a * u_s)
+        if abs(k - k_old) < tolerance * abs(k):
+            break
+        k_old = k
+    return StokesArrayResult(scene.species[0].diameter / sim.grid.dx, float(k), sim.step_count)

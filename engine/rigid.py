@@ -15,7 +15,7 @@ import numpy as np
 _FACES = {"x-": (0, -1), "x+": (0, 1), "y-": (1, -1), "y+": (1, 1), "z-": (2, -1), "z+": (2, 1)}
 
 
-@dataclass
+@dataclass(eq=False)
 class Particles:
     """Structure of arrays for n rigid spheres (SI units).
 
@@ -114,7 +114,7 @@ class Particles:
         return float(e_t + e_r)
 
 
-@dataclass
+@dataclass(eq=False)
 class Geometry:
     """What bounds the particles, in numbers the kernels can take.
 

@@ -251,6 +251,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
                 progress(_progress(sim, now - start, sim.step_count - step0,
                                    wall_before + now - start))
     except SimulationError as exc:
+        checkpoint()
         store.set_attrs(status="failed", error=str(exc))
         raise
     except KeyboardInterrupt:

@@ -59,6 +59,8 @@ class Simulation:
         self.dt = d.dt
         self._speed_ref: float | None = None
         self.timers: dict[str, float] = {}
+        self._previous: dict[str, np.ndarray] | None = None
+        self._previous_clock = (0.0, 0)
         self._initial_flow()
 
     # ---- set-up ------------------------------------------------------------------------
@@ -167,6 +169,7 @@ class Simulation:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""
         if self._speed_ref is None:
             self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
+        self._keep_previous()
         dt = self.dt = self.time_step()
         nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
         gx = self.flow.gx if self.flow is not None else 0.0
@@ -209,16 +212,42 @@ class Simulation:
         limit = 1e3 * self._speed_ref
         bad = None
         if not math.isfinite(speed):
-            bad = "the fluid velocity is not finite"
+            names = [n for n in ("u", "v", "w") if not np.isfinite(getattr(self, n)).all()]
+            bad = f"the fluid velocity field {', '.join(names)} is not finite"
         elif speed > limit:
-            bad = f"the fluid velocity runs away (|u| = {speed:.3e} m/s > {limit:.3e})"
+            names = [n for n in ("u", "v", "w")
+                     if np.abs(getattr(self, n)).max() > limit / 3.0] or ["u, v, w"]
+            bad = (f"the fluid velocity field {', '.join(names)} runs away (|u|+|v|+|w| = "
+                   f"{speed:.3e} m/s > {limit:.3e})")
         elif self.particles is not None and not np.isfinite(self.particles.position).all():
             bad = "a particle position is not finite"
         elif speed * self.dt / self.grid.dx > 2.0 * CFL_LIMIT:
             bad = (f"the CFL number {speed * self.dt / self.grid.dx:.2f} is far beyond the "
                    f"stability limit {CFL_LIMIT:.2f}: lower numerics.dt or give numerics.cfl")
         if bad:
-            raise SimulationError(f"step {self.step_count}, t = {self.t:.6e} s: {bad}")
+            message = f"step {self.step_count}, t = {self.t:.6e} s: {bad}"
+            self._restore_previous()
+            raise SimulationError(message)
+
+    def _keep_previous(self) -> None:
+        """Copy the state at the start of the step, so a failing step can be undone."""
+        if self._previous is None:
+            self._previous = {k: np.empty_like(v) for k, v in self._kinematics().items()}
+        for k, v in self._kinematics().items():
+            np.copyto(self._previous[k], v)
+        self._previous_clock = (self.t, self.step_count)
+
+    def _restore_previous(self) -> None:
+        for k, v in self._kinematics().items():
+            np.copyto(v, self._previous[k])
+        self.t, self.step_count = self._previous_clock
+
+    def _kinematics(self) -> dict[str, np.ndarray]:
+        out = {"u": self.u, "v": self.v, "w": self.w, "p": self.p}
+        if self.particles is not None:
+            out.update(position=self.particles.position, velocity=self.particles.velocity,
+                       angular_velocity=self.particles.angular_velocity)
+        return out
 
     def proceed(self) -> bool:
         """True while none of the scene's stopping criteria (t_end, t_star_end, steps) is met."""

@@ -125,5 +125,6 @@ def serve(
         host=settings.host,
         port=settings.port,
         timeout_graceful_shutdown=5,
+        timeout_keep_alive=30,
         log_level="info",
     )

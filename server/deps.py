@@ -12,11 +12,11 @@ from server.config import Settings
 from server.jobs import JobRecord, JobStore
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> JobStore:
+async def get_store(request: Request) -> JobStore:
     return request.app.state.store
 
 
@@ -26,7 +26,7 @@ StoreDep = Annotated[JobStore, Depends(get_store)]
 _bearer = HTTPBearer(auto_error=False, description="the server's --token")
 
 
-def require_token(
+async def require_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
@@ -42,7 +42,9 @@ def require_token(
         )
 
 
-def get_job(job_id: str, store: StoreDep) -> JobRecord:
+async def get_job(job_id: str, store: StoreDep) -> JobRecord:
+    # A primary-key read of a WAL database does not wait on writers: cheaper inline than
+    # through the thread pool, which matters under many pollers.
     job = store.get(job_id)
     if job is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id!r}")

@@ -65,6 +65,8 @@ _VIRIDIS = np.array(
 BED_SPEED_FRACTION = 0.1
 #: Solid volume fraction above which a cell counts as part of the bed (bed surface).
 BED_CONCENTRATION = 0.2
+#: Most columns along x, across y and slabs along z of the bed-surface grid.
+SURFACE_BINS = (64, 32, 96)
 #: Upper end of the speed colour map, in units of the reference velocity.
 SPEED_RANGE = 1.5
 
@@ -414,11 +416,13 @@ def bed_surface(
     """Height of the top of the bed per (x, y) column, from the local solid concentration.
 
     Columns are ``2 d`` along x and ``d`` across y (d the largest particle diameter), cut in
-    slabs of ``d / 4`` along z. Each particle's volume goes to the slabs it spans (sphere caps);
-    the concentration is the solid volume over the fluid volume of the cell (inside the pipe),
-    smoothed over one diameter along z. The bed is the run of cells, starting within one
-    diameter of the bottom wall, where the concentration is at least ``threshold``; its top is
-    the bed height. A column without such a run keeps the wall height and ``has_bed`` False.
+    slabs of ``d / 4`` along z, but at most ``SURFACE_BINS`` (64, 32, 96) of them so that the
+    cost stays bounded for many small particles. Each particle's volume goes to the slabs it
+    spans (sphere caps); the concentration is the solid volume over the fluid volume of the
+    cell (inside the pipe), smoothed over four slabs along z. The bed is the run of cells,
+    starting within one diameter of the bottom wall, where the concentration is at least
+    ``threshold``; its top is the bed height. A column without such a run keeps the wall
+    height and ``has_bed`` False.
     """
     lx = float(domain.lengths[0])
     if domain.kind == "pipe" and domain.pipe_diameter is not None:
@@ -427,9 +431,10 @@ def bed_surface(
         y_lo, y_hi, z_lo, z_hi = yc - r_pipe, yc + r_pipe, zc - r_pipe, zc + r_pipe
     else:
         y_lo, y_hi, z_lo, z_hi = 0.0, float(domain.lengths[1]), 0.0, float(domain.lengths[2])
-    nx = max(1, int(round(lx / (2.0 * d_ref))))
-    ny = max(1, int(round((y_hi - y_lo) / d_ref)))
-    dz = 0.25 * d_ref
+    bx, by, bz = SURFACE_BINS
+    nx = max(1, min(bx, int(round(lx / (2.0 * d_ref)))))
+    ny = max(1, min(by, int(round((y_hi - y_lo) / d_ref))))
+    dz = max(0.25 * d_ref, (z_hi - z_lo) / bz)
     nz = max(1, int(math.ceil((z_hi - z_lo) / dz)))
     hx, hy = lx / nx, (y_hi - y_lo) / ny
     yb = y_lo + (np.arange(ny) + 0.5) * hy
@@ -839,7 +844,7 @@ class StoreViewer:
         lx, ly, lz = self.domain.lengths / self.length
         yc, zc = self.domain.axis / self.length
         centre = np.array([0.5 * lx, yc, zc])
-        dist = max(0.6 * lx, 0.8 * max(ly, lz)) / math.tan(0.5 * CAMERA_FOV) + 0.5 * ly
+        dist = max(0.9 * lx, 1.2 * max(ly, lz)) / math.tan(0.5 * CAMERA_FOV) + 0.5 * ly
         if preset == "Side":
             pos = centre + np.array([0.0, -dist, 0.0])
         elif preset == "End-on":
@@ -1166,18 +1171,18 @@ class StoreViewer:
         self._stats_key = key
         vmax = max(float(np.nanmax(conc)), 1e-6)
         mask = None
-        yc_, zc_ = self.reader.stats("y"), self.reader.stats("z")
-        if (
-            self.domain.kind == "pipe"
-            and self.domain.pipe_diameter
-            and yc_ is not None
-            and zc_ is not None
-            and (len(yc_), len(zc_)) == conc.shape[1:]
-        ):
+        if self.domain.kind == "pipe" and self.domain.pipe_diameter:
+            # Cell-centre coordinates: stored, or those of a uniform grid over the box.
+            coords = []
+            for axis, name in ((1, "y"), (2, "z")):
+                c = self.reader.stats(name)
+                n = conc.shape[axis]
+                if c is None or len(c) != n:
+                    c = (np.arange(n) + 0.5) * self.domain.lengths[axis] / n
+                coords.append(c)
             yc, zc = self.domain.axis
-            mask = (yc_[:, None] - yc) ** 2 + (zc_[None, :] - zc) ** 2 <= (
-                0.5 * self.domain.pipe_diameter
-            ) ** 2
+            r2 = (0.5 * self.domain.pipe_diameter) ** 2
+            mask = (coords[0][:, None] - yc) ** 2 + (coords[1][None, :] - zc) ** 2 <= r2
         self.stats_note.content = (
             f"solid volume fraction, y →, z ↑ (0 … {vmax:.2f}){_gradient_html(vmax, '')}"
         )
@@ -1295,6 +1300,9 @@ __all__: list[str] = [
     "colormap",
     "domain_from_attrs",
     "serve_store",
+    "reference_length",
     "shields_numbers",
+    "species_from_attrs",
     "start_viewer",
+    "surface_mesh",
 ]

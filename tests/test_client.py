@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from test_server import NUMBA_CACHE, TOKEN, ServerProcess, free_port, tiny_scene
+from test_server import TOKEN, ServerProcess, free_port, tiny_scene
 
 import engine
 from client import Client, JobFailed, NotFound, SceneRejected, Unauthorized, sweep
@@ -35,7 +35,6 @@ steps = 60
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    NUMBA_CACHE.mkdir(parents=True, exist_ok=True)
     srv = ServerProcess(tmp_path_factory.mktemp("client") / "data", token=TOKEN).start()
     yield srv
     srv.stop()

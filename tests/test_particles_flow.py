@@ -8,7 +8,6 @@ a neutrally buoyant sphere at rest).
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import math
 import tomllib
 from pathlib import Path
@@ -18,8 +17,6 @@ import numpy as np
 import pytest
 from scipy.signal import savgol_filter
 
-from engine.ibm import ParticleModel
-from engine.rigid import Particles
 from engine.scene import Scene, apply_overrides
 from engine.simulation import Simulation
 
@@ -30,38 +27,7 @@ K_ZICK_HOMSY = 2.810  # phi = 0.064
 
 
 def simulation(data: dict[str, Any], overrides: list[str] | None = None) -> Simulation:
-    """Simulation of a scene with hand-placed particles.
-
-    Uses the engine's own particle set-up when it exists; otherwise builds the particle-free
-    simulation on the same grid and time step and attaches the particles and ``ParticleModel``.
-    """
-    data = apply_overrides(data, overrides or [])
-    scene = Scene.model_validate(data)
-    if importlib.util.find_spec("engine.particles_setup") is not None:
-        return Simulation(scene)
-    d = scene.derived()
-    bare = {k: v for k, v in data.items() if k not in ("species", "particles")}
-    bare["numerics"] = {"dx": d.dx, "dt": d.dt}
-    sim = Simulation(Scene.model_validate(bare))
-    assert sim.grid.shape == tuple(d.grid)
-    sim.derived = d
-    index = {s.name: i for i, s in enumerate(scene.species)}
-    placed = scene.particles
-    species = [scene.species[index[p.species]] for p in placed]
-    sim.particles = Particles.create(
-        np.array([p.position for p in placed]),
-        np.array([0.5 * s.diameter for s in species]),
-        np.array([s.density for s in species]),
-        np.array([index[p.species] for p in placed]),
-        np.array([p.velocity for p in placed], dtype=float),
-        np.array([p.angular_velocity for p in placed], dtype=float),
-        np.array([p.fixed for p in placed]),
-    )
-    sim.particle_model = ParticleModel(
-        sim.grid, sim.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
-        gravity=scene.gravity, n_markers=scene.numerics.markers, retraction=d.marker_retraction,
-        forcing_iterations=d.forcing_iterations)
-    return sim
+    return Simulation(Scene.model_validate(apply_overrides(data, overrides or [])))
 
 
 def drag_coefficient(cells: int) -> float:

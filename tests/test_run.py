@@ -146,7 +146,7 @@ def test_existing_store_is_refused_and_resume_needs_a_store(scenes_dir, tmp_path
 
 
 def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):
-    """SIGKILL a `pipebed run` after its first checkpoint, resume it, compare with an unbroken run."""
+    """SIGKILL a `pipebed run` after its first checkpoint, resume, compare with an unbroken run."""
     scene_file = tmp_path / "scene.json"
     scene = small_case(scenes_dir, steps=60)
     scene_file.write_text(scene.to_json())
@@ -173,3 +173,19 @@ def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):
     whole, killed = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "killed.zarr")
     for key in whole:
         np.testing.assert_array_equal(whole[key], killed[key], err_msg=key)
+
+
+def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
+    from engine import SimulationError, Simulation
+
+    scene = Scene.from_file(scenes_dir / "poiseuille.toml", ["run.steps=5", "domain.length=5e-4"])
+    sim = Simulation(scene)
+    sim.step()
+    before = sim.u.copy()
+    sim.v[3, 20, 20] = np.nan
+    v_before = sim.v.copy()
+    with pytest.raises(SimulationError, match=r"step 2, t = .* field .*v.* not finite"):
+        sim.step()
+    assert sim.step_count == 1
+    np.testing.assert_array_equal(sim.u, before)
+    np.testing.assert_array_equal(np.isnan(sim.v), np.isnan(v_before))

@@ -126,7 +126,8 @@ def test_time_step_beyond_stability_limits():
     viscous = with_change(with_change(PIPE, "fluid.kinematic_viscosity", 1e-3), "numerics.dt", 1e-4)
     errs = errors_of(viscous)
     assert any(e.startswith("numerics.dt:") and "viscous" in e for e in errs)
-    assert any(e.startswith("numerics.cfl:") for e in errors_of(with_change(PIPE, "numerics.cfl", 2.0)))
+    cfl = with_change(PIPE, "numerics.cfl", 2.0)
+    assert any(e.startswith("numerics.cfl:") for e in errors_of(cfl))
 
 
 def test_other_cross_field_rules():

@@ -1,7 +1,8 @@
 """The 3D monitor (server/viewer.py), checked in real headless Chromium.
 
-The stores are written here with zarr directly, following docs/conventions.md: a pipe with a bed of
-resting particles of two species and a layer of moving ones above it. Set
+The default stores are synthetic (made-up frames, no simulation) but written through the
+engine's own writer: a pipe with a bed of resting particles of two species and a layer of moving
+ones above it. ``test_real_run_in_browser`` (slow) views a real tiny ``engine.run``. Set
 ``PIPEBED_SAVE_SCREENSHOTS=1`` to write the pipe view to docs/img/viewer_pipe.png.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import os
 import threading
 import time
@@ -21,8 +23,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zarr
 
+from engine import Scene
+from engine.store import ResultStore
 from server.viewer import (
     PALETTE,
     StoreReader,
@@ -60,8 +63,17 @@ SCENE: dict[str, Any] = {
         {"name": "large", "diameter": 1.0e-3, "density": 2500.0, "volume_fraction": 0.15},
         {"name": "small", "diameter": 0.5e-3, "density": 2500.0, "volume_fraction": 0.04},
     ],
-    "run": {"output_interval": 1.36e-2},
+    "run": {"steps": 100, "output_interval": 1.36e-2},
 }
+SERIES = [
+    "pressure_gradient",
+    "flow_rate",
+    "kinetic_energy",
+    "mean_velocity_large",
+    "mean_velocity_small",
+    "particle_flux",
+    "bed_height",
+]
 
 
 def _place(rng: np.random.Generator, n_large: int, n_small: int) -> tuple[np.ndarray, ...]:
@@ -103,86 +115,72 @@ def _frames(pos0: np.ndarray, n_frames: int, dt: float) -> tuple[np.ndarray, np.
 
 
 class SyntheticStore:
-    """A result store written with zarr as docs/conventions.md lays it out; can grow."""
+    """A result store written through the engine's writer (``engine.store.ResultStore``).
+
+    The scene is validated by ``engine.Scene`` and the root attributes are the ones
+    ``engine.run`` writes; the frames are made up (no simulation), so the store can grow on
+    demand.
+    """
 
     def __init__(self, path: Path, n_large: int = 40, n_small: int = 60, seed: int = 1) -> None:
         rng = np.random.default_rng(seed)
         self.path = path
         self.pos0, self.diameter, self.species = _place(rng, n_large, n_small)
         self.dt = SCENE["run"]["output_interval"]
-        n_p = len(self.diameter)
-        root = zarr.open_group(str(path), mode="w", zarr_format=3)
-        root.attrs.update(
-            {
-                "scene": SCENE,
-                "code_version": "test",
-                "units": {"time": "s", "position": "m", "velocity": "m/s"},
-                "models": ["fluid", "ibm", "collisions", "pipe_walls"],
-                "species": ["large", "small"],
-                "domain": {
-                    "kind": "pipe",
-                    "lengths": [LENGTH, BOX, BOX],
-                    "pipe_diameter": D,
-                    "centre": [BOX / 2, BOX / 2],
-                },
-                "status": "running",
-            }
-        )
-        self.root = root
-
-        def array(name: str, shape: tuple[int, ...], dims: tuple[str, ...], **kw: Any) -> Any:
-            chunks = tuple(
-                1 if d in ("frame", "snapshot") else max(s, 1)
-                for s, d in zip(shape, dims, strict=True)
-            )
-            return root.create_array(
-                name, shape=shape, dtype=kw.get("dtype", "f8"), chunks=chunks, dimension_names=dims
-            )
-
-        array("time", (0,), ("frame",))
-        array("step", (0,), ("frame",), dtype="i8")
-        for name in ("position", "velocity", "angular_velocity", "hydrodynamic_force"):
-            array(f"particles/{name}", (0, n_p, 3), ("frame", "particle", "xyz"))
-        array("particles/diameter", (n_p,), ("particle",))[:] = self.diameter
-        array("particles/species", (n_p,), ("particle",), dtype="i4")[:] = self.species
-        for name in ("mean_velocity_large", "mean_velocity_small", "bed_height"):
-            array(f"series/{name}", (0,), ("frame",))
+        scene = Scene.model_validate(SCENE)
+        derived = json.loads(json.dumps(scene.derived().as_dict(), default=lambda x: None))
+        attrs = {
+            "scene": json.loads(scene.to_json()),
+            "code_version": "test",
+            "models": ["fluid", "ibm", "collisions", "pipe_walls"],
+            "species": [s.name for s in scene.species],
+            "domain": {
+                "kind": "pipe",
+                "lengths": [LENGTH, BOX, BOX],
+                "walls": [],
+                "diameter": D,
+                "centre": [BOX / 2, BOX / 2],
+            },
+            "derived": derived,
+        }
+        self.writer = ResultStore.create(path, attrs, len(self.diameter), SERIES, overwrite=True)
+        self.writer.write_static("particles", "diameter", self.diameter, ["particle"])
+        self.writer.write_static("particles", "species", self.species, ["particle"])
         self.n = 0
 
     def append(self, count: int) -> None:
-        """Append ``count`` frames (particles first, time last, as a writer would)."""
+        """Append ``count`` frames."""
         pos, vel = _frames(self.pos0, self.n + count, self.dt)
-        pos, vel = pos[self.n :], vel[self.n :]
-        r = self.root
-        for name, data in (("position", pos), ("velocity", vel)):
-            r[f"particles/{name}"].append(data, axis=0)
-        for name in ("angular_velocity", "hydrodynamic_force"):
-            r[f"particles/{name}"].append(np.zeros_like(pos), axis=0)
-        for s in (0, 1):
-            name = ("large", "small")[s]
-            u = vel[:, self.species == s, 0].mean(axis=1)
-            r[f"series/mean_velocity_{name}"].append(u * np.linspace(0.9, 1.0, count))
-        r["series/bed_height"].append(np.full(count, 0.3 * D))
-        r["step"].append(np.arange(self.n, self.n + count) * 100)
-        r["time"].append((np.arange(self.n, self.n + count)) * self.dt)
+        for f in range(self.n, self.n + count):
+            zeros = np.zeros_like(pos[f])
+            particles = {
+                "position": pos[f],
+                "velocity": vel[f],
+                "angular_velocity": zeros,
+                "hydrodynamic_force": zeros,
+            }
+            series = {name: 0.0 for name in SERIES}
+            for s, name in enumerate(("large", "small")):
+                series[f"mean_velocity_{name}"] = float(vel[f, self.species == s, 0].mean())
+                series[f"mean_velocity_{name}"] *= 0.9 + 0.02 * f
+            series["bed_height"] = 0.3 * D
+            self.writer.append_frame(f * self.dt, 100 * f, particles, series)
         self.n += count
 
     def write_stats(self) -> None:
-        """Cross-section concentration maps (species, y, z) with their coordinates."""
+        """Cross-section concentration maps (species, y, z) on a 12 x 12 grid of the box."""
         ny = 12
         y = (np.arange(ny) + 0.5) * BOX / ny
         yy, zz = np.meshgrid(y, y, indexing="ij")
         inside = (yy - BOX / 2) ** 2 + (zz - BOX / 2) ** 2 <= (D / 2) ** 2
         conc = np.stack([np.where(inside & (zz < BOX / 2 - D / 6), c, 0.0) for c in (0.5, 0.1)])
-        g = self.root.require_group("stats")
-        g.create_array("concentration", data=conc, dimension_names=("species", "y", "z"))
-        g.create_array("streamwise_velocity", data=conc * 0, dimension_names=("species", "y", "z"))
-        g.create_array("y", data=y, dimension_names=("y",))
-        g.create_array("z", data=y, dimension_names=("z",))
+        dims = ["species", "y", "z"]
+        self.writer.write_static("stats", "concentration", conc, dims)
+        self.writer.write_static("stats", "streamwise_velocity", 0.0 * conc, dims)
 
     def finish(self) -> None:
         """Mark the store finished."""
-        self.root.attrs["status"] = "finished"
+        self.writer.set_attrs(status="finished")
 
 
 @pytest.fixture
@@ -372,7 +370,9 @@ def _open(browser: Any, url: str) -> Any:
 
 
 def _changed(a: np.ndarray, b: np.ndarray) -> int:
-    """Pixels that differ clearly between two pictures."""
+    """Pixels that differ clearly between two pictures (all of them if the sizes differ)."""
+    if a.shape != b.shape:
+        return max(a.shape[0] * a.shape[1], b.shape[0] * b.shape[1])
     return int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
 
 
@@ -404,6 +404,19 @@ def _until_changed(page: Any, reference: np.ndarray, pixels: int, timeout: float
     return best
 
 
+def _save_screenshot(page: Any, viewer: StoreViewer) -> None:
+    """Write docs/img/viewer_pipe.png: a wide page with the bed surface on."""
+    viewer.show_surface.value = True
+    page.set_viewport_size({"width": 1400, "height": 820})
+    page.locator(".mantine-Notification-closeButton").first.click(timeout=5000)
+    _stable(page)
+    out = ROOT / "docs" / "img"
+    out.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(out / "viewer_pipe.png"))
+    page.set_viewport_size({"width": 800, "height": 500})
+    viewer.show_surface.value = False
+
+
 def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> None:
     """Particles in their species colours and the pipe are drawn; the slider moves them."""
     viewer, url = start_viewer(finished_store.path)
@@ -419,12 +432,7 @@ def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> N
         _wait_for(both_species, 60, "both species to be drawn")
         first = _stable(page)
         if os.environ.get("PIPEBED_SAVE_SCREENSHOTS"):
-            viewer.show_surface.value = True
-            time.sleep(3.0)
-            out = ROOT / "docs" / "img"
-            out.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(out / "viewer_pipe.png"))
-            viewer.show_surface.value = False
+            _save_screenshot(page, viewer)
             first = _stable(page)
 
         # The pipe: hiding it changes the picture.
@@ -493,5 +501,38 @@ def test_live_view_follows_growing_store(browser: Any, tmp_path: Path) -> None:
     finally:
         stop.set()
         writer.join(timeout=5)
+        page.close()
+        viewer.close()
+
+
+@pytest.mark.slow
+def test_real_run_in_browser(browser: Any, tmp_path: Path) -> None:
+    """A real tiny run of paper case 3 (coarse grid, a few steps) is drawn in both colours."""
+    import tomllib
+
+    from engine import run
+
+    scenes = ROOT.parent / "shared" / "scenes"
+    data = tomllib.loads((scenes / "case3.toml").read_text())
+    data["numerics"]["cells_per_diameter"] = 6
+    data["run"] = {"steps": 4, "output_interval": data["numerics"]["dt"], "seed": 1}
+    out = tmp_path / "case3.zarr"
+    run(Scene.model_validate(data), out)
+    viewer, url = start_viewer(out)
+    page = _open(browser, url)
+    try:
+        assert viewer.n_frames == 5 and viewer.reader.status == "finished"
+        assert "θ = 0.02" in viewer.shields.content
+
+        def both_species() -> bool:
+            img = _canvas(page)
+            return _hue_count(img, PALETTE[0]) > 200 and _hue_count(img, PALETTE[1]) > 50
+
+        _wait_for(both_species, 60, "both species of the real run to be drawn")
+        # Four steps move the particles by less than a pixel: check the panel instead.
+        assert viewer.current == 0 and "step 0" in viewer.info.content
+        viewer.frame_slider.value = 4
+        assert viewer.current == 4 and "step 4" in viewer.info.content
+    finally:
         page.close()
         viewer.close()

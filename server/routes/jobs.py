@@ -192,7 +192,7 @@ def list_jobs(
 
 
 @router.get("/{job_id}", responses={404: {"description": "no such job"}})
-def read_job(job: JobDep, request: Request) -> JobPublic:
+async def read_job(job: JobDep, request: Request) -> JobPublic:
     """Status, progress (0-100), step, simulated time, t*, wall time, ETA and links."""
     return _public(request, job)
 
@@ -207,7 +207,7 @@ def dismiss_job(job: JobDep, request: Request, store: StoreDep) -> JobPublic:
 
 
 @router.get("/{job_id}/results", responses={404: {"description": "not (yet) successful"}})
-def read_results(job: JobDep) -> dict[str, Any]:
+async def read_results(job: JobDep) -> dict[str, Any]:
     """The run's summary statistics, once the job is ``successful``."""
     if job.status != JobStatus.successful or job.summary is None:
         raise HTTPException(
