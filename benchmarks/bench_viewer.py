@@ -1,6 +1,7 @@
 """Server-side update rate of the 3D viewer for 10^3, 10^4 and 10^5 particles.
 
-For each size a synthetic pipe store is written (docs/conventions.md layout), a
+For each size a synthetic pipe store is written (docs/conventions.md layout, frames chunked by
+``engine.store.FRAME_CHUNK`` as the engine writes them), a
 :class:`server.viewer.StoreViewer` is opened on it and one websocket client is connected that
 reads and discards everything the viewer sends (so that the messages are really serialised and
 sent). Then, per size and for one copy of the particles and for three (the periodic images):
@@ -11,7 +12,9 @@ sent). Then, per size and for one copy of the particles and for three (the perio
   client has received its position update (push + serialise + compress + send);
 - ``MB/frame``: bytes received by the client per frame (zstd-compressed by viser);
 - ``show_frame/s``: :meth:`StoreViewer.show_frame` (reading the frame from zarr, then the push),
-  back to back without waiting for the client.
+  back to back without waiting for the client;
+- ``cold read ms``: the first read of a frame by a fresh :class:`StoreReader` (it decodes the
+  whole chunk of frames and keeps it for the next ones).
 
 Run: ``.venv/bin/python benchmarks/bench_viewer.py [--sizes 1000 10000 100000] [--frames 20]``
 """
@@ -36,7 +39,8 @@ import websockets.sync.client
 import zarr
 import zstandard
 
-from server.viewer import StoreViewer
+from engine.store import FRAME_CHUNK
+from server.viewer import StoreReader, StoreViewer
 
 D = 5.0e-3
 LENGTH = 4 * D
@@ -86,7 +90,7 @@ def write_store(path: Path, n: int, n_frames: int, seed: int = 0) -> None:
     )
     frames = np.stack([pos0 + vel * f * dt for f in range(n_frames)])
     frames[..., 0] %= LENGTH
-    opts = {"chunks": (1, n, 3), "dimension_names": ("frame", "particle", "xyz")}
+    opts = {"chunks": (FRAME_CHUNK, n, 3), "dimension_names": ("frame", "particle", "xyz")}
     root.create_array("particles/position", data=frames, **opts)
     root.create_array("particles/velocity", data=np.broadcast_to(vel, frames.shape), **opts)
     root.create_array("particles/diameter", data=np.full(n, d), dimension_names=("particle",))
@@ -197,6 +201,10 @@ def bench(n: int, n_frames: int, repeats: int, workdir: Path) -> dict[str, float
             viewer.show_frame(i)
         out["frame_fps"] = n_frames / (time.perf_counter() - t0)
         drain.wait_quiet()
+        reader = StoreReader(path)
+        t0 = time.perf_counter()
+        reader.frame(n_frames // 2)
+        out["cold_read_ms"] = 1e3 * (time.perf_counter() - t0)
         return out
     finally:
         drain.close()
@@ -218,9 +226,10 @@ def main() -> None:
     )
     print(
         "| particles | push/s, 1 copy | delivered/s | MB/frame | push/s, 3 copies "
-        "| delivered/s | MB/frame | show_frame/s (3 copies, zarr read, not awaited) |"
+        "| delivered/s | MB/frame | show_frame/s (3 copies, zarr read, not awaited) "
+        "| cold read ms |"
     )
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     try:
         for n in args.sizes:
             r = bench(n, args.frames, args.repeats, workdir)
@@ -228,7 +237,7 @@ def main() -> None:
                 f"| {n} | {r['single_push_fps']:.1f} | {r['single_delivered_fps']:.1f} "
                 f"| {r['single_mb']:.3f} | {r['images_push_fps']:.1f} "
                 f"| {r['images_delivered_fps']:.1f} | {r['images_mb']:.3f} "
-                f"| {r['frame_fps']:.1f} |",
+                f"| {r['frame_fps']:.1f} | {r['cold_read_ms']:.0f} |",
                 flush=True,
             )
     finally:

@@ -69,6 +69,12 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
     raise SystemExit("the server did not start")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of one process (the server, without its workers)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def summary(name: str, latencies: list[float], elapsed: float) -> str:
     ms = np.array(latencies) * 1e3
     return (
@@ -130,10 +136,12 @@ def main() -> None:
         else:
             proc, url = start_server(Path(tmp) / "data")
         headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
+        cpu_before = cpu_seconds(proc.pid) if proc else None
         try:
             get_lat, post_lat, elapsed, progress = asyncio.run(
                 load(url, headers, args.submissions, args.pollers, args.polls)
             )
+            server_cpu = cpu_seconds(proc.pid) - cpu_before if proc else None
         finally:
             if proc is not None:
                 proc.terminate()
@@ -148,6 +156,12 @@ def main() -> None:
     print("| --- | --- | --- | --- | --- |")
     print(summary("GET /jobs/{id}", get_lat, elapsed))
     print(summary("POST /jobs", post_lat, elapsed))
+    if server_cpu is not None:
+        requests = len(get_lat) + len(post_lat)
+        print(
+            f"\nserver process CPU: {server_cpu:.1f} s for {requests} requests"
+            f" ({1e3 * server_cpu / requests:.1f} ms per request)"
+        )
 
 
 if __name__ == "__main__":

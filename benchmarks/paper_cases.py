@@ -70,6 +70,9 @@ def main() -> None:
         store = args.out / f"{case}.zarr"
         if case in to_run:
             run(scene, store, overwrite=True)
+        if not store.exists():
+            print(f"{case}: no store at {store}; skipped")
+            continue
         if case in to_run or args.cases == "":
             plot_store(store, img)
         attrs = dict(zarr.open_group(str(store), mode="r").attrs)

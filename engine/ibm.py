@@ -505,12 +505,12 @@ class ParticleModel:
     differences telescope over the run (the total impulse is exact), they include the pressure
     impulse of the previous projection and the viscous and advective change of this stage, and
     the forcing that lands inside the sphere appears on both sides, so the particle feels only
-    the part of its forcing that leaves its volume. A lumped model of this coupling damps the
-    slip between sphere and inner fluid by the factor 1 - kappa (1 + rho_f/rho_p) per stage,
-    kappa ~ 1.5 dx/R (the share of the shell forcing that lands inside), stable down to density
-    ratios near 0.1 at 16 cells per diameter, where the rigid-body approximation I = V_p u_c
-    (Uhlmann 2005) fails below about 1.2. On the very first stage (no history) I_{k-1} is taken
-    from u** at the same position.
+    the part of its forcing that leaves its volume. Measured (tests/test_particles_flow.py, one
+    sphere in a closed box, 8 cells per diameter): stable and free of growing oscillations for
+    density ratios 0.5 to 100 (0.5 checked over 500 steps to its terminal velocity); 0.4 grows
+    slowly and blows up after ~85 steps, 0.3 at 12 cells per diameter oscillates. The rigid-body
+    approximation I = V_p u_c (Uhlmann 2005) would fail below about 1.2. On the very first stage
+    (no history) I_{k-1} is taken from u** at the same position.
 
     Gravity: the fluid carries no hydrostatic pressure; each particle feels its net weight
     (rho_p - rho_f) V_p g, so a sphere of density ratio 1 feels no net force and a bed at rest

@@ -131,6 +131,9 @@ class Recorder:
 
     def _write_stats(self) -> None:
         dims = ["species", "y", "z"]
+        g = self.sim.grid
+        for axis, name in ((1, "y"), (2, "z")):
+            self.store.write_static("stats", name, g.coordinates(-1, axis)[1:-1], [name])
         self.store.write_static("stats", "concentration", self.stats.mean_concentration(), dims)
         self.store.write_static("stats", "streamwise_velocity",
                                 self.stats.mean_streamwise_velocity(), dims)

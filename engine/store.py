@@ -20,6 +20,10 @@ import numpy as np
 import zarr
 
 FRAME_CHUNK = 64
+"""Frames per chunk of the scalar series (a few bytes a frame)."""
+PARTICLE_FRAME_CHUNK = 4
+"""Frames per chunk of the particle arrays: small, so an appended frame rewrites little and a
+viewer decodes little to show one frame."""
 UNITS = {
     "time": "s", "position": "m", "velocity": "m/s", "angular_velocity": "1/s",
     "hydrodynamic_force": "N", "diameter": "m", "pressure_gradient": "Pa/m",
@@ -36,8 +40,9 @@ class StoreExists(FileExistsError):
 class ResultStore:
     """Writes one run's results into a zarr v3 group."""
 
-    def __init__(self, root: zarr.Group) -> None:
+    def __init__(self, root: zarr.Group, path: Path) -> None:
         self.root = root
+        self.path = path
 
     # ---- creation --------------------------------------------------------------------------
     @classmethod
@@ -51,12 +56,13 @@ class ResultStore:
             shutil.rmtree(path)
         root = zarr.open_group(str(path), mode="w", zarr_format=3)
         root.attrs.update({**attrs, "units": UNITS, "status": "running"})
-        store = cls(root)
+        store = cls(root, path)
         store._frame_array(root, "time", ())
         store._frame_array(root, "step", (), dtype="i8")
         particles = root.create_group("particles")
         for name in ("position", "velocity", "angular_velocity", "hydrodynamic_force"):
-            store._frame_array(particles, name, (n_particles, 3), ("particle", "xyz"))
+            store._frame_array(particles, name, (n_particles, 3), ("particle", "xyz"),
+                               chunk=PARTICLE_FRAME_CHUNK)
         series_group = root.create_group("series")
         for name in series:
             store._frame_array(series_group, name, ())
@@ -69,18 +75,23 @@ class ResultStore:
     def open(cls, path: str | Path) -> ResultStore:
         if not Path(path).exists():
             raise FileNotFoundError(f"no store at {path}")
-        return cls(zarr.open_group(str(path), mode="r+", zarr_format=3))
+        return cls(zarr.open_group(str(path), mode="r+", zarr_format=3), Path(path))
 
     @staticmethod
     def _frame_array(group: zarr.Group, name: str, shape: tuple[int, ...],
-                     dims: tuple[str, ...] = (), dtype: str = "f8", leading: str = "frame"
-                     ) -> zarr.Array:
-        return group.create_array(name, shape=(0, *shape), chunks=(FRAME_CHUNK, *shape),
+                     dims: tuple[str, ...] = (), dtype: str = "f8", leading: str = "frame",
+                     chunk: int = FRAME_CHUNK) -> zarr.Array:
+        return group.create_array(name, shape=(0, *shape), chunks=(chunk, *shape),
                                   dtype=dtype, dimension_names=[leading, *dims],
                                   fill_value=0)
 
     def write_static(self, group: str, name: str, data: np.ndarray, dims: list[str]) -> None:
+        """Write a whole array; one that exists with the same shape is overwritten in place, so
+        a reader never finds it missing."""
         g = self.root[group] if group else self.root
+        if name in g and g[name].shape == data.shape and g[name].dtype == data.dtype:
+            g[name][...] = data
+            return
         if name in g:
             del g[name]
         arr = g.create_array(name, shape=data.shape, dtype=data.dtype, dimension_names=dims,
@@ -136,8 +147,9 @@ class ResultStore:
     def write_checkpoint(self, state: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
         group = self.root["checkpoint"]
         slot = "1" if group.attrs.get("current") == "0" else "0"
-        if slot in group:
-            del group[slot]
+        # remove the slot on disk: a kill during an earlier delete can leave its arrays behind
+        # without the group's metadata, which zarr would then refuse to overwrite
+        shutil.rmtree(self.path / "checkpoint" / slot, ignore_errors=True)
         target = group.create_group(slot)
         for name, value in state.items():
             value = np.ascontiguousarray(value)

@@ -333,14 +333,10 @@ class JobStore:
             ),
         )
 
-    def fail(self, job_id: str, message: str, attempt: int | None = None) -> bool:
+    def fail(self, job_id: str, message: str, attempt: int) -> bool:
         now = time.time()
-        sql = (
+        return self._update(
             "UPDATE jobs SET status = ?, message = ?, finished = ?, updated = ?,"
-            " worker_pid = NULL WHERE id = ? AND status = ?"
+            " worker_pid = NULL WHERE id = ? AND attempt = ? AND status = ?",
+            (JobStatus.failed, message, now, now, job_id, attempt, JobStatus.running),
         )
-        args: tuple[Any, ...] = (JobStatus.failed, message, now, now, job_id, JobStatus.running)
-        if attempt is not None:
-            sql += " AND attempt = ?"
-            args += (attempt,)
-        return self._update(sql, args)

@@ -14,6 +14,7 @@ species' diameter where there is no pipe), so that the camera's clipping planes 
 from __future__ import annotations
 
 import html
+import logging
 import math
 import threading
 import time
@@ -30,6 +31,7 @@ import zarr.errors
 import zarr.storage
 
 FloatArray = npt.NDArray[np.float64]
+log = logging.getLogger("pipebed.viewer")
 
 #: Fixed species palette (RGB), in the order of the scene's species list.
 PALETTE: tuple[tuple[int, int, int], ...] = (
@@ -69,6 +71,9 @@ BED_CONCENTRATION = 0.2
 SURFACE_BINS = (64, 32, 96)
 #: Upper end of the speed colour map, in units of the reference velocity.
 SPEED_RANGE = 1.5
+
+#: Most bytes of frames (positions and velocities) the reader keeps from its last chunk.
+BLOCK_CACHE_BYTES = 256 * 2**20
 
 #: Vertical field of view of the camera (radians).
 CAMERA_FOV = math.radians(50.0)
@@ -568,6 +573,7 @@ class StoreReader:
         self.diameter: FloatArray = np.zeros(0)
         self.species_id: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._arrays: dict[str, zarr.Array | None] = {}
+        self._block: tuple[int, int, np.ndarray, np.ndarray] | None = None
         self.refresh()
 
     def _array(self, path: str) -> zarr.Array | None:
@@ -601,6 +607,8 @@ class StoreReader:
             ]
             n = min(lengths) if len(lengths) == 2 and self.n_particles else 0
             changed = n != self.n_frames
+            if n < self.n_frames:  # truncated (a resumed run): cached frames may be stale
+                self._block = None
             self.n_frames = n
             return changed
 
@@ -628,12 +636,39 @@ class StoreReader:
         return int(value) if value is not None else None
 
     def frame(self, frame: int) -> tuple[FloatArray, FloatArray]:
-        """Positions and velocities (n_p, 3) of a frame (velocities zero if absent)."""
+        """Positions and velocities (n_p, 3) of a frame (velocities zero if absent).
+
+        A store chunks several frames together (the engine: 64), and zarr decodes whole chunks,
+        so the frames of the chunk read last are kept, as float32 (up to ``BLOCK_CACHE_BYTES``):
+        playing through a chunk reads it once.
+        """
         with self._lock:
-            pos = np.asarray(self._value("particles/position", frame), dtype=np.float64)
-            vel = self._value("particles/velocity", frame)
-        vel = np.zeros_like(pos) if vel is None else np.asarray(vel, dtype=np.float64)
-        return pos, vel
+            block = self._block
+            if block is None or not block[0] <= frame < block[1]:
+                block = self._read_block(frame)
+            start, _, pos, vel = block
+            return (
+                pos[frame - start].astype(np.float64),
+                vel[frame - start].astype(np.float64),
+            )
+
+    def _read_block(self, frame: int) -> tuple[int, int, np.ndarray, np.ndarray]:
+        pos_arr = self._arrays["particles/position"]
+        vel_arr = self._arrays.get("particles/velocity")
+        assert pos_arr is not None
+        size = pos_arr.chunks[0]
+        start = frame - frame % size
+        stop = min(start + size, self.n_frames)
+        if (stop - start) * 2 * 4 * self.n_particles * 3 > BLOCK_CACHE_BYTES:
+            start, stop = frame, frame + 1
+        pos = np.asarray(pos_arr[start:stop], dtype=np.float32)
+        vel = (
+            np.zeros_like(pos)
+            if vel_arr is None or vel_arr.shape[0] < stop
+            else np.asarray(vel_arr[start:stop], dtype=np.float32)
+        )
+        self._block = (start, stop, pos, vel)
+        return self._block
 
     def times(self) -> FloatArray:
         """All frame times (s)."""
@@ -680,7 +715,7 @@ class StoreViewer:
         port: port to bind; 0 picks a free one.
         token: bearer token for a store URL (sent as an ``Authorization`` header).
         poll_interval: seconds between re-reads of the store's shapes.
-        verbose: let viser print its banner.
+        verbose: let viser print its connection messages (its start-up banner always shows).
     """
 
     def __init__(
@@ -694,12 +729,7 @@ class StoreViewer:
     ) -> None:
         self.reader = StoreReader(store, token)
         self.poll_interval = poll_interval
-        attrs = self.reader.attrs
-        self.domain = domain_from_attrs(attrs)
-        self.species = species_from_attrs(attrs)
-        self.length = reference_length(self.domain, self.species)
-        self.u_bulk = bulk_velocity(attrs)
-        self.u_ref = reference_velocity(attrs, self.species)
+        self._configure()
         self.current = -1
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -732,6 +762,29 @@ class StoreViewer:
         self._thread = threading.Thread(target=self._loop, name="pipebed-viewer", daemon=True)
         self._thread.start()
 
+    def _configure(self) -> None:
+        """Geometry, species and scales from the root attributes (defaults while absent)."""
+        attrs = self.reader.attrs
+        self.configured = bool(attrs.get("scene") or attrs.get("domain"))
+        self.domain = domain_from_attrs(attrs)
+        self.species = species_from_attrs(attrs)
+        self.length = reference_length(self.domain, self.species)
+        self.u_bulk = bulk_velocity(attrs)
+        self.u_ref = reference_velocity(attrs, self.species)
+
+    def _late_configure(self) -> None:
+        """The store's attributes appeared after the viewer opened: set the scene up again."""
+        with self._lock:
+            self._configure()
+            self.title.content = self._title()
+            self.show_images.disabled = not self.domain.periodic_x
+            self.show_images.value = self.domain.periodic_x
+            self.live.value = self.reader.status != "finished"
+            self._draw_walls()
+            self._set_initial_camera()
+            self.set_camera("Oblique")
+            self._update_panel_static()
+
     # ----------------------------------------------------------------------------- properties
     @property
     def url(self) -> str:
@@ -757,10 +810,7 @@ class StoreViewer:
     # ----------------------------------------------------------------------------- GUI
     def _build_gui(self) -> None:
         gui = self.server.gui
-        title = (self.reader.attrs.get("scene") or {}).get("name") or Path(
-            self.reader.location.rstrip("/")
-        ).name
-        self.title = gui.add_markdown(f"**pipebed** · {html.escape(str(title))}")
+        self.title = gui.add_markdown(self._title())
         self.info = gui.add_html("")
         with gui.add_folder("Time"):
             self.frame_slider = gui.add_slider(
@@ -777,7 +827,7 @@ class StoreViewer:
             )
             self.mark_bed = gui.add_checkbox("Mark bed particles", initial_value=True)
             self.bed_fraction = gui.add_slider(
-                "Bed: |u| < (x U_ref)",
+                "Bed: |u_x| / U_ref <",
                 min=0.01,
                 max=0.5,
                 step=0.01,
@@ -808,10 +858,17 @@ class StoreViewer:
         self.frame_slider.on_update(self._on_slider)
         for handle in (self.colour_by, self.mark_bed, self.bed_fraction, self.show_surface):
             handle.on_update(lambda _: self.redraw())
+        self.colour_by.on_update(lambda _: self._update_legend())
         self.show_images.on_update(lambda _: self._on_images_toggle())
         self.show_walls.on_update(lambda _: self._on_walls_toggle())
         self.camera_buttons.on_click(self._on_camera)
         self.live.on_update(lambda _: self._follow())
+
+    def _title(self) -> str:
+        name = (self.reader.attrs.get("scene") or {}).get("name")
+        name = name or Path(self.reader.location.rstrip("/")).name
+        note = "" if self.configured else " (waiting for the store)"
+        return f"**pipebed** · {html.escape(str(name))}{note}"
 
     def _on_slider(self, event: viser.GuiEvent) -> None:
         value = int(self.frame_slider.value)
@@ -905,11 +962,9 @@ class StoreViewer:
                 )
             ring = verts[: len(verts) // 2]
             segs = np.stack([ring, np.roll(ring, -1, axis=0)], axis=1)
+            # Rings at both ends of the period (x = 0 and x = L).
             ends = np.concatenate(
-                [
-                    segs + np.array([x, 0.0, 0.0], dtype=np.float32)
-                    for x in (min(shifts) * lx, (max(shifts) + 1) * lx)
-                ]
+                [segs + np.array([x, 0.0, 0.0], dtype=np.float32) for x in (0.0, lx)]
             )
             self._wall_handles.append(
                 scene.add_line_segments(
@@ -1075,7 +1130,6 @@ class StoreViewer:
             f"{self.length * 1e3:.4g} mm)<table>{rows}</table></div>"
         )
         self._update_legend()
-        self.colour_by.on_update(lambda _: self._update_legend())
 
     def _update_legend(self) -> None:
         if self.colour_by.value == "streamwise speed":
@@ -1209,6 +1263,8 @@ class StoreViewer:
     def refresh(self) -> bool:
         """Re-read the store now; returns True if the frame count changed."""
         changed = self.reader.refresh()
+        if not self.configured and self.reader.attrs:
+            self._late_configure()
         if changed:
             self._on_new_frames()
         return changed
@@ -1236,8 +1292,8 @@ class StoreViewer:
                 try:
                     if not self.refresh():
                         self._update_info()
-                except OSError:
-                    pass
+                except Exception:  # a poller must outlive a failed read (network, half-written)
+                    log.warning("reading %s failed", self.reader.location, exc_info=True)
             if (
                 self.play.value
                 and self.n_frames > 1

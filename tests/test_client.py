@@ -10,10 +10,15 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from test_server import TOKEN, ServerProcess, free_port, tiny_scene
+from test_server import TOKEN, ServerProcess, free_port, numba_cache, tiny_scene
 
 import engine
 from client import Client, JobFailed, NotFound, SceneRejected, Unauthorized, sweep
+
+pytestmark = [
+    pytest.mark.timeout(600, func_only=True),
+    pytest.mark.usefixtures(numba_cache.__name__),
+]
 
 TOML_SCENE = """
 name = "from-toml"
@@ -46,7 +51,6 @@ def client(server: ServerProcess) -> Iterator[Client]:
         yield c
 
 
-@pytest.mark.timeout(240)
 def test_submit_wait_result_open_cancel(
     client: Client, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ):
@@ -97,7 +101,6 @@ def test_typed_errors(client: Client, server: ServerProcess):
     assert Client(server.url).health()["status"] == "ok"
 
 
-@pytest.mark.timeout(240)
 def test_sweep_runs_a_batch_of_three(server: ServerProcess):
     velocities = [0.005, 0.01, 0.02]
     points = sweep(
@@ -113,7 +116,6 @@ def test_sweep_runs_a_batch_of_three(server: ServerProcess):
     np.testing.assert_allclose(flow_rates, np.array(velocities) * 1e-6, rtol=1e-6)
 
 
-@pytest.mark.timeout(120)
 def test_connection_errors_are_retried(tmp_path: Path):
     port = free_port()
     with Client(f"http://127.0.0.1:{port}", retry_for=0.5) as c, pytest.raises(httpx.ConnectError):

@@ -61,7 +61,7 @@ def test_stokes_array_drag_converges() -> None:
 
 @pytest.mark.slow
 def test_stokes_array_drag_at_16_cells() -> None:
-    """Measured K = 2.822 (+0.42 %)."""
+    """Measured K = 2.822 (+0.41 %)."""
     assert drag_coefficient(16) == pytest.approx(K_ZICK_HOMSY, rel=0.05)
 
 

@@ -29,11 +29,12 @@ NUMBA_CACHE = REPO / ".cache" / "numba"
 # One compiled cache for the workers and for this process (the Dask test runs jobs in it).
 os.environ.setdefault("NUMBA_CACHE_DIR", str(NUMBA_CACHE))
 TOKEN = "test-token"
+pytestmark = pytest.mark.timeout(600, func_only=True)
 SERVER_ENV = {
     "NUMBA_CACHE_DIR": str(NUMBA_CACHE),
     "NUMBA_NUM_THREADS": "1",
     "PIPEBED_THREADS_PER_WORKER": "1",
-    "PIPEBED_CHECKPOINT_INTERVAL": "0.3",
+    "PIPEBED_CHECKPOINT_INTERVAL": "1.0",
     "PIPEBED_POLL_S": "0.2",
     "PIPEBED_MAX_CELLS": "4096",
     "PIPEBED_MAX_STEPS": "100000",
@@ -66,13 +67,11 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-_warm: list[bool] = []
+@pytest.fixture(scope="session", autouse=True)
+def numba_cache() -> None:
+    """Compile the engine once, before workers start in parallel and would each compile it.
 
-
-def warm_numba_cache() -> None:
-    """Compile the engine once, before workers start in parallel and would each compile it."""
-    if _warm:
-        return
+    A cold cache takes minutes on two cores; the tests' time limits count their bodies only."""
     NUMBA_CACHE.mkdir(parents=True, exist_ok=True)
     code = (
         "import tempfile, engine\n"
@@ -81,8 +80,7 @@ def warm_numba_cache() -> None:
         "    engine.run(scene, tmp + '/warm.zarr')\n"
     )
     env = {**os.environ, **SERVER_ENV}
-    subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, check=True, timeout=900)
-    _warm.append(True)
+    subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, check=True, timeout=1800)
 
 
 class ServerProcess:
@@ -105,7 +103,6 @@ class ServerProcess:
         self.log = data_dir.with_name(f"{data_dir.name}-server.log")
 
     def start(self) -> ServerProcess:
-        warm_numba_cache()
         code = (
             "from server.app import serve; "
             f"serve('127.0.0.1', {self.port}, {str(self.data_dir)!r}, {self.workers}, "
@@ -145,7 +142,7 @@ class ServerProcess:
 
 
 def wait_for(
-    http: httpx.Client, job_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 120
+    http: httpx.Client, job_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 300
 ) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while True:
@@ -198,7 +195,6 @@ def http(server: ServerProcess) -> Iterator[httpx.Client]:
         yield client
 
 
-@pytest.mark.timeout(240)
 def test_submit_progress_results_and_store_over_http(server: ServerProcess, http: httpx.Client):
     import xarray as xr
 
@@ -211,7 +207,7 @@ def test_submit_progress_results_and_store_over_http(server: ServerProcess, http
     assert http.get(f"/jobs/{job['id']}/results").status_code == 404
 
     events = []
-    with http.stream("GET", f"/jobs/{job['id']}/events", timeout=180) as stream:
+    with http.stream("GET", f"/jobs/{job['id']}/events", timeout=300) as stream:
         assert stream.headers["content-type"].startswith("text/event-stream")
         for line in stream.iter_lines():
             if line.startswith("data:"):
@@ -317,7 +313,6 @@ def test_token_is_required_everywhere_but_health(server: ServerProcess):
         assert wrong.status_code == 401
 
 
-@pytest.mark.timeout(120)
 def test_cancel_running_job_stops_within_seconds(server: ServerProcess, http: httpx.Client):
     job_id = submit(http, tiny_scene(steps=50_000, name="long"))
     wait_for(http, job_id, lambda i: i["status"] == "running" and i["step"] > 0)
@@ -347,7 +342,6 @@ def _alive(pid: int) -> bool:
     return stat.exists() and stat.read_text().split(") ")[-1][0] != "Z"
 
 
-@pytest.mark.timeout(240)
 def test_sigkilled_worker_resumes_to_the_same_result(server: ServerProcess, http: httpx.Client):
     scene = tiny_scene(steps=400, name="resumed")
     reference = submit(http, tiny_scene(steps=400, name="reference"))
@@ -356,7 +350,7 @@ def test_sigkilled_worker_resumes_to_the_same_result(server: ServerProcess, http
     wait_for(http, killed, lambda i: i["progress"] >= 30 and has_checkpoint(store))
     pid = server.db(killed)["worker_pid"]
     os.kill(pid, signal.SIGKILL)
-    info = wait_for(http, killed, finished, timeout=180)
+    info = wait_for(http, killed, finished)
     assert info["status"] == "successful", info["message"]
     assert info["restarts"] == 1
     assert server.db(killed)["attempt"] == 2
@@ -369,7 +363,6 @@ def test_sigkilled_worker_resumes_to_the_same_result(server: ServerProcess, http
     assert summary["mean"] == expected_summary["mean"]
 
 
-@pytest.mark.timeout(300)
 def test_server_restart_mid_job(tmp_path: Path):
     """A graceful restart (SIGTERM) and a crash (SIGKILL) of the server: the job finishes."""
     srv = ServerProcess(tmp_path / "data", workers=1).start()
@@ -395,7 +388,7 @@ def test_server_restart_mid_job(tmp_path: Path):
 
     srv.start()
     with srv.http() as http:
-        info = wait_for(http, job_id, finished, timeout=180)
+        info = wait_for(http, job_id, finished)
         assert info["status"] == "successful", info["message"]
         assert info["step"] == 600 and info["restarts"] == 0
     srv.stop()
@@ -404,7 +397,6 @@ def test_server_restart_mid_job(tmp_path: Path):
     assert zarr.open_group(str(store), mode="r").attrs["status"] == "finished"
 
 
-@pytest.mark.timeout(240)
 def test_dask_local_cluster_runs_a_job(tmp_path: Path):
     from distributed import LocalCluster
 
@@ -420,14 +412,13 @@ def test_dask_local_cluster_runs_a_job(tmp_path: Path):
             with srv.http() as http:
                 assert http.get("/health").json()["executor"] == "dask"
                 job_id = submit(http, tiny_scene(steps=100, name="dask"))
-                info = wait_for(http, job_id, finished, timeout=200)
+                info = wait_for(http, job_id, finished)
                 assert info["status"] == "successful", info["message"]
                 assert http.get(f"/jobs/{job_id}/results").json()["steps"] == 100
         finally:
             srv.stop()
 
 
-@pytest.mark.timeout(240)
 def test_openapi_fuzzing_finds_no_server_errors(server: ServerProcess):
     import schemathesis
     from hypothesis import HealthCheck, given, settings

@@ -226,17 +226,27 @@ def test_reader_and_numbers(finished_store: SyntheticStore) -> None:
     assert 0.15 * D < top < 0.6 * D
 
 
-def test_empty_store(tmp_path: Path) -> None:
-    """A store with no frames yet opens and shows what exists; frames appear on refresh."""
-    store = SyntheticStore(tmp_path / "empty.zarr")
-    viewer, url = start_viewer(store.path)
+def test_store_appears_later(tmp_path: Path) -> None:
+    """A viewer opened before its store exists waits, then sets the scene up and follows it."""
+    path = tmp_path / "later.zarr"
+    viewer, url = start_viewer(path)
     try:
         assert url.startswith("http://127.0.0.1:")
+        assert not viewer.configured and "waiting for the store" in viewer.title.content
         assert viewer.n_frames == 0 and viewer.current == -1
         assert "no frames yet" in viewer.info.content
+
+        store = SyntheticStore(path)
+        viewer.refresh()
+        assert viewer.configured and viewer.domain.pipe_diameter == D
+        assert "viewer_test" in viewer.title.content
+        assert viewer.n_frames == 0 and "no frames yet" in viewer.info.content
+        assert viewer.live.value  # the store is running
+
         store.append(2)
         assert viewer.refresh()
         assert viewer.n_frames == 2 and viewer.current == 1
+        assert "frame 2 / 2" in viewer.info.content
     finally:
         viewer.close()
 
@@ -289,6 +299,7 @@ def test_store_over_http(finished_store: SyntheticStore) -> None:
         assert reader.n_frames == 6
         assert reader.frame(5)[0].shape == (reader.n_particles, 3)
         assert reader.stats("concentration") is not None
+        assert reader.series("no_such_series") is None  # a 404 is "not there (yet)"
     finally:
         httpd.shutdown()
 
@@ -405,14 +416,19 @@ def _until_changed(page: Any, reference: np.ndarray, pixels: int, timeout: float
 
 
 def _save_screenshot(page: Any, viewer: StoreViewer) -> None:
-    """Write docs/img/viewer_pipe.png: a wide page with the bed surface on."""
+    """Write docs/img/viewer_pipe.png (a wide page, bed surface on) and viewer_panel.png."""
     viewer.show_surface.value = True
     page.set_viewport_size({"width": 1400, "height": 820})
-    page.locator(".mantine-Notification-closeButton").first.click(timeout=5000)
+    # Hide viser's "software WebGL" notice: it is about the test browser, not the view.
+    page.add_style_tag(content="[class*='mantine-Notification'] { display: none !important; }")
     _stable(page)
     out = ROOT / "docs" / "img"
     out.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(out / "viewer_pipe.png"))
+    page.set_viewport_size({"width": 1400, "height": 1500})
+    _stable(page)
+    clip = {"x": 1400 - 345, "y": 0, "width": 345, "height": 1500}
+    page.screenshot(path=str(out / "viewer_panel.png"), clip=clip)
     page.set_viewport_size({"width": 800, "height": 500})
     viewer.show_surface.value = False
 
