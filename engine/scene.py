@@ -497,7 +497,10 @@ def _derive(scene: Scene) -> Derived:
     if scene.domain.kind == "box" and not {"y-", "y+", "z-", "z+"} & set(scene.domain.walls):
         peak = 1.0
     u_settle = max((_terminal_velocity(s, scene.fluid, g) for s in scene.species), default=0.0)
-    u_hand = max((float(np.linalg.norm(p.velocity)) for p in scene.particles), default=0.0)
+    radius = {s.name: s.diameter / 2.0 for s in scene.species}
+    u_hand = max((float(np.linalg.norm(p.velocity))
+                  + float(np.linalg.norm(p.angular_velocity)) * radius.get(p.species, 0.0)
+                  for p in scene.particles), default=0.0)
     velocity_scale = max(peak * abs(u_b), u_settle, u_hand, 1e-12)
     dt_adv = CFL_LIMIT * dx / velocity_scale
     dt_visc = VISCOUS_LIMIT * dx**2 / nu

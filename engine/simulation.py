@@ -61,6 +61,7 @@ class Simulation:
         self.timers: dict[str, float] = {}
         self._previous: dict[str, np.ndarray] | None = None
         self._previous_clock = (0.0, 0)
+        self._gx_step = 0.0
         self._initial_flow()
 
     # ---- set-up ------------------------------------------------------------------------
@@ -173,6 +174,7 @@ class Simulation:
         dt = self.dt = self.time_step()
         nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
         gx = self.flow.gx if self.flow is not None else 0.0
+        self._gx_step = 0.0
         lap = self._lap
         for k in range(3):
             zeta_dt = rk3.ZETA[k] * dt
@@ -195,6 +197,7 @@ class Simulation:
             if self.flow is not None:
                 self.flow.correct(self.u, zeta_dt)
                 gx = self.flow.gx
+                self._gx_step += rk3.ZETA[k] * gx
             fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
             fill_ghosts(self.p, PRESSURE, self.walled)
             lap("correction", clock)
@@ -265,8 +268,12 @@ class Simulation:
         return self.t * u_b / self.scene.reference_length if u_b else 0.0
 
     def pressure_gradient(self) -> float:
-        """Mean streamwise pressure gradient dp/dx (Pa/m; negative when driving along +x)."""
-        return -self.scene.fluid.density * self.flow.gx if self.flow is not None else 0.0
+        """Mean streamwise pressure gradient dp/dx over the last step (Pa/m; negative when
+        driving along +x): the zeta-weighted mean of the stages' uniform body force."""
+        if self.flow is None:
+            return 0.0
+        gx = self._gx_step if self.step_count else self.flow.gx
+        return -self.scene.fluid.density * gx
 
     def flow_rate(self) -> float:
         return self.flow.flow_rate(self.u) if self.flow is not None else 0.0
@@ -280,7 +287,8 @@ class Simulation:
         """Everything needed to continue bit for bit."""
         state: dict[str, Any] = {
             "u": self.u, "v": self.v, "w": self.w, "p": self.p,
-            "clock": np.array([self.t, self.dt, self.flow.gx if self.flow else 0.0]),
+            "clock": np.array([self.t, self.dt, self.flow.gx if self.flow else 0.0,
+                               self._gx_step]),
             "step": np.array([self.step_count]),
         }
         if self.particles is not None:
@@ -297,7 +305,7 @@ class Simulation:
     def load_state(self, state: dict[str, np.ndarray]) -> None:
         for name in ("u", "v", "w", "p"):
             getattr(self, name)[...] = state[name]
-        self.t, self.dt, gx = (float(x) for x in state["clock"])
+        self.t, self.dt, gx, self._gx_step = (float(x) for x in state["clock"])
         if self.flow is not None:
             self.flow.gx = gx
         self.step_count = int(state["step"][0])

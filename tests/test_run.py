@@ -176,7 +176,7 @@ def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):
 
 
 def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
-    from engine import SimulationError, Simulation
+    from engine import Simulation, SimulationError
 
     scene = Scene.from_file(scenes_dir / "poiseuille.toml", ["run.steps=5", "domain.length=5e-4"])
     sim = Simulation(scene)
