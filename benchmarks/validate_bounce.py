@@ -11,12 +11,13 @@ Each case is ``shared/scenes/bounce_st27.toml`` (a steel sphere, d = 6 mm, rho_p
 falling onto the bottom wall of a closed box of liquid) with a few keys overridden:
 
 - ``numerics.cells_per_diameter`` = ``--cells`` (the scene asks for 12; default here 8);
-- the *short box* (default, ``--box short``): the box keeps the scene's width (6 d, so the same
-  blockage) but is only ``--height`` diameters tall, and the sphere starts ``--gap`` diameters
-  above the wall already moving down at the Schiller-Naumann terminal velocity of the scene
-  (``Scene.derived().velocity_scale``), given as ``particles.0.velocity``. The fall from rest
-  over 9.5 d of the scene is replaced by a short approach: about a third of the cells and a
-  fifth of the steps. ``--box scene`` keeps the scene's box and release (from rest) unchanged;
+- the *short box* (the main series): the box keeps the scene's width (6 d, so the same
+  blockage) but is only ``--height`` diameters tall (6; the scene's is 12), and the sphere starts
+  ``--gap`` diameters above the wall (3; the scene's 9.5) already moving down at the
+  Schiller-Naumann terminal velocity of the scene (``Scene.derived().velocity_scale``, 0.523 m/s
+  at the scene's viscosity), given as ``particles.0.velocity``, instead of from rest: half the
+  cells and about a third of the steps. ``--scene-run`` adds a run of the scene file unchanged
+  but for ``numerics.cells_per_diameter`` (``--scene-cells``; 12 is the file as it is);
 - other Stokes numbers change only ``fluid.kinematic_viscosity`` (same sphere, same density
   ratio): u_in and St follow from the resolved approach.
 
@@ -32,8 +33,7 @@ h = z - R the gap to the wall (at z = 0) and eps = h / R:
   whole modelled event, contact and lubrication, as the experiments see it from the trajectory.
   The peak w during the event (reached at the end of the contact, before the lubrication
   resists the separation) is reported too, as u_peak;
-- e_dry = collisions.restitution_normal (0.97), St from u_in and the scene's
-  rho_p, d, mu.
+- e_dry = collisions.restitution_normal (0.97); St from u_in and the scene's rho_p, d, mu.
 
 A run stops three steps of falling w after the sphere left the lubrication range (or when it
 turns downwards), or, without rebound, ``--after`` contact durations N dt after entering it; the
@@ -41,8 +41,16 @@ St = 27 runs go on ``--follow`` seconds after the exit, for the trajectory plot.
 The wall time of each run (set-up and stepping, one thread) is measured. Results go to a JSON
 cache (``--cache``), so ``--report-only`` redraws the table and plots from finished runs.
 
+Writes ``docs/validation_bounce.md`` (only the tables between its ``<!-- table:NAME -->``
+markers; the discussion around them is kept), ``docs/img/bounce_restitution.png`` (e / e_dry
+against St with the fit and the no-rebound region) and ``docs/img/bounce_st27_trajectory.png``
+(gap / d against time for the St = 27 runs). ``--tag NAME --set KEY=VALUE`` makes a sensitivity
+series, kept out of the main table and plot.
+
     NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/validate_bounce.py
-    NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/validate_bounce.py --cells 12 --scene-run
+    NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/validate_bounce.py --cells 8 12 --scene-run
+    NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/validate_bounce.py --tag N16 --nu 1e-5 \\
+        --set collisions.stretch_steps=16
 """
 
 from __future__ import annotations
@@ -252,9 +260,14 @@ def load_cache(cache: Path) -> dict[str, Result]:
     return out
 
 
-def save_cache(cache: Path, results: dict[str, Result]) -> None:
+def save_cache(cache: Path, result: Result) -> None:
+    """Adds one run to the cache file (re-read first, so that concurrent runs keep theirs)."""
     cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps({k: asdict(v) for k, v in results.items()}))
+    raw = json.loads(cache.read_text()) if cache.exists() else {}
+    raw[result.label] = asdict(result)
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps(raw))
+    tmp.replace(cache)
 
 
 def write_table(results: list[Result]) -> str:
@@ -350,7 +363,7 @@ def main() -> None:
     parser.add_argument("--gap", type=float, default=3.0,
                         help="short box: initial gap to the wall / d")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="further scene overrides for every short-box case")
+                        help="further scene overrides for every case of this call")
     parser.add_argument("--scene-run", action="store_true",
                         help="also run the scene file unchanged (but for the resolution)")
     parser.add_argument("--scene-cells", type=float, default=None,
@@ -394,7 +407,7 @@ def main() -> None:
             r = run_case(path, key, ov, args.after, args.t_max, box, follow)
             r.group = args.tag
             results[key] = r
-            save_cache(args.cache, results)
+            save_cache(args.cache, r)
             print(f"{key}: St = {r.stokes:.1f}, u_in = {r.u_in:.4f}, u_out = {r.u_out:.4f}, "
                   f"e = {r.e:.3f}, e/e_dry = {r.e / r.e_dry:.3f}, fit {r.fit:.3f}, "
                   f"{r.steps} steps, {r.wall_s:.0f} s", flush=True)

@@ -9,7 +9,10 @@ the interior 1..n, so a sphere across the boundary sees its periodic images; alo
 interpolation may read the ghost layer (index 0 and n + 1, filled by the boundary conditions) and
 spreading writes only to the fluid points of the interior (1..n, 1..n-1 for the wall-normal
 component, whose index n is the wall face). ``refresh_ghosts`` then updates the ghost images of
-the boundary points written, so the fields leave with valid ghosts without a full refill.
+the boundary points written, so the fields leave with valid ghosts without a full refill. The
+reaction on a sphere counts only the share of each marker's force that reaches fluid points which
+keep it (``kept_shares``, ``marker_moments``): the weights dropped at a box wall, and in a pipe
+those on points inside the pipe wall (reset by the next wall forcing), are left out on both sides.
 
 The regularized delta function is the 3-point kernel of Roma, Peskin & Berger (1999):
 
@@ -329,26 +332,125 @@ def marker_forces(U: NDArray[np.float64], offset: NDArray[np.float64],
         F_total[ml, 2] += F[ml, 2]
 
 
+@njit(inline="always", cache=True)
+def _axis_share(x: float, dx: float, org: float, n: int, periodic: int,
+                hi: int) -> tuple[float, float]:
+    """Along one axis, the sum of the weights that ``spread`` keeps (``_axis(..., 1, hi)``) and
+    their first moment sum_d w_d (x_d - x): exactly (1, 0) along a periodic axis, where nothing is
+    dropped and the kernel's moment conditions hold."""
+    if periodic:
+        return 1.0, 0.0
+    s = x / dx - org
+    c = math.floor(s + 0.5)
+    _, _, _, w0, w1, w2 = _axis(x, dx, org, n, periodic, 1, hi)
+    return w0 + w1 + w2, ((c - 1.0 - s) * w0 + (c - s) * w1 + (c + 1.0 - s) * w2) * dx
+
+
+@njit(inline="always", cache=True)
+def _mask_share(solid: NDArray[np.bool_], y: float, z: float, dx: float, org: NDArray[np.float64],
+                n1: int, n2: int, periodic: NDArray[np.int8], h1: int,
+                h2: int) -> tuple[float, float, float, bool]:
+    """Cross-section (y, z) share of one component's stencil on the points not ``solid``:
+    (S, S_y, S_z) = sum_jk b_j c_k (1, y_j - y, z_k - z) over kept points, and whether any
+    weighted point of the stencil is solid (if not, the caller keeps the exact product form)."""
+    j0, j1, j2, b0, b1, b2 = _axis(y, dx, org[1], n1, periodic[1], 1, h1)
+    k0, k1, k2, c0, c1, c2 = _axis(z, dx, org[2], n2, periodic[2], 1, h2)
+    if not (solid[j0, k0] or solid[j0, k1] or solid[j0, k2] or solid[j1, k0] or solid[j1, k1]
+            or solid[j1, k2] or solid[j2, k0] or solid[j2, k1] or solid[j2, k2]):
+        return 1.0, 0.0, 0.0, False
+    sy, sz = y / dx - org[1], z / dx - org[2]
+    cy, cz = math.floor(sy + 0.5), math.floor(sz + 0.5)
+    ry0, ry1, ry2 = (cy - 1.0 - sy) * dx, (cy - sy) * dx, (cy + 1.0 - sy) * dx
+    rz0, rz1, rz2 = (cz - 1.0 - sz) * dx, (cz - sz) * dx, (cz + 1.0 - sz) * dx
+    S = Sy = Sz = 0.0
+    for dj in range(3):
+        j, b, ry = (j0, b0, ry0) if dj == 0 else ((j1, b1, ry1) if dj == 1 else (j2, b2, ry2))
+        row = rowz = 0.0
+        if not solid[j, k0]:
+            row += c0
+            rowz += c0 * rz0
+        if not solid[j, k1]:
+            row += c1
+            rowz += c1 * rz1
+        if not solid[j, k2]:
+            row += c2
+            rowz += c2 * rz2
+        S += b * row
+        Sy += b * ry * row
+        Sz += b * rowz
+    return S, Sy, Sz, True
+
+
+@njit(parallel=True, cache=True)
+def kept_shares(X: NDArray[np.float64], dx: float, shape: NDArray[np.int64],
+                origin: NDArray[np.float64], periodic: NDArray[np.int8],
+                solid: NDArray[np.bool_], use_solid: int, kept: NDArray[np.float64],
+                kept_moment: NDArray[np.float64]) -> None:
+    """Share of each marker's force that ``spread`` gives to fluid points that keep it, per
+    component c: kept[ml, c] = sum_ijk w_ijk over the kept points of the stencil of X_l (w_ijk
+    = delta_h(x_c[ijk] - X_l) dx^3, the weights of ``spread``), and its first moment
+    kept_moment[ml, c, a] = sum_ijk w_ijk (x_c[ijk] - X_l)_a (positions unwrapped across a periodic
+    boundary). Kept: the points ``spread`` writes (interior, not the wall face of the
+    wall-normal component of a walled axis) that are not ``solid[c]`` ((ny + 2, nz + 2) padded
+    cross-section mask, x-invariant, used when ``use_solid``: the points inside a pipe wall, whose
+    forcing the next wall forcing erases). So the fluid receives the momentum
+    F_lc dV_l kept[ml, c] and, about a point x_c, the angular momentum
+    ((X_l - x_c) kept[ml, c] + kept_moment[ml, c]) x e_c F_lc dV_l: ``marker_moments`` uses these
+    for the reaction. Where nothing is dropped (periodic axes, fully fluid stencil), kept = 1 and
+    kept_moment = 0 exactly. ``shape`` = (nx, ny, nz)."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    for ml in prange(X.shape[0]):
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        for c in range(3):
+            org = origin[c]
+            hx, hy, hz = (_last(nx, org[0], periodic[0]), _last(ny, org[1], periodic[1]),
+                          _last(nz, org[2], periodic[2]))
+            A, A1 = _axis_share(x, dx, org[0], nx, periodic[0], hx)
+            B, B1 = _axis_share(y, dx, org[1], ny, periodic[1], hy)
+            C, C1 = _axis_share(z, dx, org[2], nz, periodic[2], hz)
+            S, Sy, Sz = B * C, B1 * C, B * C1
+            if use_solid:
+                mS, mSy, mSz, hit = _mask_share(solid[c], y, z, dx, org, ny, nz, periodic, hy, hz)
+                if hit:
+                    S, Sy, Sz = mS, mSy, mSz
+            kept[ml, c] = A * S
+            kept_moment[ml, c, 0] = A1 * S
+            kept_moment[ml, c, 1] = A * Sy
+            kept_moment[ml, c, 2] = A * Sz
+
+
 @njit(parallel=True, cache=True)
 def marker_moments(F: NDArray[np.float64], dV: NDArray[np.float64],
                    offset: NDArray[np.float64], first: NDArray[np.int64],
+                   kept: NDArray[np.float64], kept_moment: NDArray[np.float64],
                    force: NDArray[np.float64], torque: NDArray[np.float64]) -> None:
-    """IBM integrals per particle p, markers first[p]..first[p+1]-1:
+    """IBM integrals per particle p, markers first[p]..first[p+1]-1, of the forcing the fluid
+    actually receives (``kept_shares``: kappa_lc = kept[l, c], m_lc = kept_moment[l, c]):
 
-        INT f dV             = sum_l F_l dV_l                                    (30)
-        INT (x - x_c) x f dV = sum_l (X_l - x_c) x F_l dV_l                      (31)
+        INT f dV             = sum_l sum_c e_c F_lc dV_l kappa_lc                       (30)
+        INT (x - x_c) x f dV = sum_l sum_c ((X_l - x_c) kappa_lc + m_lc) x e_c F_lc dV_l  (31)
+
+    With kappa = 1, m = 0 (no stencil point dropped) these are sum_l F_l dV_l and
+    sum_l (X_l - x_c) x F_l dV_l. Near a box wall or a pipe wall part of the kernel of a marker
+    falls on points that do not keep the forcing; counting it would load the particle with a
+    reaction that no fluid momentum balances (a spurious drag near walls that grows as dt shrinks,
+    since the markers ask for the same velocity again every stage).
     """
     for p in prange(first.size - 1):
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
         for ml in range(first[p], first[p + 1]):
-            g0, g1, g2 = F[ml, 0] * dV[ml], F[ml, 1] * dV[ml], F[ml, 2] * dV[ml]
+            g0 = F[ml, 0] * dV[ml] * kept[ml, 0]
+            g1 = F[ml, 1] * dV[ml] * kept[ml, 1]
+            g2 = F[ml, 2] * dV[ml] * kept[ml, 2]
             rx, ry, rz = offset[ml, 0], offset[ml, 1], offset[ml, 2]
             f0 += g0
             f1 += g1
             f2 += g2
-            t0 += ry * g2 - rz * g1
-            t1 += rz * g0 - rx * g2
-            t2 += rx * g1 - ry * g0
+            # lever arm of component c: (X_l - x_c) + m_lc / kappa_lc, times kappa_lc F_lc dV_l
+            q0, q1, q2 = F[ml, 0] * dV[ml], F[ml, 1] * dV[ml], F[ml, 2] * dV[ml]
+            t0 += ry * g2 + kept_moment[ml, 2, 1] * q2 - rz * g1 - kept_moment[ml, 1, 2] * q1
+            t1 += rz * g0 + kept_moment[ml, 0, 2] * q0 - rx * g2 - kept_moment[ml, 2, 0] * q2
+            t2 += rx * g1 + kept_moment[ml, 1, 0] * q1 - ry * g0 - kept_moment[ml, 0, 1] * q0
         force[p, 0], force[p, 1], force[p, 2] = f0, f1, f2
         torque[p, 0], torque[p, 1], torque[p, 2] = t0, t1, t2
 
@@ -485,6 +587,19 @@ def _counts(radius: NDArray[np.float64], species: NDArray[np.int32], dx: float,
     return np.array([int(n_markers[int(s)]) for s in species], dtype=np.int64)
 
 
+def pipe_solid_masks(wall: Any) -> list[NDArray[np.bool_]]:
+    """The ``solid_masks`` of ``ParticleModel`` for an ``engine.walls.PipeWall``: per component,
+    the padded (ny + 2, nz + 2) cross-section, True on the points inside the wall (r >= R), whose
+    velocity the wall forcing resets."""
+    shape = (wall.grid.shape[1] + 2, wall.grid.shape[2] + 2)
+    masks = []
+    for pts in wall.points:
+        solid = np.zeros(shape, dtype=np.bool_)
+        solid[pts.solid_j, pts.solid_k] = True
+        masks.append(solid)
+    return masks
+
+
 class ParticleModel:
     """Rigid spheres coupled to the fluid by Uhlmann's IBM, one call per RK stage.
 
@@ -522,6 +637,14 @@ class ParticleModel:
     particles keep their (zero) velocity, forcing the fluid to rest at their markers, and their
     force is still measured.
 
+    The IBM reaction sum_l F_l dV_l of (30), (31) counts, per marker and component, only the
+    share of the kernel weight that lands on fluid points which keep it (``kept_shares``): not
+    the ghost layers or wall faces of a box wall, and, with ``solid_masks`` (three padded
+    (ny + 2, nz + 2) bool cross-sections, True inside a pipe wall: ``pipe_solid_masks``), not the
+    points inside the pipe wall, whose forcing the next wall forcing erases. So the particle's
+    reaction equals the momentum (and angular momentum) the fluid receives; counting the whole
+    F_l dV_l gave a spurious drag near walls that grew as dt shrank (docs/validation_bounce.md).
+
     ``stage`` keeps the ghost layers of u, v, w valid (``refresh_ghosts``; the divergence of (9)
     reads them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
     """
@@ -529,7 +652,8 @@ class ParticleModel:
     def __init__(self, grid: Grid, particles: Any, *, rho_f: float, nu: float,
                  gravity: Sequence[float], n_markers: int | Sequence[int] | None = None,
                  retraction: float = DEFAULT_RETRACTION, forcing_iterations: int = 1,
-                 contacts: Any = None) -> None:
+                 contacts: Any = None,
+                 solid_masks: Sequence[NDArray[np.bool_]] | None = None) -> None:
         self.grid = grid
         self.particles = particles
         self.rho_f = float(rho_f)
@@ -562,6 +686,19 @@ class ParticleModel:
         self._U = np.empty((m, 3))
         self._F = np.empty((m, 3))
         self.marker_force = np.zeros((m, 3))
+        self._kept = np.ones((m, 3))
+        self._kept_moment = np.zeros((m, 3, 3))
+        self._shape = np.array(grid.shape, dtype=np.int64)
+        if solid_masks is None:
+            self._solid = np.zeros((3, 1, 1), dtype=np.bool_)
+            self._use_solid = 0
+        else:
+            cross = (grid.shape[1] + 2, grid.shape[2] + 2)
+            masks = [np.asarray(s, dtype=np.bool_) for s in solid_masks]
+            if len(masks) != 3 or any(s.shape != cross for s in masks):
+                raise ValueError(f"solid_masks: three bool arrays of shape {cross} expected")
+            self._solid = np.ascontiguousarray(np.stack(masks))
+            self._use_solid = 1
         self._axis, n_slabs = slab_layout(grid.shape, grid.periodic)
         self._order = np.empty(m, dtype=np.int64)
         self._slab_start = np.empty(n_slabs + 1, dtype=np.int64)
@@ -607,6 +744,8 @@ class ParticleModel:
         sort_into_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
                         int(self.periodic[self._axis]), self._slab_start.size - 1, self._order,
                         self._slab_start)
+        kept_shares(self.X, self.dx, self._shape, self.origin, self.periodic, self._solid,
+                    self._use_solid, self._kept, self._kept_moment)
         self.marker_force[:] = 0.0
         for _ in range(self.forcing_iterations):
             interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
@@ -616,8 +755,8 @@ class ParticleModel:
                    self.periodic, self._order, self._slab_start)
             for c, f in enumerate((u, v, w)):
                 refresh_ghosts(f, self.X, self.dx, self.origin[c], self.periodic)
-        marker_moments(self.marker_force, self.dV, self.offset, self.first, self._ibm_force,
-                       self._ibm_torque)
+        marker_moments(self.marker_force, self.dV, self.offset, self.first, self._kept,
+                       self._kept_moment, self._ibm_force, self._ibm_torque)
         self._integrals(u, v, w, self._momentum, self._angular)
 
         force = self.rho_f * ((self._momentum - self._momentum_prev) / zeta_dt - self._ibm_force)

@@ -37,8 +37,14 @@ CFL_LIMIT = math.sqrt(3.0)
 """Advective limit of low-storage RK3 with central differences: dt sum_i |u_i| / dx <= sqrt(3)."""
 VISCOUS_LIMIT = 1.65 / 12.0
 """Viscous limit of RK3 on the 7-point Laplacian: nu dt / dx^2 <= 1.65 / 12 (as CaNS)."""
-NS_PER_CELL_STEP = 150.0
-"""Measured fluid cost on the 2-core development machine (docs/performance.md), for estimates."""
+LIGHT_MARGIN = 2.5
+"""Sheared pipe flow with the explicit IBM coupling is unstable for spheres barely heavier than
+the fluid on coarse grids (measured, case 1 at Re_b = 920 with collisions off: rho_p / rho_f =
+1.2 grows without bound at 6 cells per diameter, 1.5 does not; 1.06 grows at 8 cells and not at
+10): a pipe flow needs rho_p / rho_f >= 1 + LIGHT_MARGIN / (d / dx)."""
+NS_PER_CELL_STEP = 300.0
+"""Fluid cost per cell and step for estimates: the 96 x 96 x 320 pipe measured 1302 ns on one
+thread with about a quarter of a core free (docs/performance.md), scaled by that load."""
 NS_PER_MARKER_STEP = 400.0
 """Measured IBM cost per marker and step (interpolate + spread, three stages), for estimates."""
 
@@ -339,6 +345,17 @@ class Scene(Model):
             errors.append((("numerics", "cfl"),
                            f"cfl {self.numerics.cfl} is above the RK3 stability limit "
                            f"{CFL_LIMIT:.2f}"))
+        if self.domain.kind == "pipe" and self.flow is not None:
+            for i, sp in enumerate(self.species):
+                cells = sp.diameter / d.dx
+                need = 1.0 + LIGHT_MARGIN / cells
+                ratio = sp.density / self.fluid.density
+                if ratio < need:
+                    errors.append((("species", i, "density"),
+                                   f"density ratio {ratio:.3g} is unstable in a sheared pipe flow "
+                                   f"at {cells:.3g} cells per diameter (needs >= {need:.3g}); "
+                                   f"use at least {LIGHT_MARGIN / max(ratio - 1.0, 1e-9):.3g} "
+                                   "cells per diameter or a heavier species"))
         if any(n < (2 if per else 4) for n, per in zip(d.grid, self.periodic, strict=True)):
             errors.append((("numerics",), f"grid {d.grid} has fewer than 4 cells across a "
                            "bounded direction (2 along a periodic one); refine dx or "

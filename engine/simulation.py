@@ -22,7 +22,7 @@ from .contacts import ContactState
 from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
 from .grid import Grid
-from .ibm import ContactSetup, ParticleModel
+from .ibm import ContactSetup, ParticleModel, pipe_solid_masks
 from .placement import random_positions, settle
 from .pressure import PoissonSolver
 from .rigid import ContactParams, Geometry, Particles
@@ -125,7 +125,8 @@ class Simulation:
         self.particle_model = ParticleModel(
             grid, self.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
             gravity=scene.gravity, n_markers=overrides, retraction=d.marker_retraction,
-            forcing_iterations=d.forcing_iterations, contacts=self.contacts)
+            forcing_iterations=d.forcing_iterations, contacts=self.contacts,
+            solid_masks=None if self.wall is None else pipe_solid_masks(self.wall))
 
     def _initial_flow(self) -> None:
         """The developed laminar profile (the paper's shock start), or rest without a flow."""

@@ -269,3 +269,83 @@ def test_checkpoint_state_round_trip() -> None:
     other.load_state(state)
     for key, value in other.state_arrays().items():
         np.testing.assert_array_equal(value, state[key])
+
+
+def _reaction_check(grid: Grid, model: ibm.ParticleModel, kept_masks: list[np.ndarray],
+                    centre: np.ndarray) -> None:
+    """One stage of a fixed sphere in a random field: the fluid momentum and angular momentum
+    (about the centre) added on the kept points equal the reaction zeta dt (30), (31) that the
+    sphere receives, to round-off; and part of the stencil weight was indeed dropped."""
+    rng = np.random.default_rng(3)
+    fields = [rng.normal(size=grid.padded) for _ in range(3)]
+    before = [f.copy() for f in fields]
+    zeta_dt = 0.01
+    model.stage(*fields, 0, zeta_dt)
+    assert model._kept.min() < 0.5  # the stencils of some markers leave the fluid
+    L = np.array(grid.lengths)
+    momentum, angular = np.zeros(3), np.zeros(3)
+    for c in range(3):
+        df = np.where(kept_masks[c], fields[c] - before[c], 0.0)[1:-1, 1:-1, 1:-1] * DX**3
+        momentum[c] = df.sum()
+        x = np.stack([xi[1:-1, 1:-1, 1:-1] for xi in _coords(grid, c)], axis=-1) - centre
+        periodic = np.array(grid.periodic)
+        x[..., periodic] -= (L * np.round(x / L))[..., periodic]
+        e = np.zeros(3)
+        e[c] = 1.0
+        angular += np.cross(x, e * df[..., None]).sum(axis=(0, 1, 2))
+    scale = np.abs(zeta_dt * model.marker_force * model.dV[:, None]).sum()
+    np.testing.assert_allclose(momentum, zeta_dt * model._ibm_force[0], rtol=0,
+                               atol=1e-12 * scale)
+    np.testing.assert_allclose(angular, zeta_dt * model._ibm_torque[0], rtol=0,
+                               atol=1e-12 * scale * 0.5)
+    # the full sum of the marker forces differs: the dropped part is not small here
+    full = zeta_dt * (model.marker_force * model.dV[:, None]).sum(axis=0)
+    assert np.abs(full - momentum).max() > 1e-3 * np.abs(full).max()
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_reaction_equals_fluid_momentum_near_box_walls(iterations: int) -> None:
+    """A sphere overlapping the bottom wall and touching a side wall of a box: the reaction
+    counts only the kernel weight that ``spread`` writes (interior points, not the wall faces of
+    the wall-normal components)."""
+    grid = Grid((20, 16, 16), DX, ("y-", "y+", "z-", "z+"))
+    centre = np.array([1.0, 0.45, 0.38])
+    particles = Particles.create([centre], radius=0.4, density=2500.0, fixed=True)
+    model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81],
+                              forcing_iterations=iterations)
+    kept = []
+    for c in range(3):
+        m = np.zeros(grid.padded, dtype=bool)
+        m[1:-1, 1:-1, 1:-1] = True
+        for a in (1, 2):  # walled axes: the wall faces of the wall-normal component
+            if c == a:
+                idx = [slice(None)] * 3
+                idx[a] = grid.shape[a]
+                m[tuple(idx)] = False
+        kept.append(m)
+    _reaction_check(grid, model, kept, centre)
+
+
+def test_reaction_equals_fluid_momentum_near_pipe_wall() -> None:
+    """A sphere pushed into the wall of a pipe (periodic box): the reaction counts only the
+    kernel weight on the fluid points, not on those inside the wall (erased by the wall forcing
+    of the next stage)."""
+    from engine.walls import PipeWall
+
+    grid = Grid((16, 24, 24), DX)
+    wall = PipeWall(grid, 2.2)
+    masks = ibm.pipe_solid_masks(wall)
+    centre = np.array([0.7, 1.2 + 1.1 - 0.3, 1.25])
+    particles = Particles.create([centre], radius=0.4, density=2500.0, fixed=True)
+    model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81],
+                              solid_masks=masks)
+    kept = [np.broadcast_to(~s[None, :, :], grid.padded) for s in masks]
+    _reaction_check(grid, model, kept, centre)
+
+
+def test_solid_mask_shape_is_checked() -> None:
+    grid = Grid((8, 8, 8), DX)
+    particles = Particles.create([[0.4, 0.4, 0.4]], radius=0.2, density=2500.0)
+    with pytest.raises(ValueError, match="solid_masks"):
+        ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
+                          solid_masks=[np.zeros((8, 8), dtype=bool)] * 3)

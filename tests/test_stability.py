@@ -48,14 +48,20 @@ def test_coarse_grids(scenes_dir, cells):
     run_soundly(scene, 30)
 
 
-@pytest.mark.parametrize("density", [1060.0, 7000.0])
-def test_shields_number_range(scenes_dir, density):
-    """theta from 0.5 (rho_p = 1060) to 0.005 (rho_p = 7000) at Re_b = 920."""
-    scene = Scene.from_file(scenes_dir / "case1.toml",
-                            CASE1_COARSE + [f"species.0.density={density}"])
-    theta = scene.derived().shields["large"]
-    assert 0.004 < theta < 0.6
+@pytest.mark.parametrize("density,nu,theta", [(1420.0, 7e-6, 0.5), (7000.0, 1e-6, 0.005)])
+def test_shields_number_range(scenes_dir, density, nu, theta):
+    """theta = 0.5 (rho_p / rho_f = 1.42, Re_b = 131) and 0.005 (7.0, Re_b = 920)."""
+    scene = Scene.from_file(scenes_dir / "case1.toml", CASE1_COARSE + [
+        f"species.0.density={density}", f"fluid.kinematic_viscosity={nu}"])
+    assert scene.derived().shields["large"] == pytest.approx(theta, rel=0.02)
     run_soundly(scene, 40)
+
+
+def test_light_spheres_in_a_coarse_pipe_flow_are_refused(scenes_dir):
+    with pytest.raises(ValidationError) as info:
+        Scene.from_file(scenes_dir / "case1.toml", CASE1_COARSE + ["species.0.density=1060"])
+    msg = " ".join(format_errors(info.value))
+    assert "species.0.density" in msg and "unstable" in msg and "cells per diameter" in msg
 
 
 def test_reynolds_2000(scenes_dir):
