@@ -45,7 +45,7 @@ def averaged(store: Path, average_from: float, u_b: float, d: float) -> dict[str
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--cells", type=float, default=6.0)
+    ap.add_argument("--cells", type=float, default=8.0)
     ap.add_argument("--t-star", type=float, default=50.0)
     ap.add_argument("--average-from", type=float, default=20.0)
     ap.add_argument("--dt-factor", type=float, default=1.0,

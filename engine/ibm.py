@@ -384,8 +384,8 @@ def _mask_share(solid: NDArray[np.bool_], y: float, z: float, dx: float, org: ND
 @njit(parallel=True, cache=True)
 def kept_shares(X: NDArray[np.float64], dx: float, shape: NDArray[np.int64],
                 origin: NDArray[np.float64], periodic: NDArray[np.int8],
-                solid: NDArray[np.bool_], use_solid: int, kept: NDArray[np.float64],
-                kept_moment: NDArray[np.float64]) -> None:
+                solid: NDArray[np.bool_], near: NDArray[np.bool_], use_solid: int,
+                kept: NDArray[np.float64], kept_moment: NDArray[np.float64]) -> None:
     """Share of each marker's force that ``spread`` gives to fluid points that keep it, per
     component c: kept[ml, c] = sum_ijk w_ijk over the kept points of the stencil of X_l (w_ijk
     = delta_h(x_c[ijk] - X_l) dx^3, the weights of ``spread``), and its first moment
@@ -393,14 +393,23 @@ def kept_shares(X: NDArray[np.float64], dx: float, shape: NDArray[np.int64],
     boundary). Kept: the points ``spread`` writes (interior, not the wall face of the
     wall-normal component of a walled axis) that are not ``solid[c]`` ((ny + 2, nz + 2) padded
     cross-section mask, x-invariant, used when ``use_solid``: the points inside a pipe wall, whose
-    forcing the next wall forcing erases). So the fluid receives the momentum
-    F_lc dV_l kept[ml, c] and, about a point x_c, the angular momentum
-    ((X_l - x_c) kept[ml, c] + kept_moment[ml, c]) x e_c F_lc dV_l: ``marker_moments`` uses these
-    for the reaction. Where nothing is dropped (periodic axes, fully fluid stencil), kept = 1 and
-    kept_moment = 0 exactly. ``shape`` = (nx, ny, nz)."""
+    forcing the next wall forcing erases; ``near``, (ny + 2, nz + 2): True where a solid point of
+    any component lies within two indices in j and k, wrapped, looked up at the marker's cell, so
+    that the markers far from the wall skip the mask). So the
+    fluid receives the momentum F_lc dV_l kept[ml, c] and, about a point x_c, the angular
+    momentum ((X_l - x_c) kept[ml, c] + kept_moment[ml, c]) x e_c F_lc dV_l: ``marker_moments``
+    uses these for the reaction. Where nothing is dropped (periodic axes, fully fluid stencil),
+    kept = 1 and kept_moment = 0 exactly. ``shape`` = (nx, ny, nz)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     for ml in prange(X.shape[0]):
         x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        check = False
+        if use_solid:
+            # the marker's cell; every stencil point of every component is within 2 indices
+            jp, kp = int(math.floor(y / dx)) + 1, int(math.floor(z / dx)) + 1
+            jp = (jp - 1) % ny + 1 if periodic[1] else min(max(jp, 1), ny)
+            kp = (kp - 1) % nz + 1 if periodic[2] else min(max(kp, 1), nz)
+            check = near[jp, kp]
         for c in range(3):
             org = origin[c]
             hx, hy, hz = (_last(nx, org[0], periodic[0]), _last(ny, org[1], periodic[1]),
@@ -409,7 +418,7 @@ def kept_shares(X: NDArray[np.float64], dx: float, shape: NDArray[np.int64],
             B, B1 = _axis_share(y, dx, org[1], ny, periodic[1], hy)
             C, C1 = _axis_share(z, dx, org[2], nz, periodic[2], hz)
             S, Sy, Sz = B * C, B1 * C, B * C1
-            if use_solid:
+            if check:
                 mS, mSy, mSz, hit = _mask_share(solid[c], y, z, dx, org, ny, nz, periodic, hy, hz)
                 if hit:
                     S, Sy, Sz = mS, mSy, mSz
@@ -691,6 +700,7 @@ class ParticleModel:
         self._shape = np.array(grid.shape, dtype=np.int64)
         if solid_masks is None:
             self._solid = np.zeros((3, 1, 1), dtype=np.bool_)
+            self._near = np.zeros((1, 1), dtype=np.bool_)
             self._use_solid = 0
         else:
             cross = (grid.shape[1] + 2, grid.shape[2] + 2)
@@ -698,6 +708,12 @@ class ParticleModel:
             if len(masks) != 3 or any(s.shape != cross for s in masks):
                 raise ValueError(f"solid_masks: three bool arrays of shape {cross} expected")
             self._solid = np.ascontiguousarray(np.stack(masks))
+            inner = self._solid[:, 1:-1, 1:-1].any(axis=0)
+            near = np.zeros(cross, dtype=np.bool_)
+            for dj in range(-2, 3):
+                for dk in range(-2, 3):
+                    near[1:-1, 1:-1] |= np.roll(inner, (dj, dk), axis=(0, 1))
+            self._near = near
             self._use_solid = 1
         self._axis, n_slabs = slab_layout(grid.shape, grid.periodic)
         self._order = np.empty(m, dtype=np.int64)
@@ -745,7 +761,7 @@ class ParticleModel:
                         int(self.periodic[self._axis]), self._slab_start.size - 1, self._order,
                         self._slab_start)
         kept_shares(self.X, self.dx, self._shape, self.origin, self.periodic, self._solid,
-                    self._use_solid, self._kept, self._kept_moment)
+                    self._near, self._use_solid, self._kept, self._kept_moment)
         self.marker_force[:] = 0.0
         for _ in range(self.forcing_iterations):
             interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)

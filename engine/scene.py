@@ -37,6 +37,10 @@ CFL_LIMIT = math.sqrt(3.0)
 """Advective limit of low-storage RK3 with central differences: dt sum_i |u_i| / dx <= sqrt(3)."""
 VISCOUS_LIMIT = 1.65 / 12.0
 """Viscous limit of RK3 on the 7-point Laplacian: nu dt / dx^2 <= 1.65 / 12 (as CaNS)."""
+MIN_CELLS_PER_DIAMETER = 4.0
+"""The smallest sphere the IBM resolves: its diameter must exceed the 3-cell support of the
+regularised delta. (Measured: paper case 3 at 6 cells per large diameter, i.e. 3 per small one,
+runs away at t* = 9-11 with either time step; at 8 and 4 cells it does not.)"""
 LIGHT_MARGIN = 2.5
 """Sheared pipe flow with the explicit IBM coupling is unstable for spheres barely heavier than
 the fluid on coarse grids (measured, case 1 at Re_b = 920 with collisions off: rho_p / rho_f =
@@ -345,6 +349,15 @@ class Scene(Model):
             errors.append((("numerics", "cfl"),
                            f"cfl {self.numerics.cfl} is above the RK3 stability limit "
                            f"{CFL_LIMIT:.2f}"))
+        d_max = max((sp.diameter for sp in self.species), default=0.0)
+        for i, sp in enumerate(self.species):
+            if sp.diameter / d.dx < MIN_CELLS_PER_DIAMETER:
+                dx_max = sp.diameter / MIN_CELLS_PER_DIAMETER
+                errors.append((("species", i, "diameter"),
+                               f"species {sp.name!r} spans {sp.diameter / d.dx:.3g} cells per "
+                               f"diameter, fewer than the {MIN_CELLS_PER_DIAMETER:g} the IBM "
+                               f"needs; refine to dx <= {dx_max:.3e} m (cells_per_diameter >= "
+                               f"{d_max / dx_max:.3g})"))
         if self.domain.kind == "pipe" and self.flow is not None:
             for i, sp in enumerate(self.species):
                 cells = sp.diameter / d.dx

@@ -349,3 +349,39 @@ def test_solid_mask_shape_is_checked() -> None:
     with pytest.raises(ValueError, match="solid_masks"):
         ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
                           solid_masks=[np.zeros((8, 8), dtype=bool)] * 3)
+
+
+def test_kept_shares_match_spreading_on_pipe_fluid_points() -> None:
+    """Markers scattered over the whole cross-section of a pipe (inside, across and beyond the
+    wall): for each component, sum_l F_lc dV_l kept_lc and the first moments equal the force
+    and its moment that ``spread`` puts on the fluid points (the cheap pre-check that skips the
+    mask far from the wall misses no stencil)."""
+    from engine.walls import PipeWall
+
+    grid = Grid((8, 20, 20), DX)
+    wall = PipeWall(grid, 1.7)
+    particles = Particles.create([[0.4, 1.0, 1.0]], radius=0.2, density=2500.0)
+    model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
+                              solid_masks=ibm.pipe_solid_masks(wall))
+    rng = np.random.default_rng(11)
+    # the pipe (radius 0.85 about (1, 1)) fills y, z in [0.15, 1.85]: markers from inside to
+    # well beyond the wall, whose stencils stay clear of the periodic seam in y and z
+    X = rng.uniform([0.0, 0.16, 0.16], [0.8, 1.84, 1.84], size=(4000, 3))
+    F = rng.normal(size=X.shape)
+    dV = np.full(len(X), DX**3)
+    kept, moment = np.empty((len(X), 3)), np.empty((len(X), 3, 3))
+    ibm.kept_shares(X, DX, model._shape, model.origin, model.periodic, model._solid,
+                    model._near, 1, kept, moment)
+    assert kept.min() < 0.01 and kept.max() == 1.0
+    fields = _spread(grid, X, F, dV)
+    for c, f in enumerate(fields):
+        fluid = ~model._solid[c][None, 1:-1, 1:-1]
+        df = np.where(fluid, f[1:-1, 1:-1, 1:-1], 0.0) * DX**3
+        np.testing.assert_allclose(df.sum(), (F[:, c] * dV * kept[:, c]).sum(), rtol=1e-12)
+        # first moments along y and z (x is periodic and wraps: its moment is zero exactly)
+        np.testing.assert_array_equal(moment[:, c, 0], 0.0)
+        for a in (1, 2):
+            xa = _coords(grid, c)[a][1:-1, 1:-1, 1:-1]
+            got = (df * xa).sum()
+            want = (F[:, c] * dV * (X[:, a] * kept[:, c] + moment[:, c, a])).sum()
+            np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)

@@ -18,8 +18,9 @@ import zarr
 from engine import Cancelled, Scene, run
 from engine.stats import ParticleStatistics, bed_height
 
-COARSE = ["numerics.cells_per_diameter=6", "run.steps=150", "run.output_interval=2e-3",
-          "run.average_from_t_star=0.0"]
+COARSE = ["run.steps=150", "run.output_interval=2e-3", "run.average_from_t_star=0.0"]
+CELLS = {"case1": 6, "case2": 6, "case3": 8}
+"""Coarse grids: case 3's small spheres need 4 cells (8 per large diameter)."""
 
 
 def open_group(store: Path, group: str | None = None) -> xr.Dataset:
@@ -28,7 +29,8 @@ def open_group(store: Path, group: str | None = None) -> xr.Dataset:
 
 @pytest.mark.parametrize("case", ["case1", "case2", "case3"])
 def test_paper_case_runs_and_store_follows_the_contract(scenes_dir, tmp_path, case):
-    scene = Scene.from_file(scenes_dir / f"{case}.toml", COARSE)
+    scene = Scene.from_file(scenes_dir / f"{case}.toml",
+                            COARSE + [f"numerics.cells_per_diameter={CELLS[case]}"])
     out = tmp_path / f"{case}.zarr"
     summary = run(scene, out)
     assert summary["steps"] == 150
@@ -58,7 +60,8 @@ def test_paper_case_runs_and_store_follows_the_contract(scenes_dir, tmp_path, ca
     assert np.abs(q / target - 1.0).max() < 1e-10
     stats = open_group(out, "stats")
     assert stats["concentration"].dims == ("species", "y", "z")
-    assert stats["concentration"].shape == (len(scene.species), 36, 36)
+    n_yz = scene.derived().grid[1]
+    assert stats["concentration"].shape == (len(scene.species), n_yz, n_yz)
     assert stats["streamwise_velocity"].dims == ("species", "y", "z")
     pos = particles["position"].values[-1]
     r = np.hypot(pos[:, 1] - 3e-3, pos[:, 2] - 3e-3) + particles["diameter"].values / 2
@@ -109,7 +112,8 @@ def read_all(store: Path) -> dict[str, np.ndarray]:
 
 def small_case(scenes_dir: Path, steps: int = 40) -> Scene:
     return Scene.from_file(scenes_dir / "case3.toml", [
-        "numerics.cells_per_diameter=5", f"run.steps={steps}", "run.output_interval=1e-3",
+        "numerics.cells_per_diameter=8", "domain.length=1e-2", f"run.steps={steps}",
+        "run.output_interval=1e-3",
         "run.field_interval=2e-3", "run.average_from_t_star=0.0"])
 
 

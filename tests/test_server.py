@@ -51,7 +51,7 @@ def tiny_scene(steps: int = 200, name: str = "tiny", **flow: float) -> dict[str,
         "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
         "domain": {"kind": "periodic", "size": [1.0e-3, 1.0e-3, 1.0e-3]},
         "flow": {"bulk_velocity": 0.01, **flow},
-        "species": [{"name": "grain", "diameter": 3.75e-4, "density": 2500.0}],
+        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
         "particles": [
             {"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
             {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]},

@@ -43,9 +43,15 @@ def run_soundly(scene: Scene, steps: int) -> Simulation:
 
 @pytest.mark.parametrize("cells", [4, 6])
 def test_coarse_grids(scenes_dir, cells):
-    scene = Scene.from_file(scenes_dir / "case3.toml",
+    """4 and 6 cells per diameter: case 1 runs; case 3 (small spheres of 2 and 3 cells) is
+    refused, naming the species and the resolution it needs."""
+    scene = Scene.from_file(scenes_dir / "case1.toml",
                             [f"numerics.cells_per_diameter={cells}", "run.steps=30"])
     run_soundly(scene, 30)
+    with pytest.raises(ValidationError) as info:
+        Scene.from_file(scenes_dir / "case3.toml", [f"numerics.cells_per_diameter={cells}"])
+    msg = " ".join(format_errors(info.value))
+    assert "species.1.diameter" in msg and "cells_per_diameter >= 8" in msg
 
 
 @pytest.mark.parametrize("density,nu,theta", [(1420.0, 7e-6, 0.5), (7000.0, 1e-6, 0.005)])

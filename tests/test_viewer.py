@@ -530,7 +530,7 @@ def test_real_run_in_browser(browser: Any, tmp_path: Path) -> None:
 
     scenes = ROOT.parent / "shared" / "scenes"
     data = tomllib.loads((scenes / "case3.toml").read_text())
-    data["numerics"]["cells_per_diameter"] = 6
+    data["numerics"]["cells_per_diameter"] = 8
     data["run"] = {"steps": 4, "output_interval": data["numerics"]["dt"], "seed": 1}
     out = tmp_path / "case3.zarr"
     run(Scene.model_validate(data), out)
