@@ -54,6 +54,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "runs")
     ap.add_argument("--cases", default="case1,case2,case3",
                     help="the cases to run now (the others are read from their stores)")
+    ap.add_argument("--partial", action="store_true",
+                    help="also report stores still running (averages up to their last frame)")
     args = ap.parse_args()
     to_run = set(args.cases.split(",")) if args.cases else set()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -76,14 +78,18 @@ def main() -> None:
         if case in to_run or args.cases == "":
             plot_store(store, img)
         attrs = dict(zarr.open_group(str(store), mode="r").attrs)
-        if attrs.get("status") != "finished":
-            print(f"{case}: {store} is not finished ({attrs.get('status')}); skipped")
+        status = attrs.get("status")
+        if status != "finished" and not (args.partial and status == "running"):
+            print(f"{case}: {store} is not finished ({status}); skipped")
             continue
-        summary = attrs["summary"]
-        walls[case] = summary["wall_s"]
+        summary = attrs.get("summary", {})
+        reached = float(zarr.open_group(str(store), mode="r")["time"][-1])
+        walls[case] = summary.get("wall_s", float("nan"))
         results[case] = averaged(store, args.average_from, scene.flow.bulk_velocity,
                                  scene.domain.diameter)
         results[case]["summary"] = summary
+        results[case]["t_star_reached"] = reached * scene.flow.bulk_velocity / scene.domain.diameter
+        results[case]["status"] = status
         print(case, json.dumps(results[case], default=str))
 
     if len(results) < 3:
@@ -113,9 +119,9 @@ def main() -> None:
              f"{args.t_star:g} (the paper: 300), averages over t* >= {args.average_from:g} "
              "(the paper: 200 D/U_b after development). Shields numbers tau_w / ((rho_p - rho_f) "
              "g d) with the laminar tau_w = 8 mu U_b / D.", "",
-             "| case | theta | wall time (s) | mean u_p / U_b (large) | mean u_p / U_b (small) "
-             "| bed height (mm) | -dp/dx (Pa/m) | -dp/dx / laminar |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| case | theta | t* reached | wall time (s) | mean u_p / U_b (large) "
+             "| mean u_p / U_b (small) | bed height (mm) | -dp/dx (Pa/m) | -dp/dx / laminar |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for case, c in results.items():
         sc = scenes[case]
         u_b = sc.flow.bulk_velocity
@@ -123,7 +129,8 @@ def main() -> None:
         theta = ", ".join(f"{v:.3f}" for v in sc.derived().shields.values())
         small = c.get("mean_velocity_small")
         lines.append(
-            f"| {case} | {theta} | {walls[case]:.0f} | {c['mean_velocity_large'] / u_b:.3f} | "
+            f"| {case} | {theta} | {c['t_star_reached']:.1f} ({c['status']}) | {walls[case]:.0f} "
+            f"| {c['mean_velocity_large'] / u_b:.3f} | "
             f"{'' if small is None else f'{small / u_b:.3f}'} | {c['bed_height'] * 1e3:.2f} | "
             f"{-c['pressure_gradient']:.1f} | {-c['pressure_gradient'] / lam:.2f} |")
     lines += ["", "## The paper's findings", "", "| finding | holds | measured |",
