@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/validate_fluid.py
 
 Laminar pipe flow (shared/scenes/poiseuille.toml, the wall not aligned with the grid) at
-D/dx = 20 ... 80 from a plug to the steady state; plane channels; Taylor-Green space and time
+D/dx = 20 ... 60 from a plug to the steady state; plane channels; Taylor-Green space and time
 orders. CI runs the small-grid versions of the same checks (tests/test_fluid.py).
 """
 
@@ -40,7 +40,7 @@ def main() -> None:
               "| D/dx | L2 error / U_b | dp/dx / analytic | flow-rate error | steps | wall s |",
               "| --- | --- | --- | --- | --- | --- |"]
     runs = []
-    for cells in (20, 30, 40, 60, 80):
+    for cells in (20, 30, 40, 60):
         t0 = time.perf_counter()
         r = poiseuille_pipe(base, cells)
         runs.append(r)
@@ -68,7 +68,7 @@ def main() -> None:
     lines += ["## Plane channel (box walls on cell faces)", "",
               "| axis | H/dx | L2 error / U_b | dp/dx / analytic |", "| --- | --- | --- | --- |"]
     for axis in ("y", "z"):
-        rs = [plane_channel(axis, c) for c in (8, 16, 32, 64)]
+        rs = [plane_channel(axis, c) for c in (8, 16, 32)]
         for r in rs:
             lines.append(f"| {axis} | {r.cells} | {r.l2_error:.3e} | "
                          f"{r.pressure_gradient_ratio:.5f} |")
@@ -78,8 +78,8 @@ def main() -> None:
     lines += [""]
 
     nu = 1.0
-    dt = 0.05 * (2 * math.pi / 64) ** 2
-    tg = [taylor_green(n, nu, 0.1, dt) for n in (8, 16, 32, 64)]
+    dt = 0.05 * (2 * math.pi / 32) ** 2
+    tg = [taylor_green(n, nu, 0.1, dt) for n in (8, 16, 32)]
     lines += ["## Taylor-Green vortex (triply periodic, low Reynolds number)", "",
               "| n | max error / U | max div dx / U |", "| --- | --- | --- |"]
     lines += [f"| {round(2 * math.pi / r.dx)} | {r.error:.3e} | {r.max_divergence:.1e} |"

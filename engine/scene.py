@@ -299,6 +299,16 @@ class Scene(Model):
                     errors.append((("species", i, "count"),
                                    f"count {s.count} disagrees with volume_fraction "
                                    f"{s.volume_fraction} (= {implied:.1f} particles); give one"))
+        n_total = sum(self._random_counts()) + len(self.particles)
+        if self.species and n_total > 1 and self.collisions.enabled:
+            d_max = max(s.diameter for s in self.species)
+            for a, ax in enumerate("xyz"):
+                if self.periodic[a] and self.size[a] < 2.25 * d_max:
+                    errors.append((("domain", "size") if self.domain.kind != "pipe"
+                                   else ("domain", "length"),
+                                   f"the periodic length along {ax} ({self.size[a]:.3e} m) must "
+                                   f"be at least 2.25 largest diameters ({2.25 * d_max:.3e} m) "
+                                   "for the contact search to see each pair once"))
         total = sum(self._random_counts()[i] * _sphere_volume(s.diameter)
                     for i, s in enumerate(self.species)) / self.domain.fluid_volume
         if total > RANDOM_CLOSE_PACKING:

@@ -139,6 +139,10 @@ def test_other_cross_field_rules():
     assert any(e.startswith("flow.bulk_velocity:") for e in errors_of(flow_x_walls))
     narrow = with_change(PIPE, "domain.box_width", 4e-3)
     assert any(e.startswith("domain.box_width:") for e in errors_of(narrow))
+    short = with_change(with_change(BOX, "domain.size", [2e-3, 1e-2, 1e-2]), "particles",
+                        [{"species": "a", "position": [1e-3, 3e-3, 5e-3]},
+                         {"species": "a", "position": [1e-3, 6e-3, 5e-3]}])
+    assert any(e.startswith("domain.size:") and "2.25" in e for e in errors_of(short))
     one_wall = with_change(BOX, "domain.walls", ["z-"])
     assert any(e.startswith("domain.walls:") for e in errors_of(one_wall))
     count = with_change(PIPE, "species.0.count", 10)
