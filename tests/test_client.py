@@ -69,7 +69,8 @@ def test_submit_wait_result_open_cancel(
     particles = job.open(group="particles")
     assert particles["position"].shape[1:] == (2, 3)
     series = job.open(group="series")
-    np.testing.assert_allclose(series["flow_rate"].values[-1], 0.01 * 1e-6, rtol=1e-6)
+    area = tiny_scene()["domain"]["size"][1] * tiny_scene()["domain"]["size"][2]
+    np.testing.assert_allclose(series["flow_rate"].values[-1], 0.01 * area, rtol=1e-6)
 
     path = tmp_path / "scene.toml"
     path.write_text(TOML_SCENE)
@@ -113,7 +114,8 @@ def test_sweep_runs_a_batch_of_three(server: ServerProcess):
     assert [p.params for p in points] == [{"flow.bulk_velocity": u} for u in velocities]
     assert all(p.error is None and p.result is not None for p in points)
     flow_rates = [p.result["mean"]["flow_rate"] for p in points]
-    np.testing.assert_allclose(flow_rates, np.array(velocities) * 1e-6, rtol=1e-6)
+    area = tiny_scene()["domain"]["size"][1] * tiny_scene()["domain"]["size"][2]
+    np.testing.assert_allclose(flow_rates, np.array(velocities) * area, rtol=1e-6)
 
 
 def test_connection_errors_are_retried(tmp_path: Path):
