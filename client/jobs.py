@@ -37,7 +37,8 @@ def _scene_dict(scene: SceneLike) -> dict[str, Any]:
 
 
 def _with(data: dict[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
-    """A copy of ``data`` with ``key.path`` values set (integer parts index lists)."""
+    """A copy of ``data`` with ``key.path`` values set (integer parts index lists); the same rule
+    as ``engine.scene.set_values``, kept here so that the client does not import the engine."""
     out = copy.deepcopy(data)
     for key, value in params.items():
         *parents, last = key.split(".")

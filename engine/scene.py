@@ -635,32 +635,34 @@ def _fail(loc: tuple[Any, ...], msg: str) -> None:
         "Scene", [dict(type=PydanticCustomError("scene", msg), loc=loc, input=None)])
 
 
-def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``key.path=value`` overrides (value parsed as TOML, else taken as a string).
-
-    Integer path segments index lists (``species.0.diameter=2e-3``). Returns a new dict.
-    """
+def set_values(data: dict[str, Any], values: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``data`` with ``key.path`` entries set; integer parts index lists
+    (``species.0.diameter``)."""
     out = json.loads(json.dumps(data))
+    for key, value in values.items():
+        *parents, last = key.strip().split(".")
+        node: Any = out
+        for part in parents:
+            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+        if isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return out
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``key.path=value`` overrides (value parsed as TOML, else taken as a string)."""
+    values: dict[str, Any] = {}
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key.strip():
             raise ValueError(f"override {item!r} is not of the form key.path=value")
         try:
-            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+            values[key.strip()] = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:
-            value = raw.strip()
-        parts = key.strip().split(".")
-        node: Any = out
-        for part in parts[:-1]:
-            if isinstance(node, list):
-                node = node[int(part)]
-            else:
-                node = node.setdefault(part, {})
-        if isinstance(node, list):
-            node[int(parts[-1])] = value
-        else:
-            node[parts[-1]] = value
-    return out
+            values[key.strip()] = raw.strip()
+    return set_values(data, values)
 
 
 def format_errors(exc: ValidationError) -> list[str]:

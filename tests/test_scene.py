@@ -9,7 +9,7 @@ import sys
 import pytest
 from pydantic import ValidationError
 
-from engine.scene import PRESETS, Scene, apply_overrides, format_errors
+from engine.scene import PRESETS, Scene, apply_overrides, format_errors, set_values
 
 PIPE = {
     "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
@@ -36,16 +36,7 @@ def errors_of(data: dict) -> list[str]:
 
 
 def with_change(base: dict, path: str, value) -> dict:
-    out = json.loads(json.dumps(base))
-    *parents, last = path.split(".")
-    node = out
-    for part in parents:
-        node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-    if isinstance(node, list):
-        node[int(last)] = value
-    else:
-        node[last] = value
-    return out
+    return set_values(base, {path: value})
 
 
 def test_contract_scenes_validate(scenes_dir):
