@@ -261,6 +261,9 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
         checkpoint()
         store.set_attrs(status="interrupted")
         raise
+    if progress is not None:  # also when a resumed run had nothing left to do
+        now = time.monotonic()
+        progress(_progress(sim, now - start, sim.step_count - step0, wall_before + now - start))
     checkpoint()
     summary = recorder.summary()
     summary["wall_s"] = wall_before + time.monotonic() - start
