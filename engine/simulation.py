@@ -62,6 +62,8 @@ class Simulation:
         self._previous: dict[str, np.ndarray] | None = None
         self._previous_clock = (0.0, 0)
         self._gx_step = 0.0
+        self._speed: float | None = None
+        """max(|u|+|v|+|w|) of the fields as the last guard saw them (None: not known)."""
         self._initial_flow()
 
     # ---- set-up ------------------------------------------------------------------------
@@ -160,7 +162,7 @@ class Simulation:
         dt = d.dt
         if self.scene.numerics.dt is None:
             cfl = self.scene.numerics.cfl or self.scene.numerics.preset.cfl
-            speed = max_speed(self.u, self.v, self.w)
+            speed = self._speed if self._speed is not None else max_speed(self.u, self.v, self.w)
             if self.particles is not None and len(self.particles):
                 speed = max(speed, float(np.abs(self.particles.velocity).sum(axis=1).max()))
             if speed > 0.0:
@@ -212,7 +214,7 @@ class Simulation:
         return now
 
     def _guard(self) -> None:
-        speed = max_speed(self.u, self.v, self.w)
+        speed = self._speed = max_speed(self.u, self.v, self.w)  # reused by the next time_step
         limit = 1e3 * self._speed_ref
         bad = None
         if not math.isfinite(speed):
@@ -242,6 +244,7 @@ class Simulation:
         self._previous_clock = (self.t, self.step_count)
 
     def _restore_previous(self) -> None:
+        self._speed = None
         for k, v in self._kinematics().items():
             np.copyto(v, self._previous[k])
         self.t, self.step_count = self._previous_clock
@@ -304,6 +307,7 @@ class Simulation:
         return state
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
+        self._speed = None
         for name in ("u", "v", "w", "p"):
             getattr(self, name)[...] = state[name]
         self.t, self.dt, gx, self._gx_step = (float(x) for x in state["clock"])
