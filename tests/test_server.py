@@ -367,17 +367,22 @@ def test_server_restart_mid_job(tmp_path: Path):
     """A graceful restart (SIGTERM) and a crash (SIGKILL) of the server: the job finishes."""
     srv = ServerProcess(tmp_path / "data", workers=1).start()
     with srv.http() as http:
-        job_id = submit(http, tiny_scene(steps=600, name="restarted"))
+        job_id = submit(http, tiny_scene(steps=1500, name="restarted"))
         store = srv.store(job_id)
-        wait_for(http, job_id, lambda i: i["progress"] >= 15 and has_checkpoint(store))
+        wait_for(http, job_id, lambda i: i["progress"] >= 10 and has_checkpoint(store))
         assert srv.stop(signal.SIGTERM) in (0, -signal.SIGTERM)  # uvicorn re-raises it
     assert srv.db(job_id)["status"] == "accepted"  # handed back to the queue, checkpointed
 
     srv.start()
     with srv.http() as http:
         progress = wait_for(http, job_id, lambda i: i["status"] == "running")["progress"]
-        assert progress >= 15, "the job started over instead of resuming"
-        wait_for(http, job_id, lambda i: i["progress"] >= 60)
+        assert progress >= 10, "the job started over instead of resuming"
+
+        def running_further(info: dict[str, Any]) -> bool:
+            assert info["status"] == "running", "the job ended before the crash could be tested"
+            return info["progress"] >= progress + 10 and srv.db(job_id)["worker_pid"] is not None
+
+        wait_for(http, job_id, running_further)
         orphan = srv.db(job_id)["worker_pid"]
         srv.stop(signal.SIGKILL)
     # The orphaned worker notices that its server is gone and leaves with a checkpoint.
@@ -390,7 +395,7 @@ def test_server_restart_mid_job(tmp_path: Path):
     with srv.http() as http:
         info = wait_for(http, job_id, finished)
         assert info["status"] == "successful", info["message"]
-        assert info["step"] == 600 and info["restarts"] == 0
+        assert info["step"] == 1500 and info["restarts"] == 0
     srv.stop()
     frames = final_data(store)["time"]
     assert np.all(np.diff(frames) > 0), "frames repeat after a resume"
