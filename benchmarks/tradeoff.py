@@ -1,24 +1,39 @@
 """The speed-accuracy trade, measured: writes docs/tradeoff.md and docs/img/tradeoff_pareto.png.
 
-    .venv/bin/python benchmarks/tradeoff.py [--window 1.0] [--quick]
+    NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py [--jobs 2] [--window 1.0]
 
 For every fidelity preset (draft, standard, paper) it runs the reference problems and records the
-error and the cost (wall time on this machine, peak memory of the fields):
-- laminar pipe flow (Poiseuille; D = 5 large diameters, so D/dx = 5 x cells per diameter);
+error and the cost (wall time of the run, peak memory of its process, cells and steps):
+- laminar pipe flow (Poiseuille; D = 5 large diameters, so D/dx = 5 x cells per diameter):
+  L2 error of the profile and error of the mean pressure gradient against the exact solution;
 - the Stokes array of Zick & Homsy (phi = 0.064, K = 2.810);
-- a short window of paper case 3 (t* in [0, --window]): mean streamwise velocity per species and
-  bed height, with the `paper` preset as the reference.
-Then single knobs around the `draft` preset: cells per diameter, particle sub-steps, time step
-(CFL), forcing iterations and markers. Every number comes from a run.
+- a settling sphere: ten Cate et al. (2002) case E4, the peak settling speed against their
+  terminal velocity u_inf = 0.128 m/s (benchmarks/validate_settling.py);
+- the bouncing sphere: the St = 27 scene in its short box (benchmarks/validate_bounce.py),
+  e / e_dry against the experiments' fit exp(-35 / St) and against the `paper` preset;
+- a window of paper case 3 (t* in [0, --window]): mean streamwise velocity per species and bed
+  height over the second half of the window, against the `paper` preset from the same seeded
+  placement.
+Then single knobs around `draft`: cells per diameter, forcing iterations and markers (Stokes K),
+particle sub-steps (bouncing sphere at St ~ 500, where the contact is fastest), time step (the
+CFL number: settling sphere and case-3 window). Last, the stability checks of
+tests/test_stability.py at a larger size (``engine.extremes`` at 8 cells per diameter).
+
+Every measurement runs in a fresh process (``--jobs`` at a time) and is kept as JSON under
+``--cache``; a second call only reports, unless ``--rerun``. Every number comes from a run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import multiprocessing
 import resource
+import sys
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,134 +41,342 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import validate_bounce  # noqa: E402
+import validate_settling  # noqa: E402
+
+from engine import extremes  # noqa: E402
 from engine.reference import ZICK_HOMSY_K, poiseuille_pipe, stokes_array_drag  # noqa: E402
 from engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402
 from engine.simulation import Simulation  # noqa: E402
+from engine.stats import ParticleStatistics  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT.parent / "shared" / "scenes"
+K_REF = ZICK_HOMSY_K[0.064]
+SETTLING_CASE = "E4"
+BOUNCE_NU = {"St 27": 1.036e-4, "St 500": 1.0e-5}
+"""Viscosities of the bounce cases (m2/s): the scene's own, and the fastest contact."""
 
 
-def timed(fn, *args, **kwargs) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
+def fidelity(name: str) -> list[str]:
+    return [f'numerics.fidelity="{name}"']
 
 
-def case3_window(overrides: list[str], window: float) -> dict[str, float]:
+# ---- the measurements (each returns a flat dict of numbers) -----------------------------------
+def pipe(preset: str) -> dict[str, Any]:
+    cpd = PRESETS[preset].cells_per_diameter
+    r = poiseuille_pipe(Scene.from_file(SCENES / "poiseuille.toml"), 5 * cpd)
+    return {"error": r.l2_error, "dpdx_error": abs(r.pressure_gradient_ratio - 1.0),
+            "steps": r.steps}
+
+
+def stokes(cells: float, overrides: list[str]) -> dict[str, Any]:
+    r = stokes_array_drag(Scene.from_file(SCENES / "stokes_array.toml"), cells, overrides)
+    return {"K": r.drag_coefficient, "error": abs(r.drag_coefficient / K_REF - 1.0),
+            "steps": r.steps}
+
+
+def settling(numerics: dict[str, Any]) -> dict[str, Any]:
+    r = validate_settling.run(SETTLING_CASE, numerics, t_max=2.0)
+    u_inf = validate_settling.CASES[SETTLING_CASE][2]
+    top = float(-np.min(r["w"]))
+    return {"u_max": top, "error": abs(top / u_inf - 1.0), "steps": r["steps"],
+            "cells": int(np.prod(r["grid"]))}
+
+
+def bounce(nu: float, cells: float, overrides: list[str], cache: Path) -> dict[str, Any]:
+    """The short-box bounce of validate_bounce.py, from the St = 27 scene without its own
+    numerics (so that the preset, then ``overrides``, decide them)."""
+    data = tomllib.loads((SCENES / "bounce_st27.toml").read_text())
+    data["numerics"] = {}
+    base = cache / "bounce_base.json"
+    base.write_text(json.dumps(data))
+    ov = validate_bounce.case_overrides(base, nu, cells, "short", 6.0, 3.0, overrides)
+    r = validate_bounce.run_case(base, "tradeoff", ov, 12.0, 1.0, "short")
+    ratio = r.e / r.e_dry if math.isfinite(r.e) else 0.0
+    return {"St": r.stokes, "e_ratio": ratio, "fit": r.fit, "error": abs(ratio - r.fit),
+            "steps": r.steps, "cells": int(np.prod(r.grid)),
+            "max_overlap": float(max(0.0, -r.min_gap) / r.radius)}
+
+
+def case3(overrides: list[str], window: float) -> dict[str, Any]:
+    """Case 3 from its seeded placement to t* = ``window``; particle means and the bed height
+    averaged over every fifth step of the window's second half."""
     data = tomllib.loads((SCENES / "case3.toml").read_text())
     data["numerics"] = {}  # the preset decides, then the knob overrides
     scene = Scene.model_validate(apply_overrides(data, overrides + [f"run.t_star_end={window}"]))
     sim = Simulation(scene)
-    t0 = time.perf_counter()
+    stats = ParticleStatistics.for_simulation(sim)
+    names = [s.name for s in scene.species]
+    sums: dict[str, float] = {}
+    samples = 0
     while sim.proceed():
         sim.step()
-    wall = time.perf_counter() - t0
-    pt = sim.particles
-    out = {"wall_s": wall, "steps": sim.step_count, "cells": sim.grid.n_cells,
-           "memory_mb": sim.derived.memory_bytes / 2**20}
-    for s, name in enumerate(sp.name for sp in scene.species):
-        out[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
-        out[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
-    return out
+        if sim.t_star < 0.5 * window or sim.step_count % 5:
+            continue
+        pt = sim.particles
+        stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
+        now = {"bed_height": stats.bed_height()}
+        for s, name in enumerate(names):
+            now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
+            now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
+        for k, v in now.items():
+            sums[k] = sums.get(k, 0.0) + v
+        samples += 1
+    out = {k: v / max(samples, 1) for k, v in sums.items()}
+    return {**out, "steps": sim.step_count, "cells": sim.grid.n_cells, "samples": samples,
+            "d_large": max(s.diameter for s in scene.species)}
+
+
+def stability(case: str) -> dict[str, Any]:
+    return extremes.measure(case, SCENES, cells=8, steps=200)
+
+
+# ---- the plan --------------------------------------------------------------------------------
+def plan(window: float, cache: Path) -> dict[str, tuple[Callable[..., dict[str, Any]], tuple]]:
+    tasks: dict[str, tuple[Callable[..., dict[str, Any]], tuple]] = {}
+    for name, p in PRESETS.items():
+        tasks[f"preset/{name}/case3"] = (case3, (fidelity(name), window))
+        tasks[f"preset/{name}/settling"] = (settling, ({"fidelity": name},))
+        tasks[f"preset/{name}/bounce"] = (bounce, (BOUNCE_NU["St 27"], p.cells_per_diameter,
+                                                   fidelity(name), cache))
+        tasks[f"preset/{name}/stokes"] = (stokes, (p.cells_per_diameter, fidelity(name)))
+        tasks[f"preset/{name}/pipe"] = (pipe, (name,))
+    draft = fidelity("draft")
+    for cfl in (0.4, 0.8, 1.2):
+        tasks[f"knob/cfl/case3/{cfl}"] = (case3, (draft + [f"numerics.cfl={cfl}"], window))
+        tasks[f"knob/cfl/settling/{cfl}"] = (settling, ({"fidelity": "draft", "cfl": cfl},))
+    for sub in (5, 10, 20, 50):
+        tasks[f"knob/substeps/bounce/{sub}"] = (
+            bounce, (BOUNCE_NU["St 500"], 8, draft + [f"numerics.particle_substeps={sub}"],
+                     cache))
+    for cells in (6, 8, 10, 12):
+        tasks[f"knob/cells/stokes/{cells}"] = (stokes, (cells, draft))
+    for it in (1, 2, 3):
+        tasks[f"knob/forcing/stokes/{it}"] = (stokes, (8, draft
+                                                        + [f"numerics.forcing_iterations={it}"]))
+    for m in (100, 180, 400):
+        tasks[f"knob/markers/stokes/{m}"] = (stokes, (8, draft + [f"numerics.markers={m}"]))
+    for case in extremes.CASES:
+        tasks[f"stability/{case}"] = (stability, (case,))
+    return tasks
+
+
+def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Path) -> str:
+    """Runs one measurement in this (fresh) process and writes it to the cache."""
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    out = fn(*args)
+    out["wall_s"] = time.perf_counter() - t0
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["run_rss_mib"] = out["peak_rss_mib"] - base / 1024
+    path = cache / (key.replace("/", "__") + ".json")
+    path.write_text(json.dumps(out, default=float))
+    return f"{key}: {json.dumps(out, default=float)}"
+
+
+def _measure_item(item: tuple) -> str:
+    return measure(*item)
+
+
+def warm_up() -> None:
+    """Compiles (or loads from the cache) every kernel before anything is timed."""
+    stokes(5, fidelity("draft"))
+
+
+# ---- the report ------------------------------------------------------------------------------
+def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
+    def get(key: str) -> dict[str, Any] | None:
+        return done.get(key)
+
+    def cell(key: str, fmt: str, field: str = "error") -> str:
+        r = get(key)
+        return "n/a" if r is None or field not in r else format(r[field], fmt)
+
+    ref3, ref_b = get("preset/paper/case3"), get("preset/paper/bounce")
+    lines = [f"Command: `{command}` on the 2-core development machine, every measurement in a "
+             "fresh process with one thread (wall times are of the runs alone; peak memory is "
+             "the process's, interpreter and compiled kernels included, about 200 MiB).", "",
+             "## Presets", "",
+             "What each preset fixes (explicit scene keys override it):", "",
+             "| preset | cells/d | CFL | particle sub-steps | forcing iterations "
+             "| marker retraction |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for name, p in PRESETS.items():
+        lines.append(f"| {name} | {p.cells_per_diameter:g} | {p.cfl} | {p.particle_substeps} "
+                     f"| {p.forcing_iterations} | {p.marker_retraction} |")
+    lines += ["", "Error and cost on the reference problems:", "",
+              "| problem | measure | " + " | ".join(PRESETS) + " |",
+              "| --- | --- | " + " | ".join(["---:"] * len(PRESETS)) + " |"]
+
+    def row(problem: str, measure: str, fmt: str, field: str) -> None:
+        vals = [cell(f"preset/{n}/{problem}", fmt, field) for n in PRESETS]
+        lines.append(f"| {problem} | {measure} | " + " | ".join(vals) + " |")
+
+    row("pipe", "L2 error of u(r)", ".2e", "error")
+    row("pipe", "error of -dp/dx", ".2e", "dpdx_error")
+    row("pipe", "wall s", ".1f", "wall_s")
+    row("stokes", "K (Zick & Homsy 2.810)", ".3f", "K")
+    row("stokes", "error of K", ".3f", "error")
+    row("stokes", "wall s", ".1f", "wall_s")
+    row("stokes", "peak memory MiB", ".0f", "peak_rss_mib")
+    row("settling", "peak speed m/s (u_inf 0.128)", ".4f", "u_max")
+    row("settling", "error against u_inf", ".3f", "error")
+    row("settling", "wall s", ".0f", "wall_s")
+    row("settling", "peak memory MiB", ".0f", "peak_rss_mib")
+    row("bounce", "St of the impact", ".1f", "St")
+    row("bounce", "e / e_dry (fit exp(-35/St))", ".3f", "e_ratio")
+    row("bounce", "error against the fit", ".3f", "error")
+    if ref_b:
+        vals = [cell(f"preset/{n}/bounce", ".3f", "e_ratio") for n in PRESETS]
+        diffs = [f"{abs(float(v) - ref_b['e_ratio']):.3f}" if v != "n/a" else v for v in vals]
+        lines.append("| bounce | e / e_dry against `paper` | " + " | ".join(diffs) + " |")
+    row("bounce", "wall s", ".0f", "wall_s")
+    row("case3", "cells", ",", "cells")
+    row("case3", "steps", "d", "steps")
+    for name in ("large", "small"):
+        row("case3", f"u_{name} m/s", ".4f", f"u_{name}")
+    row("case3", "bed height mm", ".3f", "bed_height")
+    if ref3:
+        def against_paper(label: str, error: Callable[[dict[str, Any]], float]) -> None:
+            vals = [f"{error(r):.3f}" if (r := get(f"preset/{n}/case3")) else "n/a"
+                    for n in PRESETS]
+            lines.append(f"| case3 | {label} against `paper` | " + " | ".join(vals) + " |")
+
+        for name in ("large", "small"):
+            against_paper(f"u_{name} error",
+                          lambda r, k=f"u_{name}": abs(r[k] / ref3[k] - 1.0))
+        against_paper("bed height error (large d)",
+                      lambda r: abs(r["bed_height"] - ref3["bed_height"]) / r["d_large"])
+    row("case3", "wall s", ".0f", "wall_s")
+    row("case3", "peak memory MiB", ".0f", "peak_rss_mib")
+    lines += ["", f"Case 3 runs from the seeded placement to t* = {window:g}; the particle means "
+              f"and the bed height (mm; instantaneous maps) are averaged over t* in "
+              f"[{window / 2:g}, {window:g}].", "",
+              "![Pareto: error against wall time](img/tradeoff_pareto.png)", "",
+              "## Single knobs (around `draft`)", "",
+              "| knob | problem | value | measured | error | wall s |",
+              "| --- | --- | ---: | ---: | ---: | ---: |"]
+
+    def knob(label: str, prefix: str, values: tuple, measured: str, fmt: str,
+             error: Callable[[dict[str, Any]], float] | None = None) -> None:
+        for v in values:
+            r = get(f"{prefix}/{v}")
+            if r is None:
+                continue
+            err = error(r) if error else r["error"]
+            lines.append(f"| {label} | {prefix.split('/')[2]} | {v} | {r[measured]:{fmt}} | "
+                         f"{err:.3g} | {r['wall_s']:.1f} |")
+
+    knob("cells per diameter", "knob/cells/stokes", (6, 8, 10, 12), "K", ".4f")
+    knob("forcing iterations", "knob/forcing/stokes", (1, 2, 3), "K", ".4f")
+    knob("markers per sphere", "knob/markers/stokes", (100, 180, 400), "K", ".4f")
+    sub_ref = get("knob/substeps/bounce/50")
+    knob("particle sub-steps (error: e against 50)", "knob/substeps/bounce", (5, 10, 20, 50),
+         "e_ratio", ".4f",
+         (lambda r: abs(r["e_ratio"] - sub_ref["e_ratio"])) if sub_ref else None)
+    knob("CFL (error: against u_inf)", "knob/cfl/settling", (0.4, 0.8, 1.2), "u_max", ".4f")
+    cfl_ref = get("knob/cfl/case3/0.4")
+    knob("CFL (error: u_large against CFL 0.4)", "knob/cfl/case3", (0.4, 0.8, 1.2), "u_large",
+         ".4f", (lambda r: abs(r["u_large"] / cfl_ref["u_large"] - 1)) if cfl_ref else None)
+    lines += ["", "The Stokes array is steady: its knobs change the converged drag only. "
+              "Sub-steps are measured on the bounce at St ~ 500 (the fastest contact; e / e_dry "
+              "shown), where the contact's N dt is resolved by the sub-steps alone.", "",
+              "## Stability at a larger size", "",
+              "The checks of `tests/test_stability.py` at 8 cells per diameter and 200 steps "
+              "(`engine/extremes.py`): either the scene is refused up front, with the message "
+              "shown, or it runs and the table gives what was measured over the run.", "",
+              "| case | outcome | flow rate error | max speed / velocity scale | max overlap / d "
+              "| max reach / R | wall s |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for case in extremes.CASES:
+        r = get(f"stability/{case}")
+        if r is None:
+            continue
+        if r["refused"]:
+            lines.append(f"| {case} | refused: {r['message']} | | | | | {r['wall_s']:.1f} |")
+        else:
+            lines.append(f"| {case} | ran {r['steps']} steps | {r['flow_rate_error']:.1e} | "
+                         f"{r['max_speed_ratio']:.2f} | {r['max_overlap']:.3f} | "
+                         f"{r['max_reach']:.3f} | {r['wall_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def pareto(done: dict[str, dict[str, Any]], png: Path) -> None:
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    problems = {"pipe": ("s", "pipe flow (L2)"), "stokes": ("o", "Stokes array (K)"),
+                "settling": ("v", "settling sphere (u_inf)"),
+                "bounce": ("D", "bouncing sphere (e vs fit)")}
+    colours = dict(zip(PRESETS, ("tab:orange", "tab:blue", "tab:green"), strict=True))
+    for problem, (marker, label) in problems.items():
+        pts = [(done[k]["wall_s"], max(done[k]["error"], 1e-6), n) for n in PRESETS
+               if (k := f"preset/{n}/{problem}") in done]
+        if pts:
+            ax.loglog([p[0] for p in pts], [p[1] for p in pts], "-", color="0.7", lw=0.8)
+            for w, e, n in pts:
+                ax.loglog(w, e, marker, color=colours[n])
+            ax.plot([], [], marker, color="0.3", label=label)
+    ref = done.get("preset/paper/case3")
+    if ref:
+        pts = [(done[k]["wall_s"], abs(done[k]["u_large"] / ref["u_large"] - 1), n)
+               for n in PRESETS if n != "paper" and (k := f"preset/{n}/case3") in done]
+        for w, e, n in pts:
+            ax.loglog(w, max(e, 1e-6), "^", color=colours[n])
+        ax.plot([], [], "^", color="0.3", label="case 3 u_large (vs paper)")
+    for n, c in colours.items():
+        ax.plot([], [], "s", color=c, label=n)
+    ax.set_xlabel("wall time of the run (s, one thread)")
+    ax.set_ylabel("error")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+DOC_STUB = """# The speed-accuracy trade
+
+Generated by `benchmarks/tradeoff.py` between the markers; the reading below them is written by
+hand.
+
+<!-- table:report -->
+<!-- /table:report -->
+"""
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--window", type=float, default=1.0, help="case-3 window in t*")
-    ap.add_argument("--quick", action="store_true", help="skip the paper preset's case-3 window")
+    ap.add_argument("--jobs", type=int, default=1, help="measurements run at once")
+    ap.add_argument("--only", default="", help="run only the keys starting with this")
+    ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "tradeoff")
+    ap.add_argument("--rerun", action="store_true", help="run again what the cache holds")
+    ap.add_argument("--md", type=Path, default=ROOT / "docs" / "tradeoff.md")
+    ap.add_argument("--png", type=Path, default=ROOT / "docs" / "img" / "tradeoff_pareto.png")
     args = ap.parse_args()
-    pipe = Scene.from_file(SCENES / "poiseuille.toml")
-    stokes = Scene.from_file(SCENES / "stokes_array.toml")
-    rows: list[dict[str, Any]] = []
-    for name, preset in PRESETS.items():
-        cpd = preset.cells_per_diameter
-        p, wall_p = timed(poiseuille_pipe, pipe, 5 * cpd)
-        k, wall_k = timed(stokes_array_drag, stokes, cpd,
-                          [f"numerics.fidelity=\"{name}\""])
-        row = {"preset": name, "cells_per_diameter": cpd, "pipe_error": p.l2_error,
-               "pipe_dpdx_error": abs(p.pressure_gradient_ratio - 1.0), "pipe_wall_s": wall_p,
-               "stokes_K": k.drag_coefficient,
-               "stokes_error": abs(k.drag_coefficient / ZICK_HOMSY_K[0.064] - 1.0),
-               "stokes_wall_s": wall_k}
-        if not (args.quick and name == "paper"):
-            row["case3"] = case3_window([f"numerics.fidelity=\"{name}\""], args.window)
-        rows.append(row)
-        print(json.dumps(row, default=float), flush=True)
-    ref = next((r["case3"] for r in rows if r["preset"] == "paper" and "case3" in r), None)
-
-    knobs: list[tuple[str, str, float, float]] = []
-    base = ['numerics.fidelity="draft"']
-    for cpd in (6, 8, 10):
-        k, wall = timed(stokes_array_drag, stokes, cpd, base)
-        knobs.append(("cells per diameter (Stokes K)", str(cpd),
-                      abs(k.drag_coefficient / 2.810 - 1), wall))
-    for it in (1, 2, 3):
-        k, wall = timed(stokes_array_drag, stokes, 8, base + [f"numerics.forcing_iterations={it}"])
-        knobs.append(("forcing iterations (Stokes K, 8 cells)", str(it),
-                      abs(k.drag_coefficient / 2.810 - 1), wall))
-    for m in (100, 180, 400):
-        k, wall = timed(stokes_array_drag, stokes, 8, base + [f"numerics.markers={m}"])
-        knobs.append(("markers per sphere (Stokes K, 8 cells)", str(m),
-                      abs(k.drag_coefficient / 2.810 - 1), wall))
-    draft_window = next(r["case3"] for r in rows if r["preset"] == "draft")
-    for sub in (10, 20, 50):
-        c, _ = timed(case3_window, base + [f"numerics.particle_substeps={sub}"], args.window)
-        knobs.append(("particle sub-steps (case 3, u_large vs 50 sub-steps)", str(sub),
-                      c["u_large"], c["wall_s"]))
-    for cfl in (0.4, 0.8, 1.2):
-        c, _ = timed(case3_window, base + [f"numerics.cfl={cfl}"], args.window)
-        knobs.append(("CFL (case 3, u_large vs CFL 0.4)", str(cfl), c["u_large"], c["wall_s"]))
-
-    lines = ["# The speed-accuracy trade", "",
-             f"Command: `.venv/bin/python benchmarks/tradeoff.py --window {args.window:g}"
-             f"{' --quick' if args.quick else ''}` on the 2-core development machine "
-             "(shared with other work: wall times are indicative, ratios within a run are what "
-             "count). Peak RSS of the whole run: "
-             f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB.", "",
-             "## Presets", "",
-             "| preset | cells/d | sub-steps | CFL | pipe L2 error | pipe dp/dx error | pipe s "
-             "| Stokes K | K error | Stokes s | case-3 s | case-3 cells | case-3 memory MiB "
-             "| case-3 u_large error | case-3 z_large error (d) |",
-             "| " + " | ".join(["---"] * 15) + " |"]
-    for r in rows:
-        pr = PRESETS[r["preset"]]
-        c = r.get("case3")
-        u_err = z_err = "n/a"
-        if c and ref:
-            u_err = f"{abs(c['u_large'] / ref['u_large'] - 1):.3f}"
-            z_err = f"{abs(c['z_large'] - ref['z_large']) / 1e-3:.3f}"
-        lines.append(
-            f"| {r['preset']} | {pr.cells_per_diameter:g} | {pr.particle_substeps} | {pr.cfl} | "
-            f"{r['pipe_error']:.2e} | {r['pipe_dpdx_error']:.2e} | {r['pipe_wall_s']:.1f} | "
-            f"{r['stokes_K']:.3f} | {r['stokes_error']:.3f} | {r['stokes_wall_s']:.1f} | "
-            + (f"{c['wall_s']:.0f} | {c['cells']:,} | {c['memory_mb']:.0f} | " if c else
-               "n/a | n/a | n/a | ")
-            + f"{u_err} | {z_err} |")
-    lines += ["", "The case-3 errors are against the `paper` preset over the same window "
-              f"(t* in [0, {args.window:g}], from the same seeded placement).", "",
-              "## Single knobs (around `draft`)", "",
-              "| knob | value | error or measured value | wall s |", "| --- | --- | --- | --- |"]
-    lines += [f"| {k} | {v} | {e:.4g} | {w:.1f} |" for k, v, e, w in knobs]
-    lines += ["", f"Draft case-3 window for comparison: u_large = {draft_window['u_large']:.4g} "
-              "m/s.", "", "![Pareto](img/tradeoff_pareto.png)", ""]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for r in rows:
-        ax.loglog(r["stokes_wall_s"], r["stokes_error"], "o", label=f"{r['preset']}: Stokes K")
-        ax.loglog(r["pipe_wall_s"], r["pipe_error"], "s", label=f"{r['preset']}: pipe flow")
-        c = r.get("case3")
-        if c and ref and r["preset"] != "paper":
-            ax.loglog(c["wall_s"], max(abs(c["u_large"] / ref["u_large"] - 1), 1e-6), "^",
-                      label=f"{r['preset']}: case 3 u_large")
-    ax.set_xlabel("wall time (s)")
-    ax.set_ylabel("relative error")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
-    fig.savefig(ROOT / "docs" / "img" / "tradeoff_pareto.png", dpi=110)
-    (ROOT / "docs" / "tradeoff.md").write_text("\n".join(lines))
-    print("\n".join(lines))
+    args.cache.mkdir(parents=True, exist_ok=True)
+    tasks = plan(args.window, args.cache)
+    todo = [(k, fn, a) for k, (fn, a) in tasks.items() if k.startswith(args.only)
+            and (args.rerun or not (args.cache / (k.replace("/", "__") + ".json")).exists())]
+    # the longest first, so that two jobs finish together
+    todo.sort(key=lambda t: ("paper" not in t[0], "standard" not in t[0],
+                             not any(p in t[0] for p in ("case3", "settling"))))
+    if todo:
+        warm_up()
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+            items = [(k, fn, a, args.cache) for k, fn, a in todo]
+            for line in pool.imap_unordered(_measure_item, items):
+                print(line, flush=True)
+    done = {k: json.loads(p.read_text()) for k in tasks
+            if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
+    command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "
+               f"--window {args.window:g}")
+    text = report(done, command, args.window)
+    validate_bounce.write_doc(args.md, {"report": text}, DOC_STUB)
+    pareto(done, args.png)
+    print(text)
 
 
 if __name__ == "__main__":

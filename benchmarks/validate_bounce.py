@@ -423,12 +423,12 @@ def main() -> None:
     write_doc(args.md, tables)
 
 
-def write_doc(md: Path, tables: dict[str, str]) -> None:
+def write_doc(md: Path, tables: dict[str, str], stub: str | None = None) -> None:
     """Puts each table between its markers ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``
     of the page (the hand-written discussion around them is kept); a missing page starts from
-    a stub."""
+    ``stub`` (this page's by default)."""
     md.parent.mkdir(parents=True, exist_ok=True)
-    text = md.read_text() if md.exists() else DOC_STUB
+    text = md.read_text() if md.exists() else (DOC_STUB if stub is None else stub)
     for name, table in tables.items():
         begin, end = f"<!-- table:{name} -->", f"<!-- /table:{name} -->"
         if begin not in text:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,10 +34,11 @@ CASES = {  # ten Cate et al. (2002), Table 1: rho_f (kg/m3), mu (Pa s), u_inf (m
 }
 
 
-def scene(case: str, cells: int) -> Scene:
+def scene(case: str, numerics: dict[str, Any]) -> Scene:
+    """Case ``case`` of ten Cate et al. with the numerics given (cells, fidelity, cfl ...)."""
     rho_f, mu, _, _ = CASES[case]
     return Scene.model_validate({
-        "name": f"ten_cate_{case}_{cells}",
+        "name": f"ten_cate_{case}",
         "fluid": {"density": rho_f, "kinematic_viscosity": mu / rho_f},
         "domain": {"kind": "box", "size": list(BOX),
                    "walls": ["x-", "x+", "y-", "y+", "z-", "z+"]},
@@ -44,13 +46,13 @@ def scene(case: str, cells: int) -> Scene:
         "species": [{"name": "sphere", "diameter": D, "density": RHO_P}],
         "particles": [{"species": "sphere", "position": [0.05, 0.05, RELEASE]}],
         "collisions": {"enabled": False},
-        "numerics": {"cells_per_diameter": cells},
+        "numerics": numerics,
         "run": {"t_end": 10.0},
     })
 
 
-def run(case: str, cells: int, t_max: float) -> dict[str, np.ndarray | float]:
-    sim = Simulation(scene(case, cells))
+def run(case: str, numerics: dict[str, Any], t_max: float) -> dict[str, Any]:
+    sim = Simulation(scene(case, numerics))
     t, z, w = [0.0], [RELEASE], [0.0]
     start = time.perf_counter()
     while sim.t < t_max and sim.particles.position[0, 2] > D:
@@ -70,7 +72,7 @@ def main() -> None:
     parser.add_argument("--png", type=Path)
     args = parser.parse_args()
     _, _, u_inf, re = CASES[args.case]
-    results = {c: run(args.case, c, args.t_max) for c in args.cells}
+    results = {c: run(args.case, {"cells_per_diameter": c}, args.t_max) for c in args.cells}
     print(f"ten Cate et al. (2002) case {args.case}: Re = {re}, u_inf = {u_inf} m/s")
     print("| cells per d | grid | steps | max settling speed (m/s) | error vs u_inf | wall s |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")

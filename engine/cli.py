@@ -57,7 +57,9 @@ def check(args: argparse.Namespace) -> int:
     rows += [
         ("sub-steps", str(d.particle_substeps)),
         ("models", ", ".join(d.models)),
-        ("steps", f"{d.n_steps:,} to t = {d.t_end:.4e} s"),
+        ("steps", f"{d.n_steps:,} to t = {d.t_end:.4e} s"
+                  + (" (at the largest dt; more where the flow is faster)"
+                     if scene.numerics.dt is None else "")),
         ("memory", _human_bytes(d.memory_bytes)),
         ("estimated wall time", f"{d.estimated_wall_s:,.0f} s on the 2-core reference machine"),
     ]
@@ -82,7 +84,7 @@ def run_command(args: argparse.Namespace) -> int:
     bar = tqdm(total=d.n_steps, unit="step", dynamic_ncols=True, disable=args.quiet)
 
     def progress(p: Progress) -> None:
-        bar.n = p.step
+        bar.total, bar.n = p.n_steps, p.step
         bar.set_postfix_str(f"t*={p.t_star:.2f} t={p.t:.3e}s", refresh=False)
         bar.refresh()
 

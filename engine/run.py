@@ -68,14 +68,7 @@ class Recorder:
         self.species = [s.name for s in scene.species]
         self.stats = None
         if sim.particles is not None:
-            g = np.asarray(scene.gravity)
-            vertical = 2 if abs(g[2]) >= abs(g[1]) else 1
-            floor = 0.0
-            if sim.wall is not None:
-                floor = sim.wall.centre[vertical - 1] - sim.wall.radius
-            strip = max(s.diameter for s in scene.species)
-            self.stats = ParticleStatistics(len(self.species), sim.grid.shape[1:], sim.grid.dx,
-                                            sim.grid.lengths[0], vertical, strip, floor)
+            self.stats = ParticleStatistics.for_simulation(sim)
         self.average_from = scene.run.average_from_t_star
         self.series_sums: dict[str, float] = {}
         self.series_samples = 0
@@ -272,12 +265,13 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
 
 
 def _progress(sim: Simulation, elapsed: float, steps_done: int, wall: float) -> Progress:
-    d = sim.derived
-    fraction = min(1.0, max(sim.step_count / d.n_steps, sim.t / d.t_end if d.t_end else 0.0))
+    fraction = sim.fraction_done()
+    n_steps = sim.derived.n_steps  # refined from the steps so far once dt has adapted
+    if fraction >= 0.02:
+        n_steps = max(sim.step_count, round(sim.step_count / fraction))
     rate = elapsed / max(steps_done, 1)
-    remaining = max(0.0, (1.0 - fraction) * d.n_steps) if fraction < 1.0 else 0.0
-    return Progress(step=sim.step_count, n_steps=d.n_steps, t=sim.t, t_star=sim.t_star,
-                    wall_s=wall, eta_s=remaining * rate, fraction=fraction)
+    return Progress(step=sim.step_count, n_steps=n_steps, t=sim.t, t_star=sim.t_star,
+                    wall_s=wall, eta_s=(n_steps - sim.step_count) * rate, fraction=fraction)
 
 
 def _derived_attrs(sim: Simulation) -> dict[str, Any]:

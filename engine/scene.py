@@ -478,7 +478,13 @@ class Derived:
     marker_retraction: float
     markers: dict[str, int]
     n_steps: int
+    """Steps to the end at the largest time step (an estimate when dt adapts to the CFL)."""
     t_end: float
+    """Simulated time at the end (an estimate when only run.steps is given and dt adapts)."""
+    step_limit: int | None
+    """run.steps as given: the run stops after that many steps."""
+    time_limit: float | None
+    """The earlier of run.t_end and run.t_star_end as given: the run stops at that time."""
     memory_bytes: int
     estimated_wall_s: float
     models: list[str] = field(default_factory=list)
@@ -619,6 +625,8 @@ def _derive(scene: Scene) -> Derived:
         markers=markers,
         n_steps=n_steps,
         t_end=t_end,
+        step_limit=scene.run.steps,
+        time_limit=min(t_candidates) if t_candidates else None,
         memory_bytes=int(n_cells * 8 * 24 + n_markers * 8 * 20 + n_particles * 8 * 64),
         estimated_wall_s=n_steps * (n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP)
         * 1e-9,

@@ -167,7 +167,8 @@ class Simulation:
                 speed = max(speed, float(np.abs(self.particles.velocity).sum(axis=1).max()))
             if speed > 0.0:
                 dt = min(dt, cfl * d.dx / speed)
-        return min(dt, d.t_end - self.t) if self.t + dt > d.t_end else dt
+        end = d.time_limit
+        return end - self.t if end is not None and self.t + dt > end else dt
 
     def step(self) -> None:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""
@@ -259,7 +260,16 @@ class Simulation:
     def proceed(self) -> bool:
         """True while none of the scene's stopping criteria (t_end, t_star_end, steps) is met."""
         d = self.derived
-        return self.step_count < d.n_steps and self.t < d.t_end * (1.0 - 1e-12)
+        return ((d.step_limit is None or self.step_count < d.step_limit)
+                and (d.time_limit is None or self.t < d.time_limit * (1.0 - 1e-12)))
+
+    def fraction_done(self) -> float:
+        """How far the run is towards the first of its stopping criteria to be met (0 to 1)."""
+        d = self.derived
+        parts = [self.step_count / d.step_limit] if d.step_limit is not None else []
+        if d.time_limit is not None:
+            parts.append(self.t / d.time_limit)
+        return min(1.0, max(parts))
 
     def run_steps(self, n: int) -> None:
         for _ in range(n):

@@ -17,8 +17,13 @@ fraction is at least 0.1.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numba import njit, prange
+
+if TYPE_CHECKING:
+    from .simulation import Simulation
 
 BED_FRACTION = 0.1
 SAMPLES = 3
@@ -67,6 +72,20 @@ class ParticleStatistics:
         self.sum_concentration = np.zeros(shape)
         self.sum_momentum = np.zeros(shape)
         self.samples = 0
+
+    @classmethod
+    def for_simulation(cls, sim: Simulation) -> ParticleStatistics:
+        """Maps over the cross-section of ``sim``'s grid; the bed is measured up from the pipe's
+        floor (or the domain's bottom) along gravity, in a strip one large diameter wide."""
+        scene = sim.scene
+        g = np.asarray(scene.gravity)
+        vertical = 2 if abs(g[2]) >= abs(g[1]) else 1
+        floor = 0.0
+        if sim.wall is not None:
+            floor = sim.wall.centre[vertical - 1] - sim.wall.radius
+        strip = max(s.diameter for s in scene.species)
+        return cls(len(scene.species), sim.grid.shape[1:], sim.grid.dx, sim.grid.lengths[0],
+                   vertical, strip, floor)
 
     def sample(self, position: np.ndarray, velocity: np.ndarray, radius: np.ndarray,
                species: np.ndarray, accumulate: bool) -> None:

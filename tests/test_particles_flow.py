@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from scipy.signal import savgol_filter
 
+from engine.extremes import sphere_in_box
 from engine.scene import Scene, apply_overrides
 from engine.simulation import Simulation
 
@@ -65,30 +66,6 @@ def test_stokes_array_drag_at_16_cells() -> None:
     assert drag_coefficient(16) == pytest.approx(K_ZICK_HOMSY, rel=0.05)
 
 
-def _box(density_ratio: float, *, kind: str = "box", flow: float | None = None,
-         gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
-         velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
-         spin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict[str, Any]:
-    """One sphere (d = 1 mm, 8 cells) in a 3 x 3 x 4 mm box of a viscous liquid."""
-    size = [3e-3, 3e-3, 4e-3]
-    domain: dict[str, Any] = {"kind": kind, "size": size}
-    if kind == "box":
-        domain["walls"] = ["x-", "x+", "y-", "y+", "z-", "z+"]
-    data: dict[str, Any] = {
-        "name": "sphere", "domain": domain, "gravity": list(gravity),
-        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-4},
-        "species": [{"name": "s", "diameter": 1e-3, "density": 1000.0 * density_ratio}],
-        "particles": [{"species": "s", "position": [0.5 * x for x in size],
-                       "velocity": list(velocity), "angular_velocity": list(spin)}],
-        "collisions": {"enabled": False},
-        "numerics": {"cells_per_diameter": 8},
-        "run": {"steps": 100000},
-    }
-    if flow is not None:
-        data["flow"] = {"bulk_velocity": flow}
-    return data
-
-
 def _history(sim: Simulation, n: int) -> np.ndarray:
     out = []
     for _ in range(n):
@@ -103,7 +80,7 @@ def test_settling_sphere_is_stable(ratio: float) -> None:
     """A sphere released from rest in a closed box: finite, no growing oscillation around a
     smoothed signal, moving the way its net weight points, no spurious spin; at ratio 1 it stays
     at rest exactly."""
-    sim = simulation(_box(ratio))
+    sim = simulation(sphere_in_box(ratio))
     h = _history(sim, 100)
     assert np.isfinite(h).all()
     w = h[:, 2]
@@ -129,7 +106,7 @@ def test_neutrally_buoyant_sphere_moves_with_uniform_flow() -> None:
     """Galilean invariance: a sphere of density ratio 1 carried by a uniform flow through a
     periodic box keeps the flow's velocity and disturbs nothing."""
     u_b = 0.01
-    sim = simulation(_box(1.0, kind="periodic", flow=u_b, velocity=(u_b, 0.0, 0.0)))
+    sim = simulation(sphere_in_box(1.0, kind="periodic", flow=u_b, velocity=(u_b, 0.0, 0.0)))
     x0 = sim.particles.position[0, 0]
     h = _history(sim, 60)
     np.testing.assert_allclose(h[:, 0], u_b, rtol=2e-3)
@@ -144,7 +121,7 @@ def test_spinning_sphere_keeps_no_spurious_rotation() -> None:
     """A sphere spun about z in quiescent fluid: the spin decays monotonically, and neither a
     rotation about x, y nor a translation appears."""
     omega = 10.0
-    sim = simulation(_box(2.5, gravity=(0.0, 0.0, 0.0), spin=(0.0, 0.0, omega)))
+    sim = simulation(sphere_in_box(2.5, gravity=(0.0, 0.0, 0.0), spin=(0.0, 0.0, omega)))
     # the scene's velocity scale ignores the spin of hand-placed particles; give the guard one
     sim.derived = dataclasses.replace(sim.derived, velocity_scale=omega * 0.5e-3)
     h = _history(sim, 60)

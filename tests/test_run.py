@@ -193,3 +193,19 @@ def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
     assert sim.step_count == 1
     np.testing.assert_array_equal(sim.u, before)
     np.testing.assert_array_equal(np.isnan(sim.v), np.isnan(v_before))
+
+
+def test_adapted_time_step_still_stops_at_the_scene_end_time(scenes_dir, tmp_path):
+    """With the CFL-adapted dt below its cap (the start-up of spheres at rest in a developed flow
+    is faster than 2 U_b), the run takes more steps than the estimate and ends exactly at
+    t_star_end, not at the estimated step count; the progress reaches 1 there."""
+    data = Scene.from_file(scenes_dir / "case1.toml").model_dump(exclude_none=True)
+    data["numerics"] = {"cells_per_diameter": 6, "cfl": 0.5}
+    data["run"]["t_star_end"] = 0.3
+    scene = Scene.model_validate(data)
+    reports = []
+    summary = run(scene, tmp_path / "adapted.zarr", progress=reports.append)
+    d = scene.derived()
+    assert summary["t_star"] == pytest.approx(0.3, rel=1e-12)
+    assert summary["steps"] > d.n_steps, "dt did not adapt below its cap: the test is moot"
+    assert reports[-1].fraction == 1.0 and reports[-1].n_steps == summary["steps"]
