@@ -100,15 +100,19 @@ def bounce(nu: float, cells: float, overrides: list[str], cache: Path) -> dict[s
     ratio = r.e / r.e_dry if math.isfinite(r.e) else 0.0
     return {"St": r.stokes, "e_ratio": ratio, "fit": r.fit, "error": abs(ratio - r.fit),
             "steps": r.steps, "cells": int(np.prod(r.grid)),
-            "max_overlap": float(max(0.0, -r.min_gap) / r.radius)}
+            "max_overlap": float(max(0.0, -r.min_gap) / (2.0 * r.radius))}
+
+
+def case3_scene(overrides: list[str], window: float) -> Scene:
+    data = tomllib.loads((SCENES / "case3.toml").read_text())
+    data["numerics"] = {}  # the preset decides, then the knob overrides
+    return Scene.model_validate(apply_overrides(data, overrides + [f"run.t_star_end={window}"]))
 
 
 def case3(overrides: list[str], window: float) -> dict[str, Any]:
     """Case 3 from its seeded placement to t* = ``window``; particle means and the bed height
     averaged over every fifth step of the window's second half."""
-    data = tomllib.loads((SCENES / "case3.toml").read_text())
-    data["numerics"] = {}  # the preset decides, then the knob overrides
-    scene = Scene.model_validate(apply_overrides(data, overrides + [f"run.t_star_end={window}"]))
+    scene = case3_scene(overrides, window)
     sim = Simulation(scene)
     stats = ParticleStatistics.for_simulation(sim)
     names = [s.name for s in scene.species]
@@ -234,6 +238,7 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
         vals = [cell(f"preset/{n}/bounce", ".3f", "e_ratio") for n in PRESETS]
         diffs = [f"{abs(float(v) - ref_b['e_ratio']):.3f}" if v != "n/a" else v for v in vals]
         lines.append("| bounce | e / e_dry against `paper` | " + " | ".join(diffs) + " |")
+    row("bounce", "max overlap / d", ".3f", "max_overlap")
     row("bounce", "wall s", ".0f", "wall_s")
     row("case3", "cells", ",", "cells")
     row("case3", "steps", "d", "steps")
@@ -253,6 +258,16 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
                       lambda r: abs(r["bed_height"] - ref3["bed_height"]) / r["d_large"])
     row("case3", "wall s", ".0f", "wall_s")
     row("case3", "peak memory MiB", ".0f", "peak_rss_mib")
+    estimates = {n: case3_scene(fidelity(n), window).derived() for n in PRESETS}
+    est_wall = [f"{estimates[n].estimated_wall_s / estimates[n].n_steps * r['steps']:.0f}"
+                if (r := get(f"preset/{n}/case3")) else "n/a" for n in PRESETS]
+    lines.append("| case3 | `pipebed check` wall s estimate for the steps taken | "
+                 + " | ".join(est_wall) + " |")
+    est_mem = [f"{estimates[n].memory_bytes / 2**20:.0f}" for n in PRESETS]
+    lines.append("| case3 | `pipebed check` memory estimate MiB (fields, markers, particles) | "
+                 + " | ".join(est_mem) + " |")
+    row("case3", "measured memory of the run MiB (peak RSS less the start)", ".0f",
+        "run_rss_mib")
     lines += ["", f"Case 3 runs from the seeded placement to t* = {window:g}; the particle means "
               f"and the bed height (mm; instantaneous maps) are averaged over t* in "
               f"[{window / 2:g}, {window:g}].", "",
@@ -290,7 +305,8 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
               "(`engine/extremes.py`): either the scene is refused up front, with the message "
               "shown, or it runs and the table gives what was measured over the run.", "",
               "| case | outcome | flow rate error | max speed / velocity scale | max overlap / d "
-              "| max reach / R | wall s |", "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+              "| max centre distance / R | wall s |",
+              "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
     for case in extremes.CASES:
         r = get(f"stability/{case}")
         if r is None:
@@ -298,14 +314,17 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
         if r["refused"]:
             lines.append(f"| {case} | refused: {r['message']} | | | | | {r['wall_s']:.1f} |")
         else:
-            lines.append(f"| {case} | ran {r['steps']} steps | {r['flow_rate_error']:.1e} | "
-                         f"{r['max_speed_ratio']:.2f} | {r['max_overlap']:.3f} | "
+            verdict = "; ".join(r["problems"]) if r["problems"] else "sound"
+            flow = r["flow_rate_error"]
+            lines.append(f"| {case} | ran {r['steps']} steps: {verdict} | "
+                         + ("no flow | " if math.isnan(flow) else f"{flow:.1e} | ")
+                         + f"{r['max_speed_ratio']:.2f} | {r['max_overlap']:.3f} | "
                          f"{r['max_reach']:.3f} | {r['wall_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
 def pareto(done: dict[str, dict[str, Any]], png: Path) -> None:
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = plt.subplots(figsize=(8.5, 4.2))
     problems = {"pipe": ("s", "pipe flow (L2)"), "stokes": ("o", "Stokes array (K)"),
                 "settling": ("v", "settling sphere (u_inf)"),
                 "bounce": ("D", "bouncing sphere (e vs fit)")}
@@ -329,7 +348,7 @@ def pareto(done: dict[str, dict[str, Any]], png: Path) -> None:
         ax.plot([], [], "s", color=c, label=n)
     ax.set_xlabel("wall time of the run (s, one thread)")
     ax.set_ylabel("error")
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)

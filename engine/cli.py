@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -44,7 +45,9 @@ def check(args: argparse.Namespace) -> int:
                                  if d.cells_per_diameter else "")),
         ("domain", " x ".join(f"{x:.4e}" for x in d.lengths) + " m"),
         ("dt", f"{d.dt:.4e} s ({d.dt_mode}); stability limits: advective "
-               f"{d.dt_advective_limit:.3e} s, viscous {d.dt_viscous_limit:.3e} s"),
+               f"{d.dt_advective_limit:.3e} s, viscous {d.dt_viscous_limit:.3e} s"
+               + (f"; contact overlap {d.dt_contact_limit:.3e} s"
+                  if math.isfinite(d.dt_contact_limit) else "")),
         ("CFL", f"{d.cfl:.3f} (velocity scale {d.velocity_scale:.4g} m/s)"),
         ("viscous number", f"{d.viscous_number:.4f}  (nu dt / dx^2)"),
         ("Re_b", f"{d.reynolds_bulk:.2f}" if d.reynolds_bulk is not None else "no flow"),

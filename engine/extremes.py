@@ -2,9 +2,9 @@
 
 A run is *sound* when, every step, the fields and particles stay finite, the flow rate is held
 (pipe flow), no particle moves faster than ``SPEED_FACTOR`` times the scene's velocity scale, no
-particle leaves the domain, and no overlap grows past ``MAX_OVERLAP`` of a diameter (the
-soft-sphere overlap scales with the impact speed times the contact time N dt, so it stays
-bounded; at CFL 1.6 N dt is three times the paper's and the overlap reaches about 0.11 d).
+particle's centre leaves the domain, and no overlap grows past ``MAX_OVERLAP`` of a diameter
+(the soft-sphere overlap scales with the impact speed times the contact time N dt; an adapted
+time step keeps it near ``engine.scene.CONTACT_OVERLAP`` at the settling speed).
 A scene that cannot run soundly is refused by ``Scene`` validation, with a message naming the
 key and what to change. ``tests/test_stability.py`` runs these cases on small grids,
 ``benchmarks/tradeoff.py`` at a larger size.
@@ -27,8 +27,8 @@ from .scene import Scene, format_errors
 from .simulation import Simulation
 
 SPEED_FACTOR = 20.0
-MAX_OVERLAP = 0.15
-REACH_TOLERANCE = 1.02
+MAX_OVERLAP = 0.1
+REACH_TOLERANCE = 1.0
 FLOW_RATE_TOLERANCE = 1e-10
 
 
@@ -39,14 +39,15 @@ class Soundness:
     steps: int
     finite: bool
     flow_rate_error: float
-    """Largest |Q / Q_target - 1| over the steps (0 without a bulk flow)."""
+    """Largest |Q / Q_target - 1| over the steps (NaN without a pipe flow)."""
     max_speed_ratio: float
     """Largest particle speed over the scene's velocity scale (``Derived.velocity_scale``)."""
     max_overlap: float
     """Largest particle-particle or particle-wall overlap over the diameter."""
     max_reach: float
-    """Largest distance of a particle's surface from the pipe axis over the pipe radius (pipe),
-    or of its centre from the box's centre over the half-size (box); below 1 inside."""
+    """Largest distance of a particle's centre from the pipe axis over the pipe radius (pipe),
+    or from the box's centre over the half-size (box): below 1 while it is inside (how far its
+    surface enters the wall is in ``max_overlap``)."""
 
     def problems(self) -> list[str]:
         out = []
@@ -70,7 +71,8 @@ def run_soundly(scene: Scene, steps: int) -> tuple[Simulation, Soundness]:
     target = None
     if scene.flow is not None and scene.domain.kind == "pipe":
         target = scene.flow.bulk_velocity * math.pi * scene.domain.diameter**2 / 4.0
-    flow_error = speed = overlap = reach = 0.0
+    flow_error = math.nan if target is None else 0.0
+    speed = overlap = reach = 0.0
     finite = True
     for _ in range(steps):
         sim.step()
@@ -92,7 +94,7 @@ def _reach(sim: Simulation) -> float:
     pt = sim.particles
     if sim.wall is not None:
         cy, cz = sim.wall.centre
-        r = np.hypot(pt.position[:, 1] - cy, pt.position[:, 2] - cz) + pt.radius
+        r = np.hypot(pt.position[:, 1] - cy, pt.position[:, 2] - cz)
         return float(r.max() / sim.wall.radius)
     half = np.asarray(sim.grid.lengths) / 2.0
     return float((np.abs(pt.position - half) / half).max())

@@ -36,6 +36,10 @@ the paper's pipe 30 % already fails); placing at random stops below that."""
 CFL_LIMIT = math.sqrt(3.0)
 """Advective limit of low-storage RK3 with central differences: dt sum_i |u_i| / dx <= sqrt(3)."""
 VISCOUS_LIMIT = 1.65 / 12.0
+CONTACT_OVERLAP = 0.1
+"""Soft-sphere overlap (over the diameter) that an adapted time step keeps impacts below."""
+MAX_CONTACT_OVERLAP = 0.25
+"""Overlap above which a fixed time step is refused (the linear contact model breaks down)."""
 """Viscous limit of RK3 on the 7-point Laplacian: nu dt / dx^2 <= 1.65 / 12 (as CaNS)."""
 MIN_CELLS_PER_DIAMETER = 4.0
 """The smallest sphere the IBM resolves: its diameter must exceed the 3-cell support of the
@@ -355,6 +359,14 @@ class Scene(Model):
                                f"dt = {self.numerics.dt:.3e} s exceeds the viscous stability "
                                f"limit: nu dt / dx^2 = {d.viscous_number:.3f} > "
                                f"{VISCOUS_LIMIT:.3f} (dt <= {d.dt_viscous_limit:.3e} s)"))
+            overlap = CONTACT_OVERLAP * self.numerics.dt / d.dt_contact_limit
+            if overlap > MAX_CONTACT_OVERLAP:
+                errors.append((("numerics", "dt"),
+                               f"dt = {self.numerics.dt:.3e} s makes the contact time N dt so "
+                               f"long that impacts at the settling speed overlap about "
+                               f"{overlap:.2f} of a diameter (> {MAX_CONTACT_OVERLAP}); use dt "
+                               f"<= {d.dt_contact_limit:.3e} s, fewer "
+                               "collisions.stretch_steps, or give numerics.cfl"))
         elif self.numerics.cfl is not None and self.numerics.cfl > CFL_LIMIT:
             errors.append((("numerics", "cfl"),
                            f"cfl {self.numerics.cfl} is above the RK3 stability limit "
@@ -466,6 +478,8 @@ class Derived:
     dt_mode: str
     dt_advective_limit: float
     dt_viscous_limit: float
+    dt_contact_limit: float
+    """dt at which impacts overlap CONTACT_OVERLAP of a diameter (inf without collisions)."""
     velocity_scale: float
     cfl: float
     viscous_number: float
@@ -517,6 +531,24 @@ def _terminal_velocity(s: Species, fluid: Fluid, g: float) -> float:
     return v
 
 
+def _contact_time_step(scene: Scene, g: float) -> float:
+    """Largest dt for which a sphere hitting a wall or another sphere at its impact speed u_i
+    (its terminal velocity, or the speed it is placed with) overlaps less than
+    CONTACT_OVERLAP d: a linear spring of (21) stops it within delta = u_i T_c / pi, T_c = N dt,
+    so dt <= pi CONTACT_OVERLAP d / (N u_i), the smallest over the species (inf without
+    collisions)."""
+    if not scene.collisions.enabled or not scene.species:
+        return math.inf
+    worst = math.inf
+    for s in scene.species:
+        u_i = max([_terminal_velocity(s, scene.fluid, g)]
+                  + [float(np.linalg.norm(p.velocity)) for p in scene.particles
+                     if p.species == s.name])
+        if u_i > 0.0:
+            worst = min(worst, s.diameter / u_i)
+    return math.pi * CONTACT_OVERLAP * worst / scene.collisions.stretch_steps
+
+
 def _derive(scene: Scene) -> Derived:
     num = scene.numerics
     preset = num.preset
@@ -550,12 +582,17 @@ def _derive(scene: Scene) -> Derived:
     velocity_scale = max(peak * abs(u_b), u_settle, u_hand, 1e-12)
     dt_adv = CFL_LIMIT * dx / velocity_scale
     dt_visc = VISCOUS_LIMIT * dx**2 / nu
+    dt_contact = _contact_time_step(scene, g)
     if num.dt is not None:
         dt, dt_mode = num.dt, "fixed"
     else:
         cfl = num.cfl if num.cfl is not None else preset.cfl
         dt = min(cfl * dx / velocity_scale, 0.9 * dt_visc)
         dt_mode = f"cfl {cfl} (adapted to the velocity every step)"
+        if dt_contact < dt:
+            dt = dt_contact
+            dt_mode += (f", at most {dt:.3e} s so that impacts overlap below "
+                        f"{CONTACT_OVERLAP:g} d (N dt is the contact time)")
     cfl_value = velocity_scale * dt / dx
     d_ref = scene.reference_length
     t_candidates = []
@@ -612,6 +649,7 @@ def _derive(scene: Scene) -> Derived:
         dt_mode=dt_mode,
         dt_advective_limit=dt_adv,
         dt_viscous_limit=dt_visc,
+        dt_contact_limit=dt_contact,
         velocity_scale=velocity_scale,
         cfl=cfl_value,
         viscous_number=nu * dt / dx**2,

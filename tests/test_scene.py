@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -119,6 +120,24 @@ def test_time_step_beyond_stability_limits():
     assert any(e.startswith("numerics.dt:") and "viscous" in e for e in errs)
     cfl = with_change(PIPE, "numerics.cfl", 2.0)
     assert any(e.startswith("numerics.cfl:") for e in errors_of(cfl))
+
+
+def test_contact_time_bounds_the_time_step(scenes_dir):
+    """The contact lasts N dt (21): the adapted dt keeps an impact at the settling speed below
+    0.1 d of overlap, delta = u N dt / pi; a fixed dt that would pass 0.25 d is refused."""
+    coarse = ['numerics.cfl=0.8', 'numerics.cells_per_diameter=8']  # the viscous limit is far
+    bounce = Scene.from_file(scenes_dir / "bounce_st27.toml", coarse)
+    d = bounce.derived()
+    u, n, diameter = d.velocity_scale, bounce.collisions.stretch_steps, 6e-3
+    assert d.dt == pytest.approx(d.dt_contact_limit) and "overlap below 0.1 d" in d.dt_mode
+    assert u * n * d.dt / (math.pi * diameter) == pytest.approx(0.1)
+    dry = Scene.from_file(scenes_dir / "bounce_st27.toml",
+                          coarse + ["collisions.enabled=false"])
+    assert dry.derived().dt > 1.4 * d.dt  # the viscous limit, 6.7e-4 s
+    refused = with_change(with_change(PIPE, "numerics.cells_per_diameter", 4),
+                          "numerics.dt", 9e-4)
+    assert any(e.startswith("numerics.dt:") and "overlap" in e and "stretch_steps" in e
+               for e in errors_of(refused))
 
 
 def test_other_cross_field_rules():
