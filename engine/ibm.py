@@ -514,7 +514,9 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
     each component on its own staggered points, alpha_ijk the fraction of that component's cell
     (the cube of side dx centred on the point) inside the sphere (``_fraction``). Along periodic
     axes the indices wrap (x_ijk then stays the unwrapped image next to the sphere); along wall
-    axes only interior points 1..n count.
+    axes only interior points 1..n count. On each grid line along z the points whose cell lies
+    wholly inside (|x - x_c| <= R - sqrt(3) dx / 2, alpha = 1) are a run: there the sums take
+    sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha.
     """
     h = 0.5 * dx
     vol = dx * dx * dx
@@ -529,6 +531,7 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
             jlo, jhi = _range(centre[p, 1], R, dx, org[1], ny, periodic[1])
             klo, khi = _range(centre[p, 2], R, dx, org[2], nz, periodic[2])
             band2 = (R + 0.8660254037844387 * dx) ** 2
+            inner2 = max(R - 0.8660254037844387 * dx, 0.0) ** 2
             s0 = sx = sy = sz = 0.0
             for i in range(ilo, ihi + 1):
                 rx = (i + org[0]) * dx - centre[p, 0]
@@ -542,7 +545,29 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
                     half = math.sqrt(band2 - r2)
                     k0 = max(klo, int(math.ceil((centre[p, 2] - half) / dx - org[2])))
                     k1 = min(khi, int(math.floor((centre[p, 2] + half) / dx - org[2])))
-                    for k in range(k0, k1 + 1):
+                    ka, kb = k1 + 1, k1  # the run of whole cells, empty unless the row has one
+                    if r2 < inner2:
+                        run = math.sqrt(inner2 - r2)
+                        ka = max(k0, int(math.ceil((centre[p, 2] - run) / dx - org[2])))
+                        kb = min(k1, int(math.floor((centre[p, 2] + run) / dx - org[2])))
+                        if ka > kb:
+                            ka, kb = k1 + 1, k1
+                    t0 = tk = 0.0
+                    for k in range(ka, kb + 1):
+                        kw = k
+                        if kw < 1:
+                            kw += nz
+                        elif kw > nz:
+                            kw -= nz
+                        q = f[iw, jw, kw]
+                        t0 += q
+                        tk += k * q
+                    s0 += t0
+                    sx += rx * t0
+                    sy += ry * t0
+                    sz += dx * tk + (org[2] * dx - centre[p, 2]) * t0
+                    for kk in range(k0, k1 + 1 - (kb + 1 - ka)):  # the cells cut by the surface
+                        k = kk if kk < ka else kk + (kb + 1 - ka)
                         rz = (k + org[2]) * dx - centre[p, 2]
                         alpha = _fraction(rx, ry, rz, R, h)
                         if alpha == 0.0:

@@ -230,6 +230,36 @@ def test_internal_angular_momentum_of_rigid_rotation() -> None:
     np.testing.assert_allclose(mom[0], 0.0, atol=1e-3 * inertia)
 
 
+def test_internal_integrals_match_a_direct_sum() -> None:
+    """(32), (33) against a plain NumPy sum of alpha u and (x - x_c) x alpha u over every point
+    (alpha from the same 8-corner level set): the kernel's runs of whole cells change nothing
+    but the rounding. Spheres of 4 and 10 cells across, one across the periodic boundaries."""
+    cells, dx = 24, 1.0 / 24
+    grid = Grid((cells,) * 3, dx)
+    rng = np.random.default_rng(3)
+    fields = [rng.standard_normal(grid.zeros().shape) for _ in range(3)]
+    centre = np.array([[0.51, 0.47, 0.55], [0.02, 0.97, 0.5]])
+    radius = np.array([5.0 * dx, 2.0 * dx])
+    mom, ang = np.empty((2, 3)), np.empty((2, 3))
+    ibm.internal_integrals(*fields, centre, radius, dx, _origin(), np.ones(3, dtype=np.int8),
+                           mom, ang)
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    for p in range(2):
+        expected_m, expected_a = np.zeros(3), np.zeros(3)
+        for c in range(3):
+            r = np.stack(_coords(grid, c), axis=-1)[1:-1, 1:-1, 1:-1] - centre[p]
+            r = (r + 0.5) % 1.0 - 0.5  # the image next to the sphere (unit periodic box)
+            phi = np.linalg.norm(r[..., None, :] + 0.5 * dx * corners, axis=-1) - radius[p]
+            alpha = np.clip(-phi, 0.0, None).sum(axis=-1) / np.abs(phi).sum(axis=-1)
+            q = fields[c][1:-1, 1:-1, 1:-1] * alpha * dx**3
+            expected_m[c] = q.sum()
+            e = np.zeros(3)
+            e[c] = 1.0
+            expected_a += np.cross(r, e).reshape(-1, 3).T @ q.ravel()
+        np.testing.assert_allclose(mom[p], expected_m, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(ang[p], expected_a, rtol=1e-10, atol=1e-14)
+
+
 # ---- one stage of the particle model ----------------------------------------------------
 def test_stage_forces_markers_to_rigid_motion() -> None:
     """A fixed sphere in uniform flow: the forcing brings the marker velocity towards zero (the
