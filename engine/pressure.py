@@ -8,6 +8,15 @@ p^k = p^{k-1} + phi                                                             
 discrete Fourier transform along periodic axes and a DCT-II along walled axes (homogeneous
 Neumann), with eigenvalues (2 cos theta - 2) / dx^2, theta = 2 pi m / n or pi m / n (the modified
 wavenumbers), so the divergence after (10) is at round-off.
+
+When y and z are walled (the pipe's box, a closed box) only those two are transformed; along x
+each pair of wavenumbers (m_y, m_z) leaves the tridiagonal system (the CaNS way)
+
+    phi_{i-1} - (2 + mu) phi_i + phi_{i+1} = dx^2 rhs_i,   mu = -dx^2 (lambda_y + lambda_z) >= 0,
+
+cyclic when x is periodic (Sherman-Morrison), with phi_0 = phi_1 and phi_{n+1} = phi_n when x is
+walled, solved directly (Thomas) with the elimination factors computed once. The pair (0, 0),
+singular, is solved by a transform along x with its mean set to zero.
 """
 
 from __future__ import annotations
@@ -67,10 +76,40 @@ def _to_padded(src: np.ndarray, dst: np.ndarray) -> None:
                 dst[i + 1, j + 1, k + 1] = src[i, j, k]
 
 
-class PoissonSolver:
-    """Exact solver of the discrete Poisson equation on the grid (FFT / DCT-II per axis)."""
+@njit(parallel=True, cache=True)
+def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarray,
+                 fact: np.ndarray, h2: float, cyclic: bool, s: np.ndarray) -> None:
+    """In place along axis 0, for every (j, k) but (0, 0): Thomas elimination of
+    phi_{i-1} + b_i phi_i + phi_{i+1} = h2 d_i with the factors inv_i = 1 / (b_i - inv_{i-1})
 
-    def __init__(self, grid: Grid) -> None:
+        d'_i = (h2 d_i - d'_{i-1}) inv_i,   phi_{n-1} = d'_{n-1},   phi_i = d'_i - inv_i phi_{i+1},
+
+    then, when cyclic, phi -= (phi_0 + phi_{n-1} / gamma) fact z (Sherman-Morrison, z the
+    solution for the corner vector (gamma, 0, ..., 0, 1)); ``s`` (ny, nz) is scratch."""
+    n, ny, nz = d.shape
+    for j in prange(ny):
+        k0 = 1 if j == 0 else 0
+        for k in range(k0, nz):
+            d[0, j, k] = h2 * d[0, j, k] * inv[0, j, k]
+        for i in range(1, n):
+            for k in range(k0, nz):
+                d[i, j, k] = (h2 * d[i, j, k] - d[i - 1, j, k]) * inv[i, j, k]
+        for i in range(n - 2, -1, -1):
+            for k in range(k0, nz):
+                d[i, j, k] -= inv[i, j, k] * d[i + 1, j, k]
+        if cyclic:
+            for k in range(k0, nz):
+                s[j, k] = (d[0, j, k] + d[n - 1, j, k] / gamma[j, k]) * fact[j, k]
+            for i in range(n):
+                for k in range(k0, nz):
+                    d[i, j, k] -= s[j, k] * z[i, j, k]
+
+
+class PoissonSolver:
+    """Exact solver of the discrete Poisson equation on the grid: transforms along every axis,
+    or (y and z walled, unless ``lines=False``) along y and z and tridiagonal lines along x."""
+
+    def __init__(self, grid: Grid, lines: bool | None = None) -> None:
         self.grid = grid
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
         self.periodic_axes = tuple(a for a in range(3) if grid.periodic[a])
@@ -87,6 +126,44 @@ class PoissonSolver:
             shape[a] = -1
             eig = eig + lam.reshape(shape)
         self.eig = eig
+        walled_yz = not grid.periodic[1] and not grid.periodic[2] and grid.shape[0] > 2
+        self.lines = walled_yz if lines is None else (lines and walled_yz)
+        if self.lines:
+            self._factor_lines()
+
+    def _factor_lines(self) -> None:
+        """Thomas factors (and the Sherman-Morrison vector z when x is periodic) per (j, k)."""
+        n, ny, nz = self.grid.shape
+        dx2 = self.grid.dx**2
+        self.cyclic = bool(self.grid.periodic[0])
+        lam_y = (2.0 * np.cos(np.pi * np.arange(ny) / ny) - 2.0) / dx2
+        lam_z = (2.0 * np.cos(np.pi * np.arange(nz) / nz) - 2.0) / dx2
+        mu = -dx2 * (lam_y[:, None] + lam_z[None, :])
+        mu[0, 0] = 1.0  # the singular pair is solved apart; any regular value keeps this finite
+        b = np.broadcast_to(-2.0 - mu, (n, ny, nz)).copy()
+        self.gamma = 2.0 + mu
+        if self.cyclic:  # A' = A - u v^T with u = (gamma, 0, ..., 1), v = (1, 0, ..., 1 / gamma)
+            b[0] -= self.gamma
+            b[-1] -= 1.0 / self.gamma
+        else:  # Neumann: phi_0 = phi_1, phi_{n+1} = phi_n
+            b[0] += 1.0
+            b[-1] += 1.0
+        inv = np.empty_like(b)
+        inv[0] = 1.0 / b[0]
+        for i in range(1, n):
+            inv[i] = 1.0 / (b[i] - inv[i - 1])
+        self.inv = inv
+        self._s = np.zeros((ny, nz))
+        self.z = np.zeros((n, ny, nz))
+        self.fact = np.ones((ny, nz))
+        if self.cyclic:
+            self.z[0] = self.gamma
+            self.z[-1] = 1.0
+            _solve_lines(self.z, inv, self.z, self.gamma, self.fact, 1.0, False, self._s)
+            self.fact = 1.0 / (1.0 + self.z[0] + self.z[-1] / self.gamma)
+        m = np.arange(n // 2 + 1 if self.cyclic else n)
+        theta = 2.0 * np.pi * m / n if self.cyclic else np.pi * m / n
+        self.eig_x = (2.0 * np.cos(theta) - 2.0) / dx2
 
     def _spectral_shape(self) -> tuple[int, int, int]:
         shape = list(self.grid.shape)
@@ -95,9 +172,23 @@ class PoissonSolver:
             shape[last] = shape[last] // 2 + 1
         return tuple(shape)  # type: ignore[return-value]
 
+    def _solve_by_lines(self, rhs: np.ndarray, workers: int) -> np.ndarray:
+        hat = sfft.dctn(rhs, type=2, axes=(1, 2), workers=workers)
+        line = hat[:, 0, 0]  # the pair (0, 0): lap_x phi = rhs along x, mean zero
+        line_hat = np.fft.rfft(line) if self.cyclic else sfft.dct(line, type=2)
+        line_hat[1:] /= self.eig_x[1:]
+        line_hat[0] = 0.0
+        _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2, self.cyclic,
+                     self._s)
+        hat[:, 0, 0] = (np.fft.irfft(line_hat, n=line.size) if self.cyclic
+                        else sfft.idct(line_hat, type=2))
+        return sfft.idctn(hat, type=2, axes=(1, 2), workers=workers)
+
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero."""
         workers = get_num_threads()
+        if self.lines:
+            return self._solve_by_lines(rhs, workers)
         hat = rhs
         if self.wall_axes:
             hat = sfft.dctn(hat, type=2, axes=self.wall_axes, workers=workers)

@@ -71,3 +71,34 @@ def test_plane_channel(axis):
     assert order >= 1.5, f"channel order {order:.2f}, errors {[r.l2_error for r in runs]}"
     assert abs(runs[-1].pressure_gradient_ratio - 1.0) < 0.02, runs[-1]
     assert abs(runs[-1].flow_rate_error) < 1e-10
+
+
+@pytest.mark.parametrize("walls", [("y-", "y+", "z-", "z+"), ("x-", "x+", "y-", "y+", "z-", "z+")])
+def test_line_solver_matches_the_transforms_and_projects_to_round_off(walls):
+    """The y-z transforms with tridiagonal lines along x (cyclic when x is periodic) give the
+    transform solver's phi to round-off, and the projected field is divergence-free."""
+    from engine.boundary import fill_velocity_ghosts
+    from engine.grid import Grid
+    from engine.pressure import PoissonSolver, divergence
+
+    grid = Grid((40, 24, 20), 0.1, walls)
+    rng = np.random.default_rng(5)
+    rhs = rng.standard_normal(grid.shape)
+    rhs -= rhs.mean()
+    lines, transforms = PoissonSolver(grid), PoissonSolver(grid, lines=False)
+    assert lines.lines and not transforms.lines
+    phi = lines.solve(rhs)
+    np.testing.assert_allclose(phi, transforms.solve(rhs), rtol=0, atol=1e-13 * np.abs(phi).max())
+    assert abs(phi.mean()) < 1e-15
+    walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+    u, v, w, p = (grid.zeros() for _ in range(4))
+    for a, f in enumerate((u, v, w)):
+        f[1:-1, 1:-1, 1:-1] = rng.standard_normal(grid.shape)
+        if walled[a]:  # no flow through the walls: the face at x_a = L_a carries zero
+            np.moveaxis(f, a, 0)[grid.shape[a]] = 0.0
+    fill_velocity_ghosts(u, v, w, walled)
+    lines.project(u, v, w, p, 1e-3)
+    fill_velocity_ghosts(u, v, w, walled)
+    div = np.empty(grid.shape)
+    divergence(u, v, w, grid.dx, 1.0, div)
+    assert np.abs(div).max() * grid.dx < 1e-12
