@@ -4,7 +4,9 @@
 
 For each grid it times the pipe (with the seamless wall forcing) and, in the same run, the same
 grid as a triply periodic box (no wall forcing, no flow control) as the reference, and prints
-the breakdown by part (advection-diffusion, wall forcing, pressure solve, correction).
+the breakdown by part (advection-diffusion, wall forcing, pressure solve, correction). Then the
+pressure solve alone on the pipe's grid, both ways, alternated in one run: y-z transforms with
+tridiagonal lines along x (what the pipe uses) against transforms along all three axes.
 """
 
 from __future__ import annotations
@@ -12,8 +14,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 from numba import get_num_threads
 
+from engine.grid import Grid
+from engine.pressure import PoissonSolver
 from engine.scene import Scene
 from engine.simulation import Simulation
 
@@ -41,6 +46,20 @@ def measure(scene: Scene, steps: int) -> tuple[float, dict[str, float]]:
     return wall * per, {k: v * per for k, v in sim.timers.items()}
 
 
+def solve_times(grid: Grid, repeat: int) -> dict[str, float]:
+    """ns per cell of one pressure solve, lines and transforms alternated (best of ``repeat``)."""
+    rhs = np.random.default_rng(0).standard_normal(grid.shape)
+    rhs -= rhs.mean()
+    solvers = {"lines": PoissonSolver(grid), "transforms": PoissonSolver(grid, lines=False)}
+    best = dict.fromkeys(solvers, float("inf"))
+    for _ in range(repeat + 1):
+        for name, solver in solvers.items():
+            start = time.perf_counter()
+            solver.solve(rhs)
+            best[name] = min(best[name], time.perf_counter() - start)
+    return {k: v * 1e9 / grid.n_cells for k, v in best.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=10)
@@ -58,6 +77,10 @@ def main() -> None:
         for part in sorted(set(pipe_parts) | set(box_parts)):
             print(f"    {part:20s} pipe {pipe_parts.get(part, 0.0):7.1f}   "
                   f"reference {box_parts.get(part, 0.0):7.1f}")
+        solve = solve_times(Grid((nx, ny, ny), 1.0, ("y-", "y+", "z-", "z+")), args.steps)
+        print(f"  one pressure solve: lines {solve['lines']:.1f} ns/cell, transforms "
+              f"{solve['transforms']:.1f} ns/cell (lines / transforms = "
+              f"{solve['lines'] / solve['transforms']:.2f})")
 
 
 if __name__ == "__main__":
