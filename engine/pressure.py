@@ -116,6 +116,16 @@ class PoissonSolver:
         self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
         self.rhs = np.zeros(grid.shape)
         self.phi = grid.zeros()
+        walled_yz = not grid.periodic[1] and not grid.periodic[2] and grid.shape[0] > 2
+        self.lines = walled_yz if lines is None else (lines and walled_yz)
+        if self.lines:
+            self._factor_lines()
+        else:
+            self._eigenvalues()
+
+    def _eigenvalues(self) -> None:
+        """The modified wavenumbers summed over the three axes, on the spectral grid."""
+        grid = self.grid
         eig = np.zeros(self._spectral_shape())
         for a in range(3):
             n = grid.shape[a]
@@ -126,10 +136,6 @@ class PoissonSolver:
             shape[a] = -1
             eig = eig + lam.reshape(shape)
         self.eig = eig
-        walled_yz = not grid.periodic[1] and not grid.periodic[2] and grid.shape[0] > 2
-        self.lines = walled_yz if lines is None else (lines and walled_yz)
-        if self.lines:
-            self._factor_lines()
 
     def _factor_lines(self) -> None:
         """Thomas factors (and the Sherman-Morrison vector z when x is periodic) per (j, k)."""
