@@ -178,8 +178,8 @@ class PoissonSolver:
             shape[last] = shape[last] // 2 + 1
         return tuple(shape)  # type: ignore[return-value]
 
-    def _solve_by_lines(self, rhs: np.ndarray, workers: int) -> np.ndarray:
-        hat = sfft.dctn(rhs, type=2, axes=(1, 2), workers=workers)
+    def _solve_by_lines(self, rhs: np.ndarray, workers: int, overwrite: bool) -> np.ndarray:
+        hat = sfft.dctn(rhs, type=2, axes=(1, 2), workers=workers, overwrite_x=overwrite)
         line = hat[:, 0, 0]  # the pair (0, 0): lap_x phi = rhs along x, mean zero
         line_hat = np.fft.rfft(line) if self.cyclic else sfft.dct(line, type=2)
         line_hat[1:] /= self.eig_x[1:]
@@ -188,16 +188,19 @@ class PoissonSolver:
                      self._s)
         hat[:, 0, 0] = (np.fft.irfft(line_hat, n=line.size) if self.cyclic
                         else sfft.idct(line_hat, type=2))
-        return sfft.idctn(hat, type=2, axes=(1, 2), workers=workers)
+        return sfft.idctn(hat, type=2, axes=(1, 2), workers=workers, overwrite_x=True)
 
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero."""
+    def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
+        """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero. With
+        ``overwrite`` the transforms may work in rhs's memory (rhs is lost, phi may share it):
+        no arrays of grid size are allocated along the way."""
         workers = get_num_threads()
         if self.lines:
-            return self._solve_by_lines(rhs, workers)
+            return self._solve_by_lines(rhs, workers, overwrite)
         hat = rhs
         if self.wall_axes:
-            hat = sfft.dctn(hat, type=2, axes=self.wall_axes, workers=workers)
+            hat = sfft.dctn(hat, type=2, axes=self.wall_axes, workers=workers,
+                            overwrite_x=overwrite)
         if self.periodic_axes:
             hat = sfft.rfftn(hat, axes=self.periodic_axes, workers=workers)
         if not np.iscomplexobj(hat):
@@ -207,14 +210,14 @@ class PoissonSolver:
             shape = [self.grid.shape[a] for a in self.periodic_axes]
             hat = sfft.irfftn(hat, s=shape, axes=self.periodic_axes, workers=workers)
         if self.wall_axes:
-            hat = sfft.idctn(hat, type=2, axes=self.wall_axes, workers=workers)
+            hat = sfft.idctn(hat, type=2, axes=self.wall_axes, workers=workers, overwrite_x=True)
         return hat
 
     def project(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 zeta_dt: float) -> None:
         """Make (u, v, w) discretely divergence-free, (9)-(11); ghosts of u, v, w filled."""
         divergence(u, v, w, self.grid.dx, 1.0 / zeta_dt, self.rhs)
-        phi = self.solve(self.rhs)
+        phi = self.solve(self.rhs, overwrite=True)
         _to_padded(np.ascontiguousarray(phi), self.phi)
         fill_ghosts(self.phi, PRESSURE, self.walled)
         correct(u, v, w, p, self.phi, self.grid.dx, zeta_dt)
