@@ -5,8 +5,9 @@
 For each grid it times the pipe (with the seamless wall forcing) and, in the same run, the same
 grid as a triply periodic box (no wall forcing, no flow control) as the reference, and prints
 the breakdown by part (advection-diffusion, wall forcing, pressure solve, correction). Then the
-pressure solve alone on the pipe's grid, both ways, alternated in one run: y-z transforms with
-tridiagonal lines along x (what the pipe uses) against transforms along all three axes.
+pressure solve alone on the pipe's grid (periodic on all sides: the wall forcing holds the fluid
+outside the pipe), both ways, alternated in one run: y-z transforms with cyclic tridiagonal
+lines along x (what the solver uses) against transforms along all three axes.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def main() -> None:
         for part in sorted(set(pipe_parts) | set(box_parts)):
             print(f"    {part:20s} pipe {pipe_parts.get(part, 0.0):7.1f}   "
                   f"reference {box_parts.get(part, 0.0):7.1f}")
-        solve = solve_times(Grid((nx, ny, ny), 1.0, ("y-", "y+", "z-", "z+")), args.steps)
+        solve = solve_times(Grid((nx, ny, ny), 1.0), args.steps)  # the pipe's box: periodic
         print(f"  one pressure solve: lines {solve['lines']:.1f} ns/cell, transforms "
               f"{solve['transforms']:.1f} ns/cell (lines / transforms = "
               f"{solve['lines'] / solve['transforms']:.2f})")

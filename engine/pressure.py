@@ -9,8 +9,8 @@ discrete Fourier transform along periodic axes and a DCT-II along walled axes (h
 Neumann), with eigenvalues (2 cos theta - 2) / dx^2, theta = 2 pi m / n or pi m / n (the modified
 wavenumbers), so the divergence after (10) is at round-off.
 
-When y and z are walled (the pipe's box, a closed box) only those two are transformed; along x
-each pair of wavenumbers (m_y, m_z) leaves the tridiagonal system (the CaNS way)
+By default only y and z are transformed; along x each pair of wavenumbers (m_y, m_z) leaves the
+tridiagonal system (the CaNS way)
 
     phi_{i-1} - (2 + mu) phi_i + phi_{i+1} = dx^2 rhs_i,   mu = -dx^2 (lambda_y + lambda_z) >= 0,
 
@@ -106,8 +106,8 @@ def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarra
 
 
 class PoissonSolver:
-    """Exact solver of the discrete Poisson equation on the grid: transforms along every axis,
-    or (y and z walled, unless ``lines=False``) along y and z and tridiagonal lines along x."""
+    """Exact solver of the discrete Poisson equation on the grid: transforms along y and z and
+    tridiagonal lines along x, or (``lines=False``) transforms along every axis."""
 
     def __init__(self, grid: Grid, lines: bool | None = None) -> None:
         self.grid = grid
@@ -116,8 +116,7 @@ class PoissonSolver:
         self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
         self.rhs = np.zeros(grid.shape)
         self.phi = grid.zeros()
-        walled_yz = not grid.periodic[1] and not grid.periodic[2] and grid.shape[0] > 2
-        self.lines = walled_yz if lines is None else (lines and walled_yz)
+        self.lines = grid.shape[0] > 2 and (lines is None or lines)
         if self.lines:
             self._factor_lines()
         else:
@@ -138,15 +137,25 @@ class PoissonSolver:
         self.eig = eig
 
     def _factor_lines(self) -> None:
-        """Thomas factors (and the Sherman-Morrison vector z when x is periodic) per (j, k)."""
-        n, ny, nz = self.grid.shape
-        dx2 = self.grid.dx**2
-        self.cyclic = bool(self.grid.periodic[0])
-        lam_y = (2.0 * np.cos(np.pi * np.arange(ny) / ny) - 2.0) / dx2
-        lam_z = (2.0 * np.cos(np.pi * np.arange(nz) / nz) - 2.0) / dx2
-        mu = -dx2 * (lam_y[:, None] + lam_z[None, :])
+        """Thomas factors (and the Sherman-Morrison vector z when x is periodic) per pair of
+        y-z wavenumbers, on the spectral grid of the y-z transforms."""
+        grid = self.grid
+        n = grid.shape[0]
+        dx2 = grid.dx**2
+        self.cyclic = bool(grid.periodic[0])
+        self.cross_walled = tuple(a for a in (1, 2) if not grid.periodic[a])
+        self.cross_periodic = tuple(a for a in (1, 2) if grid.periodic[a])
+        shape = list(grid.shape)
+        if self.cross_periodic:
+            shape[self.cross_periodic[-1]] = shape[self.cross_periodic[-1]] // 2 + 1
+        lam = []
+        for a in (1, 2):
+            m = np.arange(shape[a])
+            theta = (2.0 * np.pi if grid.periodic[a] else np.pi) * m / grid.shape[a]
+            lam.append((2.0 * np.cos(theta) - 2.0) / dx2)
+        mu = -dx2 * (lam[0][:, None] + lam[1][None, :])
         mu[0, 0] = 1.0  # the singular pair is solved apart; any regular value keeps this finite
-        b = np.broadcast_to(-2.0 - mu, (n, ny, nz)).copy()
+        b = np.broadcast_to(-2.0 - mu, (n, *mu.shape)).copy()
         self.gamma = 2.0 + mu
         if self.cyclic:  # A' = A - u v^T with u = (gamma, 0, ..., 1), v = (1, 0, ..., 1 / gamma)
             b[0] -= self.gamma
@@ -159,17 +168,27 @@ class PoissonSolver:
         for i in range(1, n):
             inv[i] = 1.0 / (b[i] - inv[i - 1])
         self.inv = inv
-        self._s = np.zeros((ny, nz))
-        self.z = np.zeros((n, ny, nz))
-        self.fact = np.ones((ny, nz))
+        self.z = np.zeros_like(b)
+        self.fact = np.ones_like(mu)
         if self.cyclic:
             self.z[0] = self.gamma
             self.z[-1] = 1.0
-            _solve_lines(self.z, inv, self.z, self.gamma, self.fact, 1.0, False, self._s)
+            _solve_lines(self.z, inv, self.z, self.gamma, self.fact, 1.0, False,
+                         np.zeros_like(mu))
             self.fact = 1.0 / (1.0 + self.z[0] + self.z[-1] / self.gamma)
-        m = np.arange(n // 2 + 1 if self.cyclic else n)
-        theta = 2.0 * np.pi * m / n if self.cyclic else np.pi * m / n
+        self._s = np.zeros(mu.shape, dtype=complex if self.cross_periodic else float)
+        theta = (2.0 * np.pi if self.cyclic else np.pi) * np.arange(n) / n
         self.eig_x = (2.0 * np.cos(theta) - 2.0) / dx2
+
+    def _x_line(self, line: np.ndarray) -> np.ndarray:
+        """The pair (0, 0): lap_x phi = line along x (periodic or Neumann), mean zero."""
+        if not self.cyclic and np.iscomplexobj(line):
+            return self._x_line(line.real) + 1j * self._x_line(line.imag)
+        hat = np.fft.fft(line) if self.cyclic else sfft.dct(line, type=2)
+        hat[1:] /= self.eig_x[1:]
+        hat[0] = 0.0
+        out = np.fft.ifft(hat) if self.cyclic else sfft.idct(hat, type=2)
+        return out if np.iscomplexobj(line) else out.real
 
     def _spectral_shape(self) -> tuple[int, int, int]:
         shape = list(self.grid.shape)
@@ -179,16 +198,23 @@ class PoissonSolver:
         return tuple(shape)  # type: ignore[return-value]
 
     def _solve_by_lines(self, rhs: np.ndarray, workers: int, overwrite: bool) -> np.ndarray:
-        hat = sfft.dctn(rhs, type=2, axes=(1, 2), workers=workers, overwrite_x=overwrite)
-        line = hat[:, 0, 0]  # the pair (0, 0): lap_x phi = rhs along x, mean zero
-        line_hat = np.fft.rfft(line) if self.cyclic else sfft.dct(line, type=2)
-        line_hat[1:] /= self.eig_x[1:]
-        line_hat[0] = 0.0
+        hat = rhs
+        if self.cross_walled:
+            hat = sfft.dctn(hat, type=2, axes=self.cross_walled, workers=workers,
+                            overwrite_x=overwrite)
+        if self.cross_periodic:
+            hat = sfft.rfftn(hat, axes=self.cross_periodic, workers=workers)
+        line = self._x_line(hat[:, 0, 0])
         _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2, self.cyclic,
                      self._s)
-        hat[:, 0, 0] = (np.fft.irfft(line_hat, n=line.size) if self.cyclic
-                        else sfft.idct(line_hat, type=2))
-        return sfft.idctn(hat, type=2, axes=(1, 2), workers=workers, overwrite_x=True)
+        hat[:, 0, 0] = line
+        if self.cross_periodic:
+            hat = sfft.irfftn(hat, s=[self.grid.shape[a] for a in self.cross_periodic],
+                              axes=self.cross_periodic, workers=workers)
+        if self.cross_walled:
+            hat = sfft.idctn(hat, type=2, axes=self.cross_walled, workers=workers,
+                             overwrite_x=True)
+        return hat
 
     def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
         """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero. With

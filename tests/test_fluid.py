@@ -73,10 +73,12 @@ def test_plane_channel(axis):
     assert abs(runs[-1].flow_rate_error) < 1e-10
 
 
-@pytest.mark.parametrize("walls", [("y-", "y+", "z-", "z+"), ("x-", "x+", "y-", "y+", "z-", "z+")])
+@pytest.mark.parametrize("walls", [(), ("y-", "y+"), ("y-", "y+", "z-", "z+"),
+                                   ("x-", "x+", "y-", "y+", "z-", "z+")])
 def test_line_solver_matches_the_transforms_and_projects_to_round_off(walls):
-    """The y-z transforms with tridiagonal lines along x (cyclic when x is periodic) give the
-    transform solver's phi to round-off, and the projected field is divergence-free."""
+    """The y-z transforms (DCT-II on walled, FFT on periodic axes) with tridiagonal lines along
+    x (cyclic when x is periodic) give the all-axes transform solver's phi to round-off, and
+    the projected field is divergence-free."""
     from engine.boundary import fill_velocity_ghosts
     from engine.grid import Grid
     from engine.pressure import PoissonSolver, divergence
