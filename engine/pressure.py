@@ -197,23 +197,23 @@ class PoissonSolver:
             shape[last] = shape[last] // 2 + 1
         return tuple(shape)  # type: ignore[return-value]
 
-    def _solve_by_lines(self, rhs: np.ndarray, workers: int, overwrite: bool) -> np.ndarray:
-        hat = rhs
-        if self.cross_walled:
-            hat = sfft.dctn(hat, type=2, axes=self.cross_walled, workers=workers,
-                            overwrite_x=overwrite)
-        if self.cross_periodic:
-            hat = sfft.rfftn(hat, axes=self.cross_periodic, workers=workers)
-        line = self._x_line(hat[:, 0, 0])
-        _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2, self.cyclic,
-                     self._s)
-        hat[:, 0, 0] = line
-        if self.cross_periodic:
-            hat = sfft.irfftn(hat, s=[self.grid.shape[a] for a in self.cross_periodic],
-                              axes=self.cross_periodic, workers=workers)
-        if self.cross_walled:
-            hat = sfft.idctn(hat, type=2, axes=self.cross_walled, workers=workers,
-                             overwrite_x=True)
+    def _forward(self, hat: np.ndarray, walled: tuple[int, ...], periodic: tuple[int, ...],
+                 workers: int, overwrite: bool) -> np.ndarray:
+        """DCT-II along the walled axes, then a real FFT along the periodic ones."""
+        if walled:
+            hat = sfft.dctn(hat, type=2, axes=walled, workers=workers, overwrite_x=overwrite)
+        if periodic:
+            hat = sfft.rfftn(hat, axes=periodic, workers=workers)
+        return hat
+
+    def _inverse(self, hat: np.ndarray, walled: tuple[int, ...], periodic: tuple[int, ...],
+                 workers: int) -> np.ndarray:
+        """The inverse of ``_forward``, in place where the transforms allow."""
+        if periodic:
+            hat = sfft.irfftn(hat, s=[self.grid.shape[a] for a in periodic], axes=periodic,
+                              workers=workers)
+        if walled:
+            hat = sfft.idctn(hat, type=2, axes=walled, workers=workers, overwrite_x=True)
         return hat
 
     def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
@@ -222,22 +222,17 @@ class PoissonSolver:
         no arrays of grid size are allocated along the way."""
         workers = get_num_threads()
         if self.lines:
-            return self._solve_by_lines(rhs, workers, overwrite)
-        hat = rhs
-        if self.wall_axes:
-            hat = sfft.dctn(hat, type=2, axes=self.wall_axes, workers=workers,
-                            overwrite_x=overwrite)
-        if self.periodic_axes:
-            hat = sfft.rfftn(hat, axes=self.periodic_axes, workers=workers)
-        if not np.iscomplexobj(hat):
-            hat = np.ascontiguousarray(hat)
-        _divide(hat, self.eig)
-        if self.periodic_axes:
-            shape = [self.grid.shape[a] for a in self.periodic_axes]
-            hat = sfft.irfftn(hat, s=shape, axes=self.periodic_axes, workers=workers)
-        if self.wall_axes:
-            hat = sfft.idctn(hat, type=2, axes=self.wall_axes, workers=workers, overwrite_x=True)
-        return hat
+            walled, periodic = self.cross_walled, self.cross_periodic
+            hat = self._forward(rhs, walled, periodic, workers, overwrite)
+            line = self._x_line(hat[:, 0, 0])
+            _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2,
+                         self.cyclic, self._s)
+            hat[:, 0, 0] = line
+        else:
+            walled, periodic = self.wall_axes, self.periodic_axes
+            hat = np.ascontiguousarray(self._forward(rhs, walled, periodic, workers, overwrite))
+            _divide(hat, self.eig)
+        return self._inverse(hat, walled, periodic, workers)
 
     def project(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 zeta_dt: float) -> None:
