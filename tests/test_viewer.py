@@ -374,6 +374,18 @@ def _wait_for(predicate: Any, timeout: float, what: str) -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def _back_to(page: Any, reference: np.ndarray, other: np.ndarray, what: str) -> None:
+    """Wait until the canvas is back to ``reference`` after a toggle that showed ``other``:
+    at most half as far from ``reference`` as from ``other`` (software WebGL may redraw the
+    whole canvas slightly differently in between, at another resolution too)."""
+
+    def back() -> bool:
+        now = _canvas(page)
+        return 2 * _changed(reference, now) < _changed(other, now)
+
+    _wait_for(back, 30, what)
+
+
 def _open(browser: Any, url: str) -> Any:
     page = browser.new_page(viewport={"width": 800, "height": 500})
     page.goto(url)
@@ -381,10 +393,17 @@ def _open(browser: Any, url: str) -> Any:
 
 
 def _changed(a: np.ndarray, b: np.ndarray) -> int:
-    """Pixels that differ clearly between two pictures (all of them if the sizes differ)."""
-    if a.shape != b.shape:
-        return max(a.shape[0] * a.shape[1], b.shape[0] * b.shape[1])
-    return int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
+    """Pixels that differ clearly between two pictures. viser lowers the canvas resolution when
+    software WebGL draws slowly (and may keep it lower): two pictures of different sizes are
+    compared as 4 x 4 block means on the smaller grid, the count scaled back to pixels."""
+    from PIL import Image
+
+    if a.shape == b.shape:
+        return int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
+    size = (min(a.shape[1], b.shape[1]) // 4, min(a.shape[0], b.shape[0]) // 4)
+    a, b = (np.asarray(Image.fromarray(x.astype(np.uint8)).resize(size, Image.Resampling.BOX),
+                       dtype=np.int64) for x in (a, b))
+    return 16 * int(np.count_nonzero(np.abs(a - b).sum(-1) > 60))
 
 
 def _stable(page: Any, timeout: float = 30.0) -> np.ndarray:
@@ -454,8 +473,9 @@ def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> N
         # The pipe: hiding it changes the picture.
         viewer.show_walls.value = False
         assert _until_changed(page, first, 2000) > 2000
+        hidden = _stable(page)
         viewer.show_walls.value = True
-        _wait_for(lambda: _changed(first, _canvas(page)) < 50, 30, "the pipe to come back")
+        _back_to(page, first, hidden, "the pipe to come back")
 
         # The bed is marked: drawing the bed particles in full colour changes the picture, and
         # marking them again changes it back (compared with the unmarked picture: software WebGL
@@ -476,8 +496,9 @@ def test_pipe_view_in_browser(browser: Any, finished_store: SyntheticStore) -> N
         # The bed surface mesh is drawn when switched on.
         viewer.show_surface.value = True
         assert _until_changed(page, last, 500) > 500
+        shown = _stable(page)
         viewer.show_surface.value = False
-        _wait_for(lambda: _changed(last, _canvas(page)) < 50, 30, "the surface to go")
+        _back_to(page, last, shown, "the surface to go")
 
         # Colour by streamwise speed: the moving particles turn teal (viridis at 0.8 / 1.5).
         viewer.colour_by.value = "streamwise speed"
