@@ -31,6 +31,24 @@ class SceneRejected(PipebedError):
         ]
 
 
+class InvalidRequest(PipebedError, ValueError):
+    """422 for anything but the scene: a query parameter (``status``, ``limit``) out of range."""
+
+
+class ServerUnavailable(PipebedError, ConnectionError):
+    """No server answers at the client's URL (refused, unreachable or timed out)."""
+
+    def __init__(self, url: str, reason: object) -> None:
+        port = url.rsplit(":", 1)[-1].split("/")[0]
+        hint = f" --port {port}" if port.isdigit() and port != "8000" else ""
+        super().__init__(
+            f"no pipebed server answers at {url} ({reason}).\n"
+            f"  Start one with `pipebed serve{hint}` (or `bash scripts/serve.sh`), or give the"
+            " address of a running one: Client(url=..., token=...)."
+        )
+        self.url = url
+
+
 class Unauthorized(PipebedError):
     """401: no token or a wrong one."""
 
@@ -63,9 +81,21 @@ def raise_for(response: httpx.Response) -> None:
     except ValueError:
         detail = response.text
     code = response.status_code
-    if code == 422:
-        lines = [f"{err.get('path') or '(scene)'}: {err.get('msg')}" for err in detail or []]
+    errors = detail if isinstance(detail, list) else []
+    if code == 422 and all((err.get("loc") or ["body"])[0] == "body" for err in errors):
+        lines = [f"{err.get('path') or '(scene)'}: {err.get('msg')}" for err in errors]
         raise SceneRejected("scene rejected:\n  " + "\n  ".join(lines), code, detail)
+    if code == 422:
+        lines = [
+            f"{'.'.join(str(p) for p in err.get('loc', [])[1:])}: {err.get('msg')}"
+            for err in errors
+        ]
+        raise InvalidRequest(
+            f"{response.request.method} {response.request.url.path} refused:\n  "
+            + "\n  ".join(lines),
+            code,
+            detail,
+        )
     text = f"{code} {response.request.method} {response.request.url}: {detail}"
     if code == 401:
         raise Unauthorized(text, code, detail)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import copy
+import html
 import itertools
 import json
+import math
 import time
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
@@ -15,12 +17,17 @@ from typing import TYPE_CHECKING, Any
 import httpx
 from tqdm.auto import tqdm
 
-from client.errors import JobFailed, raise_for
+from client.errors import JobFailed, NotFound, ServerUnavailable, raise_for
 
 if TYPE_CHECKING:
+    import pandas
     import xarray
 
 FINISHED = ("successful", "failed", "dismissed")
+STATUSES = ("accepted", "running", *FINISHED)
+FIRST_CONTACT_S = 1.5
+"""Before a server has answered once, refused connections are retried this long only."""
+CONNECT_TIMEOUT_S = 3.0
 SceneLike = Any  # engine.Scene, a dict, or the path of a TOML / JSON file
 
 
@@ -37,8 +44,9 @@ def _scene_dict(scene: SceneLike) -> dict[str, Any]:
 
 
 def _with(data: dict[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
-    """A copy of ``data`` with ``key.path`` values set (integer parts index lists); the same rule
-    as ``engine.scene.set_values``, kept here so that the client does not import the engine."""
+    """A copy of ``data`` with ``key.path`` values set (integer parts index lists): the rule of
+    ``engine.scene.set_values`` (the CLI's ``--set``), restated so that the client does not
+    import the engine; tests/test_client.py checks that the two agree."""
     out = copy.deepcopy(data)
     for key, value in params.items():
         *parents, last = key.split(".")
@@ -62,9 +70,73 @@ class SweepPoint:
     error: str | None = None
 
 
+def _flat(prefix: str, value: Any, out: dict[str, Any]) -> None:
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            _flat(f"{prefix}.{key}" if prefix else str(key), item, out)
+    else:
+        out[prefix] = value
+
+
+class Sweep(list[SweepPoint]):
+    """The points of a sweep (a list), with a table of them: ``to_dataframe()`` and, in
+    Jupyter, an HTML table."""
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One flat dict per point: the parameters, the job, then the summary
+        (``mean.flow_rate``, ``darcy_friction_factor``, ...)."""
+        out = []
+        for point in self:
+            row: dict[str, Any] = dict(point.params)
+            info = point.job._info or {}
+            row.update(job=point.job.id, status=info.get("status"), error=point.error)
+            _flat("", point.result or {}, row)
+            out.append(row)
+        return out
+
+    def to_dataframe(self) -> pandas.DataFrame:
+        """The points as a pandas DataFrame, one row per point."""
+        import pandas
+
+        return pandas.DataFrame(self.rows())
+
+    def _repr_html_(self) -> str:
+        rows = self.rows()
+        columns = list(dict.fromkeys(key for row in rows for key in row))
+        head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+        body = "".join(
+            "<tr>" + "".join(f"<td>{_cell(row.get(c))}</td>" for c in columns) + "</tr>"
+            for row in rows
+        )
+        return (
+            f"<div><b>sweep</b> of {len(self)} jobs"
+            f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>"
+        )
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return html.escape(str(value))
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    seconds = int(round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}:{rest // 60:02d}:{rest % 60:02d}" if hours else f"{rest // 60}:{rest % 60:02d}"
+
+
 class Client:
-    """The job server at ``url``. Connection errors are retried for ``retry_for`` seconds
-    (a POST only when nothing was sent), so a server restart does not break a ``wait``."""
+    """The job server at ``url``.
+
+    A server that has never answered is an error within a few seconds (``ServerUnavailable``,
+    naming the URL and how to start one). Once it has answered, connection errors are retried
+    for ``retry_for`` seconds (a POST only when nothing was sent), so that a server restart
+    does not break a ``wait``."""
 
     def __init__(
         self,
@@ -78,7 +150,12 @@ class Client:
         self.token = token
         self.retry_for = retry_for
         self.headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._http = httpx.Client(base_url=self.url, headers=self.headers, timeout=timeout)
+        self._http = httpx.Client(
+            base_url=self.url,
+            headers=self.headers,
+            timeout=httpx.Timeout(timeout, connect=min(timeout, CONNECT_TIMEOUT_S)),
+        )
+        self._answered = False
 
     def __enter__(self) -> Client:
         return self
@@ -91,7 +168,8 @@ class Client:
 
     def request(self, method: str, path: str, *, idempotent: bool = True, **kw: Any) -> Any:
         """One call of the API; raises the typed errors of ``client.errors`` for 4xx."""
-        deadline = time.monotonic() + self.retry_for
+        window = self.retry_for if self._answered else min(self.retry_for, FIRST_CONTACT_S)
+        deadline = time.monotonic() + window
         pause = 0.2
         while True:
             try:
@@ -99,8 +177,11 @@ class Client:
             except httpx.TransportError as exc:
                 unsent = isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)
                 if not (idempotent or unsent) or time.monotonic() + pause > deadline:
+                    if unsent:
+                        raise ServerUnavailable(self.url, str(exc) or type(exc).__name__) from exc
                     raise
             else:
+                self._answered = True
                 if response.status_code not in (502, 503, 504) or not idempotent:
                     raise_for(response)
                     return response
@@ -112,9 +193,14 @@ class Client:
     def health(self) -> dict[str, Any]:
         return self.request("GET", "/health").json()
 
-    def submit(self, scene: SceneLike) -> Job:
-        """Queue a scene (``engine.Scene``, dict, or a TOML / JSON file path)."""
-        if isinstance(scene, str | Path) and Path(scene).suffix.lower() != ".json":
+    def submit(self, scene: SceneLike, set: Mapping[str, Any] | None = None) -> Job:
+        """Queue a scene (``engine.Scene``, dict, or a TOML / JSON file path).
+
+        ``set`` overrides keys by their path, like the CLI's ``--set``:
+        ``submit("scenes/first.toml", set={"numerics.cells_per_diameter": 8})``."""
+        if set:
+            body: dict[str, Any] = {"json": _with(_scene_dict(scene), set)}
+        elif isinstance(scene, str | Path) and Path(scene).suffix.lower() != ".json":
             body = {
                 "content": Path(scene).read_bytes(),
                 "headers": {"Content-Type": "application/toml"},
@@ -125,12 +211,23 @@ class Client:
         return Job(self, info["id"], info)
 
     def job(self, job_id: str) -> Job:
-        return Job(self, job_id)
+        """The job ``job_id``; ``NotFound`` naming it if the server has no such job."""
+        job = Job(self, job_id)
+        job.info()
+        return job
 
     def jobs(self, status: str | Sequence[str] | None = None, limit: int = 100) -> list[Job]:
+        """The jobs, newest first, optionally of some statuses only (``STATUSES``)."""
         params: dict[str, Any] = {"limit": limit}
         if status is not None:
-            params["status"] = [status] if isinstance(status, str) else list(status)
+            wanted = [status] if isinstance(status, str) else list(status)
+            unknown = [s for s in wanted if s not in STATUSES]
+            if unknown:
+                raise ValueError(
+                    f"unknown job status {', '.join(map(repr, unknown))}; a job is one of "
+                    + ", ".join(STATUSES)
+                )
+            params["status"] = wanted
         listed = self.request("GET", "/jobs", params=params).json()["jobs"]
         return [Job(self, info["id"], info) for info in listed]
 
@@ -142,12 +239,12 @@ class Client:
         progress: bool = True,
         wait: bool = True,
         poll_s: float = 0.5,
-    ) -> list[SweepPoint]:
+    ) -> Sweep:
         """Submit every combination of ``grid`` ({"flow.bulk_velocity": [...], ...}) over the
         base scene; with ``wait``, gather the summaries (a failed point carries its error)."""
         base = _scene_dict(base_scene)
         keys = list(grid)
-        points = []
+        points = Sweep()
         for values in itertools.product(*(grid[k] for k in keys)):
             params = dict(zip(keys, values, strict=True))
             points.append(SweepPoint(params, self.submit(_with(base, params))))
@@ -184,6 +281,35 @@ class Job:
         status = self._info["status"] if self._info else "?"
         return f"Job({self.id!r}, {status})"
 
+    def _repr_html_(self) -> str:
+        """Jupyter: the job's last known status as a small table with a progress bar."""
+        info = self._info or {}
+        status = str(info.get("status", "?"))
+        links = " · ".join(
+            f'<a href="{html.escape(link["href"])}" target="_blank">{html.escape(link["rel"])}</a>'
+            for link in info.get("links", [])
+            if link.get("rel") in ("self", "results", "store", "view")
+        )
+        rows = [
+            ("status", html.escape(status)),
+            (
+                "progress",
+                f'<progress value="{info.get("progress", 0)}" max="100"></progress> '
+                f"{info.get('progress', 0)} %, step {info.get('step', 0):,} of "
+                f"{info.get('n_steps', 0):,}",
+            ),
+            ("t*", _cell(info.get("t_star"))),
+            ("wall time", _duration(info.get("wall_s"))),
+            ("ETA", _duration(info.get("eta_s")) if status == "running" else ""),
+            ("message", html.escape(str(info.get("message", "")))),
+            ("links", links),
+        ]
+        body = "".join(
+            f"<tr><th style='text-align:left'>{k}</th><td>{v}</td></tr>" for k, v in rows
+        )
+        name = html.escape(str(info.get("name", "")))
+        return f"<div><b>job {html.escape(self.id)}</b> {name}<table>{body}</table></div>"
+
     @property
     def url(self) -> str:
         return f"{self.client.url}/jobs/{self.id}"
@@ -194,7 +320,14 @@ class Job:
 
     def info(self) -> dict[str, Any]:
         """The whole status document (progress, step, t*, ETA, message, links)."""
-        self._info = self.client.request("GET", f"/jobs/{self.id}").json()
+        try:
+            self._info = self.client.request("GET", f"/jobs/{self.id}").json()
+        except NotFound as exc:
+            raise NotFound(
+                f"no job {self.id!r} on {self.client.url} (Client.jobs() lists the jobs there)",
+                exc.status_code,
+                exc.detail,
+            ) from None
         return self._info
 
     def status(self) -> str:
@@ -204,19 +337,24 @@ class Job:
     def wait(
         self, progress: bool = True, timeout: float | None = None, poll_s: float = 0.5
     ) -> dict[str, Any]:
-        """Block until the job ends (with a progress bar); returns its last status."""
+        """Block until the job ends (with a progress bar in steps, with the server's ETA);
+        returns its last status."""
         deadline = None if timeout is None else time.monotonic() + timeout
         name = (self._info or {}).get("name", self.id[:8])
-        with tqdm(total=100, desc=name, unit="%", disable=not progress) as bar:
+        bar_format = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} steps [{postfix}]"
+        with tqdm(
+            total=(self._info or {}).get("n_steps") or 1,
+            desc=name,
+            unit="step",
+            bar_format=bar_format,
+            disable=not progress,
+        ) as bar:
             while True:
                 info = self.info()
-                bar.n = info["progress"]
-                bar.set_postfix(
-                    status=info["status"],
-                    step=info["step"],
-                    t_star=f"{info['t_star']:.3g}",
-                    eta_s=info["eta_s"],
-                )
+                bar.total = max(info["n_steps"], info["step"], 1)
+                bar.n = bar.total if info["status"] == "successful" else info["step"]
+                bar.set_postfix_str(_postfix(info), refresh=False)
+                bar.refresh()
                 if info["status"] in FINISHED:
                     return info
                 if deadline is not None and time.monotonic() > deadline:
@@ -233,6 +371,10 @@ class Job:
     def open(self, group: str | None = None, **kwargs: Any) -> xarray.Dataset:
         """The job's store as an xarray Dataset read over HTTP (also while it grows)."""
         import xarray
+
+        info = self.info()
+        if info["status"] in ("accepted", "dismissed"):
+            raise NotFound(f"job {self.id} is {info['status']}: it has no store to open")
 
         options = {"client_kwargs": {"headers": self.client.headers}}
         return xarray.open_zarr(
@@ -255,6 +397,17 @@ class Job:
                     yield json.loads(line[5:])
 
 
+def _postfix(info: dict[str, Any]) -> str:
+    status = info["status"]
+    parts = [status, f"t*={info['t_star']:.3g}", f"{_duration(info['wall_s'])} elapsed"]
+    if status == "running":
+        parts.append(f"ETA {_duration(info['eta_s'])} (server)")
+    message = str(info.get("message") or "")
+    if message and status != "successful":
+        parts.append(message if len(message) <= 40 else message[:39] + "…")
+    return ", ".join(parts)
+
+
 def sweep(
     base_scene: SceneLike,
     grid: Mapping[str, Sequence[Any]],
@@ -262,7 +415,7 @@ def sweep(
     url: str = "http://127.0.0.1:8000",
     token: str | None = None,
     progress: bool = True,
-) -> list[SweepPoint]:
+) -> Sweep:
     """``Client(url, token).sweep(base_scene, grid)``: submit the batch, gather the results."""
     with Client(url, token) as c:
         return c.sweep(base_scene, grid, progress=progress)

@@ -9,6 +9,7 @@ CFL, viscous number, Shields numbers, particle counts, memory and cost.
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import tomllib
@@ -59,6 +60,33 @@ NS_PER_MARKER_STEP = 400.0
 
 class Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _unknown_keys(cls, data: Any, handler: Any) -> Any:
+        """Name the keys meant by a misspelt one (``cells`` -> ``cells_per_diameter``)."""
+        try:
+            return handler(data)
+        except ValidationError as exc:
+            errors = exc.errors()
+            if not any(e["type"] == "extra_forbidden" and len(e["loc"]) == 1 for e in errors):
+                raise
+            lines = []
+            for err in errors:
+                msg = err["msg"]
+                if err["type"] == "extra_forbidden" and len(err["loc"]) == 1:
+                    msg = _unknown_key_message(str(err["loc"][0]), list(cls.model_fields))
+                lines.append(dict(type=PydanticCustomError(err["type"], msg), loc=err["loc"],
+                                  input=err.get("input")))
+            raise ValidationError.from_exception_data(exc.title, lines) from None
+
+
+def _unknown_key_message(key: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=2, cutoff=0.6)
+    close += [k for k in known if k not in close and len(key) > 2 and (key in k or k in key)]
+    if close:
+        return f"unknown key {key!r}; did you mean {' or '.join(map(repr, close[:2]))}?"
+    return f"unknown key {key!r}; the keys here are {', '.join(known)}"
 
 
 class Fluid(Model):

@@ -16,7 +16,7 @@ from server.config import Settings
 from server.deps import require_token
 from server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
 from server.jobs import JobStore
-from server.routes import health, jobs
+from server.routes import health, jobs, root, view
 from server.views import Viewers
 
 log = logging.getLogger("pipebed.server")
@@ -66,11 +66,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.store = JobStore(settings.database_path)
     app.state.executor = make_executor(settings)
-    app.state.viewers = Viewers(
-        settings.host, settings.token.get_secret_value() if settings.token else None
-    )
+    app.state.viewers = Viewers(settings.max_viewers, settings.viewer_idle_s)
+    app.include_router(root.router)
     app.include_router(health.router)
     app.include_router(jobs.router)
+    app.include_router(view.router)
     _with_scene_schema(app)
     if protected:
 
@@ -97,6 +97,32 @@ def _with_scene_schema(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+def banner(settings: Settings, viewer: bool) -> str:
+    """What ``pipebed serve`` prints at start: where the docs, the jobs and the viewer are."""
+    everywhere = settings.host in ("0.0.0.0", "::", "")
+    host = "localhost" if everywhere else settings.host
+    host = f"[{host}]" if ":" in host else host
+    base = f"http://{host}:{settings.port}"
+    protected = settings.token is not None
+    bearer = "  (send the header Authorization: Bearer TOKEN)" if protected else ""
+    lines = [
+        f"pipebed job service at {base}"
+        + (f" (listening on every interface, {settings.host})" if everywhere else ""),
+        f"  landing page   {base}/",
+        f"  API docs       {base}/docs"
+        if not protected
+        else f"  API schema     {base}/openapi.json{bearer}",
+        f"  jobs           {base}/jobs{bearer}",
+    ]
+    if viewer:
+        query = "?token=TOKEN" if protected else ""
+        lines.append(f"  3D view        {base}/jobs/<job id>/view{query}  (open it in a browser)")
+    token = ", token=TOKEN" if protected else ""
+    lines.append(f"  from Python    from client import Client; Client({base!r}{token})")
+    lines.append(f"  data           {settings.data_dir.resolve()}")
+    return "\n".join(lines)
+
+
 def serve(
     host: str | None = None,
     port: int | None = None,
@@ -120,8 +146,10 @@ def serve(
         log.warning(
             "serving on %s without a token: anyone who reaches it can run jobs", settings.host
         )
+    app = create_app(settings)
+    print(banner(settings, app.state.viewers.available), flush=True)
     uvicorn.run(
-        create_app(settings),
+        app,
         host=settings.host,
         port=settings.port,
         timeout_graceful_shutdown=5,

@@ -35,6 +35,10 @@ class Settings(BaseSettings):
     max_restarts: int = Field(3, ge=0, description="resumes after worker deaths before failing")
     poll_s: float = Field(0.5, gt=0, description="scheduler and event-stream period")
     shutdown_s: float = Field(30.0, ge=0, description="wait for workers to checkpoint on stop")
+    max_viewers: int = Field(4, ge=1, description="3D views open at once (least recent closes)")
+    viewer_idle_s: float = Field(
+        600.0, gt=0, description="a 3D view without a browser this long is closed"
+    )
 
     @property
     def database_path(self) -> Path:

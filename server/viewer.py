@@ -77,6 +77,9 @@ BLOCK_CACHE_BYTES = 256 * 2**20
 
 #: Vertical field of view of the camera (radians).
 CAMERA_FOV = math.radians(50.0)
+#: Width over height of the part of the page the scene is framed in: a wide browser window
+#: less the floating control panel on the right.
+VIEW_ASPECT = 1.2
 
 PIPE_COLOUR = (150, 175, 200)
 BED_SURFACE_COLOUR = (200, 165, 95)
@@ -390,9 +393,43 @@ def box_edges(lengths: npt.ArrayLike) -> np.ndarray:
     return np.array(segs, dtype=np.float32)
 
 
+def fit_distance(
+    corners: FloatArray,
+    look_at: FloatArray,
+    direction: FloatArray,
+    fov: float = CAMERA_FOV,
+    aspect: float = VIEW_ASPECT,
+    margin: float = 1.08,
+) -> float:
+    """Distance from ``look_at`` along ``direction`` (unit, towards the camera) at which every
+    corner lies inside the view: vertical field of view ``fov``, width ``aspect`` x height.
+
+    A point q (relative to ``look_at``) is at depth dist - q.d; it fits while its sideways and
+    upward offsets over that depth stay within the tangents of the half-angles.
+    """
+    d = np.asarray(direction, dtype=np.float64)
+    up = np.array([0.0, 0.0, 1.0])
+    right = np.cross(-d, up)
+    if np.linalg.norm(right) < 1e-9:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    upward = np.cross(right, -d)
+    q = np.asarray(corners, dtype=np.float64) - np.asarray(look_at, dtype=np.float64)
+    tan_v = math.tan(0.5 * fov)
+    tan_h = aspect * tan_v
+    need = q @ d + np.maximum(np.abs(q @ right) / tan_h, np.abs(q @ upward) / tan_v)
+    return margin * float(np.max(need))
+
+
 def bed_mask(u_x: npt.ArrayLike, u_ref: float, fraction: float = BED_SPEED_FRACTION) -> np.ndarray:
     """Bed particles: streamwise speed |u_x| below ``fraction`` of the reference velocity."""
     return np.abs(np.asarray(u_x, dtype=np.float64)) < fraction * u_ref
+
+
+def all_at_rest(velocity: npt.ArrayLike) -> bool:
+    """Every particle exactly at rest: the initial state of a run (t = 0), where slowness says
+    nothing about a bed, so that no particle is marked."""
+    return not np.any(np.asarray(velocity))
 
 
 def _cap_volume(h: FloatArray, r: FloatArray) -> FloatArray:
@@ -565,6 +602,8 @@ class StoreReader:
 
     def __init__(self, store: str | Path, token: str | None = None) -> None:
         self.location = str(store)
+        if not self.location.startswith(("http://", "https://")) and not Path(store).is_dir():
+            raise FileNotFoundError(f"no result store at {self.location}")
         self._store = _open_store(store, token)
         self._lock = threading.RLock()
         self.attrs: dict[str, Any] = {}
@@ -575,6 +614,8 @@ class StoreReader:
         self._arrays: dict[str, zarr.Array | None] = {}
         self._block: tuple[int, int, np.ndarray, np.ndarray] | None = None
         self.refresh()
+        if not self.attrs and self.location.startswith(("http://", "https://")):
+            raise FileNotFoundError(f"no result store at {self.location} (not there yet?)")
 
     def _array(self, path: str) -> zarr.Array | None:
         try:
@@ -893,24 +934,34 @@ class StoreViewer:
             self.frame_slider.value = self.n_frames - 1
 
     # ----------------------------------------------------------------------------- camera
+    def drawn_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners of what is drawn (in D): the domain, with its periodic
+        images along x when they are shown."""
+        lengths = self.domain.lengths / self.length
+        lo, hi = np.zeros(3), lengths.copy()
+        if self.domain.periodic_x and self.show_images.value:
+            lo[0], hi[0] = -lengths[0], 2.0 * lengths[0]
+        return lo, hi
+
     def camera_pose(self, preset: str) -> tuple[np.ndarray, np.ndarray]:
         """(position, look_at) of a camera preset: ``Side``, ``End-on`` or ``Oblique``.
 
-        The distance fits one period of the domain (field of view ``CAMERA_FOV``).
+        The camera looks at the centre of what is drawn from the preset's direction, at the
+        distance where all of it fits in the view (``fit_distance``): the whole pipe, periodic
+        images included, on open.
         """
-        lx, ly, lz = self.domain.lengths / self.length
-        yc, zc = self.domain.axis / self.length
-        centre = np.array([0.5 * lx, yc, zc])
-        dist = max(0.9 * lx, 1.2 * max(ly, lz)) / math.tan(0.5 * CAMERA_FOV) + 0.5 * ly
-        if preset == "Side":
-            pos = centre + np.array([0.0, -dist, 0.0])
-        elif preset == "End-on":
-            start = -lx if self.domain.periodic_x and self.show_images.value else 0.0
-            pos = np.array([start - 1.2 * max(ly, lz) / math.tan(0.5 * CAMERA_FOV), yc, zc])
-        else:
-            direction = np.array([-0.35, -0.85, 0.45])
-            pos = centre + dist * direction / np.linalg.norm(direction)
-        return pos, centre
+        lo, hi = self.drawn_bounds()
+        centre = 0.5 * (lo + hi)
+        centre[1:] = self.domain.axis / self.length
+        direction = {
+            "Side": np.array([0.0, -1.0, 0.0]),
+            "End-on": np.array([-1.0, 0.0, 0.0]),
+        }.get(preset, np.array([-0.35, -0.85, 0.45]))
+        direction = direction / np.linalg.norm(direction)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        dist = fit_distance(corners, centre, direction)
+        return centre + dist * direction, centre
 
     def set_camera(self, preset: str, client: viser.ClientHandle | None = None) -> None:
         """Move one client's camera (or every client's) to a preset."""
@@ -1045,8 +1096,12 @@ class StoreViewer:
         self._ensure_meshes()
         scene = self.server.scene
         lx = float(self.domain.lengths[0]) / self.length
-        bed = bed_mask(vel[:, 0], self.u_ref, float(self.bed_fraction.value))
-        self._bed = bed
+        if all_at_rest(vel):
+            bed = np.zeros(len(vel), dtype=bool)
+            self._bed = None
+        else:
+            bed = bed_mask(vel[:, 0], self.u_ref, float(self.bed_fraction.value))
+            self._bed = bed
         shifts = self._images() if self.show_images.value else (0,)
         radii = 0.5 * self.reader.diameter
         with self.server.atomic():
@@ -1164,14 +1219,20 @@ class StoreViewer:
             f"frame {self.current + 1} / {n} · t = {t:.4g} s · status: {status}</div>"
         )
         bed = self._bed
-        if bed is not None and len(self.reader.species_id) == len(bed):
-            rows = "".join(
-                f"<tr><td>{_swatch(s.colour)} {html.escape(s.name)}</td>"
-                f"<td>{int(np.sum(self.reader.species_id == s.index))} particles</td>"
-                f"<td>{int(np.sum(bed[self.reader.species_id == s.index]))} in the bed</td></tr>"
-                for s in self.species
+        ids = self.reader.species_id
+        if bed is not None and len(ids) != len(bed):
+            return
+        rows = "".join(
+            f"<tr><td>{_swatch(s.colour)} {html.escape(s.name)}</td>"
+            f"<td>{int(np.sum(ids == s.index))} particles</td>"
+            + (
+                f"<td>{int(np.sum(bed[ids == s.index]))} in the bed</td></tr>"
+                if bed is not None
+                else "<td>all at rest: no bed marked</td></tr>"
             )
-            self.counts.content = f"<div style='font-size:0.85em'><table>{rows}</table></div>"
+            for s in self.species
+        )
+        self.counts.content = f"<div style='font-size:0.85em'><table>{rows}</table></div>"
 
     def _update_series(self) -> None:
         times = self.reader.times()

@@ -313,6 +313,28 @@ def test_token_is_required_everywhere_but_health(server: ServerProcess):
         assert wrong.status_code == 401
 
 
+def test_landing_page_says_where_things_are(server: ServerProcess):
+    """``/`` answers JSON links to a client and a page to a browser, without a token; the
+    server's start-up banner names the same addresses."""
+    with httpx.Client(base_url=server.url, timeout=10) as anonymous:
+        answer = anonymous.get("/")
+        assert answer.status_code == 200
+        assert answer.headers["content-type"].startswith("application/json")
+        links = {link["rel"]: link["href"] for link in answer.json()["links"]}
+        assert links["jobs"] == f"{server.url}/jobs"
+        assert links["service-desc"] == f"{server.url}/openapi.json"
+        assert links["view"] == f"{server.url}/jobs/{{id}}/view?token=TOKEN"
+        assert "service-doc" not in links  # a token-protected server has no browser docs
+        assert anonymous.get(links["health"]).status_code == 200
+        page = anonymous.get("/", headers={"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"})
+        assert page.headers["content-type"].startswith("text/html")
+        assert f'href="{server.url}/jobs"' in page.text and "from client import Client" in page.text
+    log = server.log.read_text()
+    assert f"jobs           http://127.0.0.1:{server.port}/jobs" in log
+    assert f"http://127.0.0.1:{server.port}/jobs/<job id>/view?token=TOKEN" in log
+    assert "openapi.json" in log
+
+
 def test_cancel_running_job_stops_within_seconds(server: ServerProcess, http: httpx.Client):
     job_id = submit(http, tiny_scene(steps=50_000, name="long"))
     wait_for(http, job_id, lambda i: i["status"] == "running" and i["step"] > 0)

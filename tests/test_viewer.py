@@ -12,6 +12,7 @@ import base64
 import io
 import json
 import os
+import socket
 import threading
 import time
 import urllib.request
@@ -27,7 +28,9 @@ import pytest
 from engine import Scene
 from engine.store import ResultStore
 from server.viewer import (
+    CAMERA_FOV,
     PALETTE,
+    VIEW_ASPECT,
     StoreReader,
     StoreViewer,
     bed_mask,
@@ -37,6 +40,7 @@ from server.viewer import (
     species_from_attrs,
     start_viewer,
 )
+from server.views import Viewers
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -102,8 +106,11 @@ def _place(rng: np.random.Generator, n_large: int, n_small: int) -> tuple[np.nda
     return np.array(pos), 2 * np.array(rad), np.array(spec, dtype=np.int32)
 
 
-def _frames(pos0: np.ndarray, n_frames: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Frames: particles in the lower third rest (the bed), those above move at 0.8 U_b."""
+def _frames(
+    pos0: np.ndarray, n_frames: int, dt: float, start_at_rest: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames: particles in the lower third rest (the bed), those above move at 0.8 U_b
+    (from the second frame on with ``start_at_rest``, as a run starts)."""
     moving = pos0[:, 2] > BOX / 2 - D / 6
     vel = np.zeros_like(pos0)
     vel[moving, 0] = 0.8 * U_B
@@ -111,7 +118,10 @@ def _frames(pos0: np.ndarray, n_frames: int, dt: float) -> tuple[np.ndarray, np.
     for f in range(n_frames):
         pos[f] = pos0 + vel * f * dt
         pos[f, :, 0] %= LENGTH
-    return pos, np.broadcast_to(vel, pos.shape).copy()
+    vels = np.broadcast_to(vel, pos.shape).copy()
+    if start_at_rest:
+        vels[:1] = 0.0
+    return pos, vels
 
 
 class SyntheticStore:
@@ -122,9 +132,16 @@ class SyntheticStore:
     demand.
     """
 
-    def __init__(self, path: Path, n_large: int = 40, n_small: int = 60, seed: int = 1) -> None:
+    def __init__(
+        self,
+        path: Path,
+        n_large: int = 40,
+        n_small: int = 60,
+        seed: int = 1,
+        start_at_rest: bool = False,
+    ) -> None:
         rng = np.random.default_rng(seed)
-        self.path = path
+        self.path, self.start_at_rest = path, start_at_rest
         self.pos0, self.diameter, self.species = _place(rng, n_large, n_small)
         self.dt = SCENE["run"]["output_interval"]
         scene = Scene.model_validate(SCENE)
@@ -150,7 +167,7 @@ class SyntheticStore:
 
     def append(self, count: int) -> None:
         """Append ``count`` frames."""
-        pos, vel = _frames(self.pos0, self.n + count, self.dt)
+        pos, vel = _frames(self.pos0, self.n + count, self.dt, self.start_at_rest)
         for f in range(self.n, self.n + count):
             zeros = np.zeros_like(pos[f])
             particles = {
@@ -226,9 +243,22 @@ def test_reader_and_numbers(finished_store: SyntheticStore) -> None:
     assert 0.15 * D < top < 0.6 * D
 
 
+def test_missing_store_is_an_error_at_once(tmp_path: Path) -> None:
+    """A path where no store is fails at once (it used to open a page that waited forever)."""
+    missing = tmp_path / "no_such.zarr"
+    started = time.monotonic()
+    with pytest.raises(FileNotFoundError, match="no_such.zarr"):
+        start_viewer(missing)
+    with pytest.raises(FileNotFoundError):
+        StoreReader(missing)
+    assert time.monotonic() - started < 5.0
+
+
 def test_store_appears_later(tmp_path: Path) -> None:
-    """A viewer opened before its store exists waits, then sets the scene up and follows it."""
+    """A viewer of a store folder that is not written yet (a job just started) waits, then sets
+    the scene up and follows it."""
     path = tmp_path / "later.zarr"
+    path.mkdir()
     viewer, url = start_viewer(path)
     try:
         assert url.startswith("http://127.0.0.1:")
@@ -249,6 +279,90 @@ def test_store_appears_later(tmp_path: Path) -> None:
         assert "frame 2 / 2" in viewer.info.content
     finally:
         viewer.close()
+
+
+def test_particles_at_rest_at_the_start_are_not_the_bed(tmp_path: Path) -> None:
+    """At t = 0 every sphere is at rest: none is marked as bed; once the flow moves them, the
+    slow ones are."""
+    store = SyntheticStore(tmp_path / "start.zarr", start_at_rest=True)
+    store.append(3)
+    store.finish()
+    viewer, _ = start_viewer(store.path)
+    try:
+        assert viewer.current == 0
+        assert viewer._bed is None and "no bed marked" in viewer.counts.content
+        viewer.frame_slider.value = 2
+        assert viewer._bed is not None and 0 < viewer._bed.sum() < len(viewer._bed)
+        assert "in the bed" in viewer.counts.content
+    finally:
+        viewer.close()
+
+
+def _inside_view(position: np.ndarray, look_at: np.ndarray, corners: np.ndarray) -> bool:
+    """Whether every corner projects inside a camera at ``position`` looking at ``look_at``
+    (z up, vertical field of view CAMERA_FOV, width VIEW_ASPECT x height)."""
+    forward = (look_at - position) / np.linalg.norm(look_at - position)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = corners - position
+    depth = rel @ forward
+    tan = np.tan(CAMERA_FOV / 2)
+    return bool(
+        np.all(depth > 0)
+        and np.all(np.abs(rel @ up) / depth <= tan)
+        and np.all(np.abs(rel @ right) / depth <= VIEW_ASPECT * tan)
+    )
+
+
+def test_camera_frames_the_whole_pipe(finished_store: SyntheticStore) -> None:
+    """On open the camera shows all of the pipe, its periodic images included."""
+    viewer, _ = start_viewer(finished_store.path)
+    try:
+        lo, hi = viewer.drawn_bounds()
+        assert lo[0] < 0 < hi[0]  # the images of the periodic pipe are drawn
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        cam = viewer.server.initial_camera
+        assert _inside_view(np.array(cam.position), np.array(cam.look_at), corners)
+        for preset in ("Side", "End-on", "Oblique"):
+            assert _inside_view(*viewer.camera_pose(preset), corners), preset
+        viewer.show_images.value = False
+        lo, hi = viewer.drawn_bounds()
+        assert lo[0] == 0 and hi[0] == pytest.approx(LENGTH / D)
+    finally:
+        viewer.close()
+
+
+def test_views_are_bounded_and_closed(tmp_path: Path) -> None:
+    """The server's views: at most ``limit`` open (least recent closed), closed when idle or
+    when their job goes, and their servers and threads with them."""
+    stores = []
+    for i in range(5):
+        store = SyntheticStore(tmp_path / f"s{i}.zarr", n_large=5, n_small=5)
+        store.append(2)
+        store.finish()
+        stores.append(store.path)
+    before = threading.active_count()
+    views = Viewers(limit=2, idle_s=3600)
+    try:
+        first = views.open("a", stores[0])
+        per_view = threading.active_count() - before
+        ports = {first.port}
+        for job_id, path in zip("bcde", stores[1:], strict=True):
+            ports.add(views.open(job_id, path).port)
+        assert views.open_ids() == ["d", "e"]
+        assert threading.active_count() - before <= 2 * per_view + 1
+        assert len(ports) == 5  # a new internal port each, the old ones closed
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection(("127.0.0.1", first.port), timeout=5).close()
+        assert views.open("d", stores[3]).port in ports and views.open_ids() == ["e", "d"]
+        assert views.close_job("e") and views.open_ids() == ["d"]
+        assert not views.close_job("e")
+        assert views.close_idle(time.monotonic() + 3600) == ["d"] and views.open_ids() == []
+    finally:
+        views.close()
+    _wait_for(lambda: threading.active_count() <= before, 10, "the viewers' threads to end")
 
 
 def test_playback(finished_store: SyntheticStore) -> None:

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
+from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 
@@ -203,6 +203,7 @@ def dismiss_job(job: JobDep, request: Request, store: StoreDep) -> JobPublic:
     Either way the job's files are deleted; its record stays, ``dismissed``."""
     dismissed = store.dismiss(job.id)
     assert dismissed is not None
+    request.app.state.viewers.close_job(job.id)
     return _public(request, dismissed)
 
 
@@ -281,20 +282,3 @@ async def job_events(
             return
         await asyncio.sleep(poll_s)
         current = await run_in_threadpool(store.get, job.id)
-
-
-@router.get(
-    "/{job_id}/view",
-    response_class=RedirectResponse,
-    status_code=status.HTTP_307_TEMPORARY_REDIRECT,
-    responses={404: {"description": "no viewer on this server"}, 409: {"description": "no store"}},
-)
-def open_view(job: JobDep, request: Request, settings: SettingsDep) -> RedirectResponse:
-    """Redirect to the job's 3D view (started on first request)."""
-    viewers = request.app.state.viewers
-    if not viewers.available:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, "this server has no 3D viewer")
-    store = JobFiles.of(settings.data_dir, job.id).store
-    if job.status == JobStatus.dismissed or not store.is_dir():
-        raise HTTPException(status.HTTP_409_CONFLICT, f"job {job.id} has no store to view yet")
-    return RedirectResponse(viewers.url(job.id, store), status.HTTP_307_TEMPORARY_REDIRECT)
