@@ -690,3 +690,92 @@ def test_real_run_in_browser(browser: Any, tmp_path: Path) -> None:
     finally:
         page.close()
         viewer.close()
+
+
+# --------------------------------------------------------------------------- through the API
+
+
+def _listening_ports(pid: int) -> set[int]:
+    import psutil
+
+    return {
+        c.laddr.port
+        for c in psutil.Process(pid).net_connections(kind="tcp")
+        if c.status == psutil.CONN_LISTEN
+    }
+
+
+def test_view_through_the_api_port_behind_the_token(browser: Any, tmp_path: Path) -> None:
+    """``/jobs/{id}/view`` serves the viewer through the API's own port: the token is needed
+    (as ``?token=``, then a cookie), the page draws the job's spheres in Chromium, at most
+    ``PIPEBED_MAX_VIEWERS`` viewers run, and a deleted job's viewer is closed."""
+    import httpx
+    import psutil
+    from test_server import TOKEN, ServerProcess, tiny_scene, wait_for
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    srv = ServerProcess(tmp_path / "data", token=TOKEN, workers=1,
+                        env={"PIPEBED_MAX_VIEWERS": "2"}).start()
+    try:
+        with srv.http() as http:
+            ids = [http.post("/jobs", json=tiny_scene(steps=40, name=f"view{i}")).json()["id"]
+                   for i in range(3)]
+            for job_id in ids:
+                assert wait_for(http, job_id, lambda i: i["status"] == "successful")
+        job = ids[0]
+        with httpx.Client(base_url=srv.url, timeout=30) as anonymous:
+            assert anonymous.get(f"/jobs/{job}/view").status_code == 401
+            assert anonymous.get(f"/jobs/{job}/view/").status_code == 401
+            assert anonymous.get(f"/jobs/{job}/view?token=wrong").status_code == 401
+            opened = anonymous.get(f"/jobs/{job}/view", params={"token": TOKEN})
+            assert opened.status_code == 307 and opened.headers["location"].endswith("/view/")
+            assert "token" not in opened.headers["location"]
+            cookie = opened.headers["set-cookie"]
+            assert "HttpOnly" in cookie and f"Path=/jobs/{job}/view" in cookie
+            anonymous.cookies.set("pipebed_token", TOKEN, path=f"/jobs/{job}/view")
+            page = anonymous.get(f"/jobs/{job}/view/")
+            assert page.status_code == 200 and "Viser" in page.text
+        ws_url = f"ws://127.0.0.1:{srv.port}/jobs/{job}/view"
+        with pytest.raises(InvalidStatus):
+            connect(ws_url, subprotocols=["viser-v0"]).close()
+        import viser
+
+        protocol = f"viser-v{viser.__version__}"
+        socket_ = connect(ws_url, subprotocols=[protocol],
+                          additional_headers={"Cookie": f"pipebed_token={TOKEN}"})
+        assert socket_.subprotocol == protocol and socket_.recv(timeout=30)
+
+        page = browser.new_page(viewport={"width": 800, "height": 500})
+        try:
+            page.goto(f"{srv.url}/jobs/{ids[1]}/view?token={TOKEN}")
+            assert page.url.endswith(f"/jobs/{ids[1]}/view/")
+            _wait_for(lambda: _hue_count(_canvas(page), PALETTE[0]) > 200, 60,
+                      "the job's spheres through the API port")
+            if os.environ.get("PIPEBED_SAVE_SCREENSHOTS"):
+                page.screenshot(path=str(ROOT / "docs" / "img" / "viewer_via_api.png"))
+        finally:
+            page.close()
+
+        process = psutil.Process(srv.proc.pid)
+        two = _listening_ports(srv.proc.pid)
+        assert len(two) == 3  # the API and two viewers on 127.0.0.1
+        threads = process.num_threads()
+        with httpx.Client(base_url=srv.url, timeout=30, cookies={"pipebed_token": TOKEN}) as c:
+            for job_id in ids[2:] + ids[:2] + ids[2:]:  # 5 more views of 3 jobs
+                c.cookies.set("pipebed_token", TOKEN, path=f"/jobs/{job_id}/view")
+                assert c.get(f"/jobs/{job_id}/view/").status_code == 200
+            assert len(_listening_ports(srv.proc.pid)) == 3
+            assert process.num_threads() <= threads + 2
+
+            # Deleting a job closes its viewer (and its websocket); the view is gone.
+            with srv.http() as http:
+                assert http.delete(f"/jobs/{ids[2]}").status_code == 200
+            assert len(_listening_ports(srv.proc.pid)) == 2
+            assert c.get(f"/jobs/{ids[2]}/view/").status_code == 409
+        with pytest.raises(InvalidStatus):
+            connect(f"ws://127.0.0.1:{srv.port}/jobs/{ids[2]}/view", subprotocols=[protocol],
+                    additional_headers={"Cookie": f"pipebed_token={TOKEN}"}).close()
+        socket_.close()
+    finally:
+        srv.stop()

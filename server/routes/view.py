@@ -110,10 +110,13 @@ async def view_page(job_id: str, path: str, request: Request, store_db: StoreDep
     except FileNotFoundError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
-    async with httpx.AsyncClient(timeout=30) as http:
-        upstream = await http.get(f"http://127.0.0.1:{view.port}/{path}", headers=headers)
+    async with (
+        httpx.AsyncClient(timeout=30) as http,
+        http.stream("GET", f"http://127.0.0.1:{view.port}/{path}", headers=headers) as upstream,
+    ):
+        body = b"".join([chunk async for chunk in upstream.aiter_raw()])  # still compressed
     return Response(
-        upstream.content,
+        body,
         upstream.status_code,
         headers={k: v for k, v in upstream.headers.items() if k.lower() in PROXIED_HEADERS},
     )
