@@ -1,11 +1,16 @@
 """3D monitor of a pipebed result store (viser).
 
 One :class:`StoreViewer` serves one store (a local path or a store URL of the job server) on its
-own viser server and port. It draws the pipe (or the box walls), the particles as instanced
-spheres at their true size, the bed (particles at rest and the bed surface), and a panel with the
-time controls, t*, the Shields numbers, the mean streamwise velocity per species and the
-cross-section concentration maps. In live mode it re-reads the store's array shapes every
-``poll_interval`` seconds and shows new frames as they appear.
+own viser server and port: ``pipebed view`` on the port it is given, the job server on a free
+port of 127.0.0.1 that it proxies behind its token (``server.routes.view``). A path where no
+store is raises ``FileNotFoundError`` at once; a store folder not written yet is waited for.
+
+It draws the pipe (or the box walls), the particles as instanced spheres at their true size, the
+bed (slow particles, none in a frame where all are at rest, and the bed surface), and a panel
+with the time controls, t*, the Shields numbers, the mean streamwise velocity per species and
+the cross-section concentration maps. In live mode it re-reads the store's array shapes every
+``poll_interval`` seconds and shows new frames as they appear. On open the camera frames all
+that is drawn, periodic images included.
 
 Everything is drawn in units of the reference length D (the pipe diameter, or the largest
 species' diameter where there is no pipe), so that the camera's clipping planes suit any scene.
@@ -1384,8 +1389,9 @@ def start_viewer(
 ) -> tuple[StoreViewer, str]:
     """Open a viewer of ``store`` in the background; returns it and its URL.
 
-    Each call starts its own viser server on its own port (0 picks a free port). Call
-    ``viewer.close()`` to stop it.
+    Each call starts its own viser server on its own port (0 picks a free port); there is no
+    token on it, so bind it to 127.0.0.1 or put it behind the job server
+    (``server.views.Viewers``). Call ``viewer.close()`` to stop it.
     """
     viewer = StoreViewer(store, host=host, port=port, token=token)
     return viewer, viewer.url

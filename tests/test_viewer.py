@@ -157,6 +157,7 @@ class SyntheticStore:
                 "walls": [],
                 "diameter": D,
                 "centre": [BOX / 2, BOX / 2],
+                "dx": BOX / 12,
             },
             "derived": derived,
         }
