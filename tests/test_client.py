@@ -216,8 +216,11 @@ def test_server_down_is_an_error_within_seconds():
 
 def test_connection_errors_are_retried_once_the_server_answered(tmp_path: Path):
     srv = ServerProcess(tmp_path / "data", workers=1).start()
+    assert f"API docs       {srv.url}/docs" in srv.log.read_text()  # no token: docs are on
     with Client(srv.url, retry_for=60) as c:
         assert c.health()["status"] == "ok"
+        links = {link["rel"] for link in c.request("GET", "/").json()["links"]}
+        assert "service-doc" in links
         srv.stop()
         with pytest.raises(httpx.ConnectError):
             httpx.get(f"{srv.url}/health")

@@ -363,6 +363,12 @@ def test_views_are_bounded_and_closed(tmp_path: Path) -> None:
         assert views.close_idle(time.monotonic() + 3600) == ["d"] and views.open_ids() == []
     finally:
         views.close()
+    idle = Viewers(limit=2, idle_s=0.5)  # the reaper closes a view nobody watches
+    try:
+        idle.open("a", stores[0])
+        _wait_for(lambda: idle.open_ids() == [], 10, "the idle view to close")
+    finally:
+        idle.close()
     _wait_for(lambda: threading.active_count() <= before, 10, "the viewers' threads to end")
 
 
@@ -713,7 +719,7 @@ def test_view_through_the_api_port_behind_the_token(browser: Any, tmp_path: Path
     import httpx
     import psutil
     from test_server import TOKEN, ServerProcess, tiny_scene, wait_for
-    from websockets.exceptions import InvalidStatus
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
     from websockets.sync.client import connect
 
     srv = ServerProcess(tmp_path / "data", token=TOKEN, workers=1,
@@ -770,8 +776,15 @@ def test_view_through_the_api_port_behind_the_token(browser: Any, tmp_path: Path
             assert process.num_threads() <= threads + 2
 
             # Deleting a job closes its viewer (and its websocket); the view is gone.
+            watching = connect(f"ws://127.0.0.1:{srv.port}/jobs/{ids[2]}/view",
+                               subprotocols=[protocol],
+                               additional_headers={"Cookie": f"pipebed_token={TOKEN}"})
+            assert watching.recv(timeout=30)
             with srv.http() as http:
                 assert http.delete(f"/jobs/{ids[2]}").status_code == 200
+            with pytest.raises(ConnectionClosed):
+                while True:
+                    watching.recv(timeout=10)
             assert len(_listening_ports(srv.proc.pid)) == 2
             assert c.get(f"/jobs/{ids[2]}/view/").status_code == 409
         with pytest.raises(InvalidStatus):
