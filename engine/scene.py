@@ -9,9 +9,12 @@ CFL, viscous number, Shields numbers, particle counts, memory and cost.
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import tomllib
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -36,11 +39,11 @@ the paper's pipe 30 % already fails); placing at random stops below that."""
 CFL_LIMIT = math.sqrt(3.0)
 """Advective limit of low-storage RK3 with central differences: dt sum_i |u_i| / dx <= sqrt(3)."""
 VISCOUS_LIMIT = 1.65 / 12.0
+"""Viscous limit of RK3 on the 7-point Laplacian: nu dt / dx^2 <= 1.65 / 12 (as CaNS)."""
 CONTACT_OVERLAP = 0.1
 """Soft-sphere overlap (over the diameter) that an adapted time step keeps impacts below."""
 MAX_CONTACT_OVERLAP = 0.25
 """Overlap above which a fixed time step is refused (the linear contact model breaks down)."""
-"""Viscous limit of RK3 on the 7-point Laplacian: nu dt / dx^2 <= 1.65 / 12 (as CaNS)."""
 MIN_CELLS_PER_DIAMETER = 4.0
 """The smallest sphere the IBM resolves: its diameter must exceed the 3-cell support of the
 regularised delta. (Measured: paper case 3 at 6 cells per large diameter, i.e. 3 per small one,
@@ -55,10 +58,20 @@ NS_PER_CELL_STEP = 300.0
 thread with about a quarter of a core free (docs/performance.md), scaled by that load."""
 NS_PER_MARKER_STEP = 400.0
 """Measured IBM cost per marker and step (interpolate + spread, three stages), for estimates."""
+NS_PER_PARTICLE_SUBSTEP = 1000.0
+"""Contact cost per particle and sub-step for estimates (docs/performance_contacts.md: 2-4 us
+on a machine loaded about 4x, linear in the number of particles)."""
+BYTES_PER_CELL = 8 * 24
+"""Memory of the fluid per cell: 24 float64 arrays (velocities, pressure, RK3 stores, scratch)."""
+BYTES_PER_MARKER = 470
+"""Memory per IBM marker (positions, weights, stencils; measured by the hardening review)."""
+BYTES_PER_PARTICLE = 8 * 64
+MAX_SCENE_ERRORS = 20
+"""A scene's errors are reported up to this many; the rest are counted in one last error."""
 
 
 class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Fluid(Model):
@@ -249,8 +262,7 @@ class Scene(Model):
     @classmethod
     def from_text(cls, text: str, fmt: Literal["toml", "json"] = "toml",
                   overrides: list[str] | None = None) -> Scene:
-        data = tomllib.loads(text) if fmt == "toml" else json.loads(text)
-        return cls.model_validate(apply_overrides(data, overrides or []))
+        return cls.model_validate(apply_overrides(parse_text(text, fmt), overrides or []))
 
     @classmethod
     def from_file(cls, path: str | Path, overrides: list[str] | None = None) -> Scene:
@@ -264,21 +276,17 @@ class Scene(Model):
     # ---- cross-field rules -----------------------------------------------------------------
     @model_validator(mode="after")
     def _physics(self) -> Scene:
-        errors: list[tuple[tuple[Any, ...], str]] = []
+        errors = SceneErrors()
         self._check_flow(errors)
         self._check_species(errors)
         self._check_particles(errors)
         if not errors:
             self._check_resolution(errors)
         if errors:
-            raise ValidationError.from_exception_data(
-                "Scene",
-                [dict(type=PydanticCustomError("scene", msg), loc=loc, input=None)
-                 for loc, msg in errors],
-            )
+            raise errors.exception()
         return self
 
-    def _check_flow(self, errors: list) -> None:
+    def _check_flow(self, errors: SceneErrors) -> None:
         if self.flow is None:
             if self.run.t_star_end is not None and self.domain.kind == "pipe":
                 errors.append((("run", "t_star_end"),
@@ -288,10 +296,10 @@ class Scene(Model):
             errors.append((("flow", "bulk_velocity"),
                            "a bulk flow along x needs x periodic: remove the x- and x+ walls"))
 
-    def _check_species(self, errors: list) -> None:
-        names = [s.name for s in self.species]
+    def _check_species(self, errors: SceneErrors) -> None:
+        first: dict[str, int] = {}
         for i, s in enumerate(self.species):
-            if names.index(s.name) != i:
+            if first.setdefault(s.name, i) != i:
                 errors.append((("species", i, "name"), f"species name {s.name!r} repeats"))
             if s.diameter >= self.confinement:
                 errors.append((("species", i, "diameter"),
@@ -313,8 +321,9 @@ class Scene(Model):
                                    f"the periodic length along {ax} ({self.size[a]:.3e} m) must "
                                    f"be at least 2.25 largest diameters ({2.25 * d_max:.3e} m) "
                                    "for the contact search to see each pair once"))
-        total = sum(self._random_counts()[i] * _sphere_volume(s.diameter)
-                    for i, s in enumerate(self.species)) / self.domain.fluid_volume
+        total = sum(n * _sphere_volume(s.diameter)
+                    for n, s in zip(self._random_counts(), self.species, strict=True)
+                    ) / self.domain.fluid_volume
         if total > RANDOM_CLOSE_PACKING:
             errors.append((("species",), f"total volume fraction {total:.3f} is above random "
                            f"close packing ({RANDOM_CLOSE_PACKING})"))
@@ -323,30 +332,39 @@ class Scene(Model):
                            f"place spheres at random without overlap (limit "
                            f"{RANDOM_PLACEMENT_LIMIT}); lower volume_fraction or count"))
 
-    def _check_particles(self, errors: list) -> None:
+    def _check_particles(self, errors: SceneErrors) -> None:
+        """Each hand-placed particle: a known species, inside the fluid, overlapping no earlier
+        one. Linear in the number of particles: a cell list of the largest diameter finds the
+        candidates, and a particle is reported once (its first overlap), not once per pair."""
         by_name = {s.name: s for s in self.species}
-        radii, centres = [], []
+        cells = _CellList(self.size, self.periodic,
+                          max((s.diameter for s in self.species), default=1.0))
+        centres: list[np.ndarray] = []
+        radii: list[float] = []
         for i, p in enumerate(self.particles):
             s = by_name.get(p.species)
             if s is None:
                 errors.append((("particles", i, "species"),
-                               f"unknown species {p.species!r}; known: {sorted(by_name)}"))
+                               lambda p=p: _unknown(p.species, "species", list(by_name))))
                 continue
             r = s.diameter / 2.0
-            gap = self.wall_gap(np.asarray(p.position), r)
+            c = np.asarray(p.position, dtype=float)
+            gap = self.wall_gap(c, r)
             if gap < -1e-9 * r:
                 errors.append((("particles", i, "position"),
                                f"particle at {p.position} overlaps a wall or lies outside the "
                                f"fluid (gap {gap:.3e} m)"))
-            for j, (c, rj) in enumerate(zip(centres, radii, strict=True)):
-                d = self.minimum_image(np.asarray(p.position) - c)
-                if np.linalg.norm(d) < (r + rj) * (1.0 - 1e-9):
+            for j in cells.near(c):
+                d = self.minimum_image(c - centres[j])
+                if np.linalg.norm(d) < (r + radii[j]) * (1.0 - 1e-9):
                     errors.append((("particles", i, "position"),
-                                   f"particle {i} overlaps particle {j}"))
+                                   f"particle {i} overlaps particle {cells.index[j]}"))
+                    break
+            cells.add(c, i)
+            centres.append(c)
             radii.append(r)
-            centres.append(np.asarray(p.position))
 
-    def _check_resolution(self, errors: list) -> None:
+    def _check_resolution(self, errors: SceneErrors) -> None:
         d = self.derived()
         if self.numerics.dt is not None:
             if d.cfl > CFL_LIMIT:
@@ -501,11 +519,13 @@ class Derived:
     """The earlier of run.t_end and run.t_star_end as given: the run stops at that time."""
     memory_bytes: int
     estimated_wall_s: float
+    output_bytes: int
+    """Upper bound of the store's size (uncompressed frames, field snapshots, checkpoints)."""
     models: list[str] = field(default_factory=list)
 
     @cached_property
     def n_cells(self) -> int:
-        return int(np.prod(self.grid))
+        return math.prod(self.grid)
 
     @property
     def n_particles(self) -> int:
@@ -539,11 +559,13 @@ def _contact_time_step(scene: Scene, g: float) -> float:
     collisions)."""
     if not scene.collisions.enabled or not scene.species:
         return math.inf
+    placed_speed: dict[str, float] = {}
+    for p in scene.particles:
+        placed_speed[p.species] = max(placed_speed.get(p.species, 0.0),
+                                      float(np.linalg.norm(p.velocity)))
     worst = math.inf
     for s in scene.species:
-        u_i = max([_terminal_velocity(s, scene.fluid, g)]
-                  + [float(np.linalg.norm(p.velocity)) for p in scene.particles
-                     if p.species == s.name])
+        u_i = max(_terminal_velocity(s, scene.fluid, g), placed_speed.get(s.name, 0.0))
         if u_i > 0.0:
             worst = min(worst, s.diameter / u_i)
     return math.pi * CONTACT_OVERLAP * worst / scene.collisions.stretch_steps
@@ -608,14 +630,14 @@ def _derive(scene: Scene) -> Derived:
 
     counts_random = dict(zip([s.name for s in scene.species], scene._random_counts(),
                              strict=True))
-    counts_placed = {s.name: sum(p.species == s.name for p in scene.particles)
-                     for s in scene.species}
+    placed = Counter(p.species for p in scene.particles)
+    counts_placed = {s.name: placed[s.name] for s in scene.species}
     retraction = num.marker_retraction if num.marker_retraction is not None \
         else preset.marker_retraction
     markers = {s.name: (num.markers or marker_count(s.diameter / dx, retraction))
                for s in scene.species}
     n_markers = sum(markers[n] * (counts_random[n] + counts_placed[n]) for n in markers)
-    n_cells = int(np.prod(grid))
+    n_cells = math.prod(grid)
     shields = {}
     if scene.domain.kind == "pipe" and u_b != 0.0:
         tau_w = 8.0 * scene.fluid.dynamic_viscosity * abs(u_b) / scene.domain.diameter
@@ -624,6 +646,7 @@ def _derive(scene: Scene) -> Derived:
             shields[s.name] = tau_w / dens if dens > 0 else math.inf
     re_b = abs(u_b) * d_ref / nu if scene.flow else None
     n_particles = sum(counts_random.values()) + sum(counts_placed.values())
+    substeps = num.particle_substeps or preset.particle_substeps
     models = ["fluid"]
     if scene.domain.kind == "pipe":
         models.append("pipe_wall")
@@ -657,7 +680,7 @@ def _derive(scene: Scene) -> Derived:
         shields=shields,
         counts_random=counts_random,
         counts_placed=counts_placed,
-        particle_substeps=num.particle_substeps or preset.particle_substeps,
+        particle_substeps=substeps,
         forcing_iterations=num.forcing_iterations or preset.forcing_iterations,
         marker_retraction=retraction,
         markers=markers,
@@ -665,11 +688,121 @@ def _derive(scene: Scene) -> Derived:
         t_end=t_end,
         step_limit=scene.run.steps,
         time_limit=min(t_candidates) if t_candidates else None,
-        memory_bytes=int(n_cells * 8 * 24 + n_markers * 8 * 20 + n_particles * 8 * 64),
-        estimated_wall_s=n_steps * (n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP)
-        * 1e-9,
+        memory_bytes=(n_cells * BYTES_PER_CELL + n_markers * BYTES_PER_MARKER
+                      + n_particles * BYTES_PER_PARTICLE),
+        estimated_wall_s=n_steps * 1e-9 * (
+            n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP
+            + (3 * substeps * n_particles * NS_PER_PARTICLE_SUBSTEP if n_particles > 0 else 0)),
+        output_bytes=_output_bytes(scene.run, t_end, n_cells, n_particles),
         models=models,
     )
+
+
+FRAME_FLOATS_PER_PARTICLE = 12
+"""Position, velocity, angular velocity and hydrodynamic force of a particle in each frame."""
+FIELD_FLOATS_PER_CELL = 4
+"""u, v, w, p in each field snapshot and checkpoint."""
+CHECKPOINT_SLOTS = 2
+
+
+def _output_bytes(run: Run, t_end: float, n_cells: int, n_particles: int) -> int:
+    """The store's size bound: frames on run.output_interval (default t_end / 200), field
+    snapshots on run.field_interval, two checkpoint slots (float64, before compression)."""
+    n_frames = math.floor(t_end / (run.output_interval or t_end / 200.0)) + 2
+    n_fields = math.floor(t_end / run.field_interval) + 2 if run.field_interval else 0
+    return 8 * (n_frames * (n_particles * FRAME_FLOATS_PER_PARTICLE + 16)
+                + (n_fields + CHECKPOINT_SLOTS) * n_cells * FIELD_FLOATS_PER_CELL
+                + CHECKPOINT_SLOTS * n_particles * FRAME_FLOATS_PER_PARTICLE)
+
+
+class SceneErrors:
+    """A scene's errors with their key paths: the first MAX_SCENE_ERRORS kept, the rest counted
+    (a message may be given as a function, built only when it is kept)."""
+
+    def __init__(self) -> None:
+        self.kept: list[tuple[tuple[Any, ...], str]] = []
+        self.more = 0
+
+    def append(self, error: tuple[tuple[Any, ...], str | Callable[[], str]]) -> None:
+        loc, msg = error
+        if len(self.kept) < MAX_SCENE_ERRORS:
+            self.kept.append((loc, msg() if callable(msg) else msg))
+        else:
+            self.more += 1
+
+    def __bool__(self) -> bool:
+        return bool(self.kept)
+
+    def exception(self) -> ValidationError:
+        errors = list(self.kept)
+        if self.more:
+            errors.append(((), f"{self.more} more errors not shown; fix the ones above first"))
+        return ValidationError.from_exception_data(
+            "Scene", [dict(type=PydanticCustomError("scene", msg), loc=loc, input=None)
+                      for loc, msg in errors])
+
+
+class _CellList:
+    """Hand-placed particles binned in cubes of the largest diameter (periodic axes wrap), so
+    the overlap check looks at the 27 neighbouring cubes only."""
+
+    def __init__(self, size: Vector, periodic: tuple[bool, bool, bool], cell: float) -> None:
+        self.counts = [max(1, int(length // cell)) for length in size]
+        self.cell = [length / n for length, n in zip(size, self.counts, strict=True)]
+        self.periodic = periodic
+        self.bins: dict[tuple[int, ...], list[int]] = {}
+        self.index: list[int] = []
+
+    def _key(self, c: np.ndarray) -> tuple[int, ...]:
+        return tuple(int(math.floor(x / h)) % n if per else min(max(int(math.floor(x / h)), -1), n)
+                     for x, h, n, per in zip(c, self.cell, self.counts, self.periodic,
+                                             strict=True))
+
+    def near(self, c: np.ndarray) -> list[int]:
+        key = self._key(c)
+        found: list[int] = []
+        seen: set[tuple[int, ...]] = set()
+        for off in _OFFSETS:
+            k = tuple((key[a] + off[a]) % self.counts[a] if self.periodic[a] else key[a] + off[a]
+                      for a in range(3))
+            if k not in seen:
+                seen.add(k)
+                found.extend(self.bins.get(k, ()))
+        return found
+
+    def add(self, c: np.ndarray, index: int) -> None:
+        self.bins.setdefault(self._key(c), []).append(len(self.index))
+        self.index.append(index)
+
+
+_OFFSETS = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)]
+MAX_LISTED_NAMES = 8
+
+
+def _unknown(name: str, what: str, known: list[str]) -> str:
+    """'unknown species 'x'', with the closest known names or the first few of them."""
+    close = difflib.get_close_matches(name, known, n=3) if len(known) <= 1000 else []
+    if close:
+        return f"unknown {what} {name!r}; did you mean {', '.join(map(repr, close))}?"
+    shown = ", ".join(map(repr, sorted(known)[:MAX_LISTED_NAMES]))
+    more = f" and {len(known) - MAX_LISTED_NAMES} more" if len(known) > MAX_LISTED_NAMES else ""
+    return f"unknown {what} {name!r}; known: {shown or 'none'}{more}"
+
+
+def parse_text(text: str, fmt: Literal["toml", "json"]) -> Any:
+    """A scene document's data; a nesting too deep to parse is a ValueError like bad syntax.
+    JSON's NaN and Infinity literals are refused here (numbers like 1e999 become infinity and
+    are refused by the model)."""
+    try:
+        if fmt == "toml":
+            return tomllib.loads(text)
+        return json.loads(text, parse_constant=_not_a_number)
+    except RecursionError as exc:
+        raise ValueError("the document is nested too deeply") from exc
+
+
+def _not_a_number(name: str) -> float:
+    raise ValueError(f"{name} is not a number a scene may hold")
 
 
 def _sphere_volume(d: float) -> float:

@@ -11,11 +11,12 @@ from typing import Any
 import uvicorn
 from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from server.config import Settings
 from server.deps import require_token
 from server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
-from server.jobs import JobStore
+from server.jobs import DataDirLock, JobStore
 from server.routes import health, jobs
 from server.views import Viewers
 
@@ -31,6 +32,8 @@ def make_executor(settings: Settings) -> Executor:
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
+    lock = DataDirLock(settings.data_dir)
+    lock.acquire()
     scheduler = Scheduler(
         app.state.store,
         app.state.executor,
@@ -47,6 +50,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         await run_in_threadpool(app.state.viewers.close)
         await run_in_threadpool(scheduler.stop)
+        lock.release()
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -63,6 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None if protected else "/docs",
         redoc_url=None,
     )
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.state.settings = settings
     app.state.store = JobStore(settings.database_path)
     app.state.executor = make_executor(settings)

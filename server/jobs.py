@@ -152,6 +152,35 @@ def exclusive(
         os.close(fd)
 
 
+class DataDirLock:
+    """One server per data directory: an exclusive lock on ``DATA_DIR/server.lock``, held while
+    the server runs (the kernel drops it when the process dies, however it dies)."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.path = Path(data_dir) / "server.lock"
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise RuntimeError(
+                f"another pipebed server (pid {holder}) serves the data directory "
+                f"{self.path.parent}; stop it or give this one another --data-dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 class JobStore:
     """Thread-safe access to the jobs database: one connection per thread, WAL journal."""
 
@@ -181,17 +210,32 @@ class JobStore:
 
     # -- the API side ---------------------------------------------------------------------------
 
-    def create(self, name: str, scene_json: str, n_cells: int, n_steps: int) -> JobRecord:
+    def create(
+        self, name: str, scene_json: str, n_cells: int, n_steps: int, max_queued: int | None = None
+    ) -> JobRecord | None:
+        """A new accepted job; None when ``max_queued`` jobs already wait. The count and the
+        insert are one write transaction, so concurrent submissions cannot overshoot."""
         now = time.time()
         job_id = uuid.uuid4().hex
-        self._conn().execute(
-            "INSERT INTO jobs (id, name, status, scene, n_cells, n_steps, created, updated)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (job_id, name, JobStatus.accepted, scene_json, n_cells, n_steps, now, now),
-        )
-        job = self.get(job_id)
-        assert job is not None
-        return job
+        conn = self._conn()
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            waiting = conn.execute(
+                "SELECT COUNT(*) FROM jobs WHERE status = ?", (JobStatus.accepted,)
+            ).fetchone()[0]
+            if max_queued is not None and waiting >= max_queued:
+                conn.execute("ROLLBACK")
+                return None
+            conn.execute(
+                "INSERT INTO jobs (id, name, status, scene, n_cells, n_steps, created, updated)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, name, JobStatus.accepted, scene_json, n_cells, n_steps, now, now),
+            )
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return self.get(job_id)
 
     def get(self, job_id: str) -> JobRecord | None:
         return self._one("SELECT * FROM jobs WHERE id = ?", (job_id,))

@@ -6,7 +6,6 @@ import asyncio
 import html
 import json
 import math
-import tomllib
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -19,6 +18,8 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 
 from engine import Scene
+from engine.scene import Derived, parse_text
+from server import limits
 from server.deps import JobDep, SettingsDep, StoreDep, require_token
 from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus
 from server.models import JobList, JobPublic
@@ -51,9 +52,15 @@ SCENE_BODY = {
 class Submitted:
     data: dict[str, Any]
     scene: Scene
-    n_cells: int
-    n_steps: int
-    n_particles: int
+    derived: Derived
+
+    @property
+    def n_cells(self) -> int:
+        return self.derived.n_cells
+
+    @property
+    def n_steps(self) -> int:
+        return int(math.ceil(self.derived.n_steps))
 
 
 def _error(loc: tuple[Any, ...], msg: str, kind: str) -> dict[str, Any]:
@@ -80,41 +87,44 @@ def _validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
     ]
 
 
-def _finite(name: str) -> float:
-    raise ValueError(f"{name} is not a number a scene may hold")
-
-
 def _parse(raw: bytes, content_type: str) -> Any:
+    """The body as scene data. The media type must be given: a body without one (which any web
+    page may send across sites without a preflight) is refused, not read as JSON."""
     media = content_type.split(";")[0].strip().lower()
+    if media in TOML_TYPES:
+        fmt = "toml"
+    elif media == "application/json" or media.endswith("+json"):
+        fmt = "json"
+    else:
+        raise HTTPException(
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+            f"send the scene as application/json or application/toml, not {media or 'untyped'!r}",
+        )
     try:
-        text = raw.decode("utf-8")
-        if media in TOML_TYPES:
-            return tomllib.loads(text)
-        if media in ("", "application/json") or media.endswith("+json"):
-            return json.loads(text, parse_constant=_finite)
+        return parse_text(raw.decode("utf-8"), fmt)
     except (UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError, JSONDecodeError
         raise _rejected((), f"unreadable scene: {exc}", "parse") from exc
-    raise HTTPException(
-        status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
-        f"send the scene as application/json or application/toml, not {media!r}",
-    )
 
 
-async def submitted_scene(request: Request) -> Submitted:
-    """The request body as a validated scene, or 422 naming the key paths that are wrong."""
-    data = _parse(await request.body(), request.headers.get("content-type", ""))
+def _validated(raw: bytes, content_type: str) -> Submitted:
+    data = _parse(raw, content_type)
     if not isinstance(data, dict):
         raise _rejected((), "a scene is a JSON object or a TOML document")
     try:
         scene = Scene.model_validate(data)
         derived = scene.derived()
-        n_cells, n_steps = int(derived.n_cells), int(math.ceil(derived.n_steps))
-        n_particles = int(derived.n_particles)
     except ValidationError as exc:
         raise RequestValidationError(_validation_errors(exc)) from exc
-    except (ValueError, ArithmeticError) as exc:
+    except (ValueError, ArithmeticError, RecursionError) as exc:
         raise _rejected((), f"the scene's numbers do not work out: {exc}") from exc
-    return Submitted(data, scene, n_cells, n_steps, n_particles)
+    return Submitted(data, scene, derived)
+
+
+async def submitted_scene(request: Request) -> Submitted:
+    """The request body as a validated scene, or 422 naming the key paths that are wrong.
+    Validation runs in the thread pool, so a large scene does not hold up other requests."""
+    raw = await request.body()
+    return await run_in_threadpool(_validated, raw, request.headers.get("content-type", ""))
 
 
 SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
@@ -144,36 +154,24 @@ def create_job(
     store: StoreDep,
 ) -> JobPublic:
     """Queue a scene. Answers 201 with the job and its ``Location``."""
-    if submitted.n_cells > settings.max_cells:
-        raise _rejected(
-            ("numerics",),
-            f"the scene needs {submitted.n_cells} grid cells; this server runs at most"
-            f" {settings.max_cells} (coarsen numerics or shrink the domain)",
-            "limit",
-        )
-    if submitted.n_steps > settings.max_steps:
-        raise _rejected(
-            ("run",),
-            f"the scene needs about {submitted.n_steps} time steps; this server runs at most"
-            f" {settings.max_steps} (end the run earlier)",
-            "limit",
-        )
-    if submitted.n_particles > settings.max_particles:
-        raise _rejected(
-            ("species",),
-            f"the scene holds {submitted.n_particles} particles; this server runs at most"
-            f" {settings.max_particles}",
-            "limit",
-        )
-    if store.count(JobStatus.accepted) >= settings.max_queued:
+    for excess in limits.exceeded(submitted.scene, submitted.derived, settings):
+        raise _rejected(excess.loc, excess.message, "limit")
+    shortfall = limits.disk_shortfall(submitted.derived, settings)
+    if shortfall:
+        raise HTTPException(status.HTTP_507_INSUFFICIENT_STORAGE, shortfall)
+    job = store.create(
+        submitted.scene.name,
+        json.dumps(submitted.data),
+        submitted.n_cells,
+        submitted.n_steps,
+        max_queued=settings.max_queued,
+    )
+    if job is None:
         raise HTTPException(
             status.HTTP_429_TOO_MANY_REQUESTS,
             f"{settings.max_queued} jobs are already waiting; try again later",
             headers={"Retry-After": "60"},
         )
-    job = store.create(
-        submitted.scene.name, json.dumps(submitted.data), submitted.n_cells, submitted.n_steps
-    )
     response.headers["Location"] = str(request.url_for("read_job", job_id=job.id))
     return _public(request, job)
 
