@@ -43,6 +43,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         max_restarts=settings.max_restarts,
         poll_s=settings.poll_s,
         shutdown_s=settings.shutdown_s,
+        heartbeat_timeout_s=settings.heartbeat_timeout_s,
     )
     await run_in_threadpool(scheduler.start)
     try:

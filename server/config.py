@@ -46,6 +46,9 @@ class Settings(BaseSettings):
         None, gt=0, description="wall-clock s between checkpoints; default the scene's"
     )
     max_restarts: int = Field(3, ge=0, description="resumes after worker deaths before failing")
+    heartbeat_timeout_s: float = Field(
+        60.0, gt=0, description="a running job silent this long is resumed elsewhere or failed"
+    )
     poll_s: float = Field(0.5, gt=0, description="scheduler and event-stream period")
     shutdown_s: float = Field(30.0, ge=0, description="wait for workers to checkpoint on stop")
 

@@ -12,12 +12,21 @@ import multiprocessing
 import os
 import shutil
 import threading
+import time
 from abc import ABC, abstractmethod
 from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
-from server.jobs import JobFiles, JobRecord, JobStatus, JobStore, exclusive
+from server.jobs import (
+    DiskReserve,
+    JobFiles,
+    JobRecord,
+    JobStatus,
+    JobStore,
+    disk_full,
+    exclusive,
+)
 from server.worker import WorkerTask, run_job
 
 log = logging.getLogger("pipebed.server")
@@ -167,10 +176,15 @@ class Scheduler:
         max_restarts: int,
         poll_s: float,
         shutdown_s: float,
+        heartbeat_timeout_s: float = 60.0,
     ) -> None:
         self.store, self.executor, self.data_dir = store, executor, Path(data_dir)
         self.threads, self.checkpoint_interval = threads, checkpoint_interval
         self.max_restarts, self.poll_s, self.shutdown_s = max_restarts, poll_s, shutdown_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.reserve = DiskReserve(self.data_dir)
+        self._unsettled: list[WorkerTask] = []
+        """Ended attempts whose job could not be updated yet (a full disk): retried each tick."""
         self._halt = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="pipebed-scheduler", daemon=True)
 
@@ -198,9 +212,18 @@ class Scheduler:
             self._halt.wait(self.poll_s)
 
     def tick(self) -> None:
-        for task in self.executor.reap():
-            self._ended(task)
+        ended, self._unsettled = self._unsettled + self.executor.reap(), []
+        for task in ended:
+            try:
+                self._ended(task)
+            except Exception as exc:
+                self._unsettled.append(task)
+                if disk_full(exc):
+                    self.reserve.release()
+                raise
+        self._stale()
         self._purge()
+        self.reserve.ensure()
         while len(self.executor.active()) < self.executor.slots and not self._halt.is_set():
             job = self.store.claim_next()
             if job is None:
@@ -237,6 +260,14 @@ class Scheduler:
             )
         elif self.store.requeue(job.id, task.attempt, crashed=True):
             log.warning("job %s: worker died; resuming from its last checkpoint", job.id)
+
+    def _stale(self) -> None:
+        """Running jobs without a heartbeat for ``heartbeat_timeout_s``: a worker that died
+        unseen (a lost host, a dropped task) or hangs. The job resumes from its checkpoint, or
+        fails after ``max_restarts``; a hanging worker sees that the job is no longer its own."""
+        for job in self.store.stale(time.time() - self.heartbeat_timeout_s):
+            log.warning("job %s: no heartbeat for %.0f s", job.id, self.heartbeat_timeout_s)
+            self._ended(self._task(job))
 
     def _purge(self) -> None:
         """Free the files of dismissed jobs once no worker holds them."""

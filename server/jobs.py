@@ -11,9 +11,11 @@ restart, a dead worker) or dismissing it therefore makes any older worker stop b
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -116,6 +118,10 @@ class JobFiles:
         return self.root / "store.zarr"
 
     @property
+    def data_dir(self) -> Path:
+        return self.root.parent.parent
+
+    @property
     def lock(self) -> Path:
         return self.root / "lock"
 
@@ -179,6 +185,41 @@ class DataDirLock:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether an error says that the disk (of the data directory or the database) is full."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    return isinstance(exc, sqlite3.OperationalError) and "full" in str(exc)
+
+
+class DiskReserve:
+    """A few MiB kept in the data directory, so that a full disk can still record a failure:
+    whoever meets a full disk frees the reserve, then writes the job's final status. The server
+    puts it back once there is room again."""
+
+    SIZE = 8 * 2**20
+
+    def __init__(self, data_dir: Path) -> None:
+        self.path = Path(data_dir) / "reserve.bin"
+
+    def ensure(self) -> bool:
+        """Put the reserve in place if there is room for it twice over; whether it is there."""
+        if self.path.exists():
+            return True
+        try:
+            if shutil.disk_usage(self.path.parent).free < 2 * self.SIZE:
+                return False
+            with self.path.open("wb") as f:
+                f.write(b"\0" * self.SIZE)
+            return True
+        except OSError:
+            self.path.unlink(missing_ok=True)
+            return False
+
+    def release(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 class JobStore:
@@ -306,6 +347,18 @@ class JobStore:
             )
             .rowcount
         )
+
+    def stale(self, older_than: float) -> list[JobRecord]:
+        """Running jobs whose worker has not beaten since ``older_than`` (a time.time())."""
+        rows = (
+            self._conn()
+            .execute(
+                "SELECT * FROM jobs WHERE status = ? AND heartbeat < ?",
+                (JobStatus.running, older_than),
+            )
+            .fetchall()
+        )
+        return [JobRecord.from_row(r) for r in rows]
 
     def to_purge(self) -> list[str]:
         rows = (

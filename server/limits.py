@@ -22,6 +22,7 @@ from engine.scene import (
     Scene,
 )
 from server.config import Settings
+from server.jobs import DiskReserve
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,9 @@ def disk_shortfall(d: Derived, settings: Settings) -> str | None:
     root = settings.data_dir
     while not root.exists() and root != root.parent:
         root = root.parent
+    if root == settings.data_dir and not DiskReserve(root).ensure():
+        return (f"the data directory {settings.data_dir} is full: not even the "
+                f"{_human(DiskReserve.SIZE)} kept to record failures fit")
     free = shutil.disk_usage(root).free - settings.disk_reserve_bytes
     if free <= 0:
         return (f"the data directory {settings.data_dir} is full ({_human(max(free, 0))} free "

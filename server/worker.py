@@ -7,15 +7,19 @@ and the job's folder; the engine is imported here, after the Numba thread count 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import threading
+import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.jobs import JobFiles, JobStore, exclusive
+from server.jobs import DiskReserve, JobFiles, JobStatus, JobStore, disk_full, exclusive
+
+log = logging.getLogger("pipebed.worker")
 
 PROGRESS_FIELDS = ("step", "n_steps", "t", "t_star", "wall_s", "eta_s", "fraction")
 
@@ -33,6 +37,11 @@ class WorkerTask:
     # Local workers stop (with a checkpoint) when the server that spawned them is gone.
     parent_pid: int | None = None
     beat_s: float = 0.5
+    # A worker process told to stop leaves by itself at the next step boundary; if a long step
+    # (or compilation) keeps it longer, it exits: at once when its job was cancelled (its files
+    # go), after ``stop_grace_s`` otherwise (the job resumes from its last checkpoint).
+    cancel_grace_s: float = 0.5
+    stop_grace_s: float = 10.0
 
 
 class Monitor(threading.Thread):
@@ -47,6 +56,7 @@ class Monitor(threading.Thread):
         self.store, self.task, self.stop = store, task, stop
         self._latest: dict[str, Any] | None = None
         self._done = threading.Event()
+        self._deadline: float | None = None
 
     def report(self, progress: Any) -> None:
         """The engine's progress callback: keep the latest, the thread writes it."""
@@ -54,13 +64,31 @@ class Monitor(threading.Thread):
 
     def beat(self) -> None:
         latest, self._latest = self._latest, None
-        if not self.store.heartbeat(self.task.job_id, self.task.attempt, latest):
-            self.stop.set()
+        try:
+            ours = self.store.heartbeat(self.task.job_id, self.task.attempt, latest)
+        except Exception as exc:  # noqa: BLE001 - a full disk or a locked database: try again
+            log.warning("job %s: heartbeat not recorded: %s", self.task.job_id, exc)
+            return
+        if not ours:
+            job = self.store.get(self.task.job_id)
+            cancelled = job is None or job.status == JobStatus.dismissed
+            self._stop_within(self.task.cancel_grace_s if cancelled else self.task.stop_grace_s)
         if self.task.parent_pid is not None and os.getppid() != self.task.parent_pid:
-            self.stop.set()
+            self._stop_within(self.task.stop_grace_s)
+
+    def _stop_within(self, grace_s: float) -> None:
+        self.stop.set()
+        deadline = time.monotonic() + grace_s
+        self._deadline = deadline if self._deadline is None else min(self._deadline, deadline)
 
     def run(self) -> None:
-        while not self._done.wait(self.task.beat_s):
+        while not self._done.wait(min(self.task.beat_s, 0.1) if self._deadline else
+                                  self.task.beat_s):
+            if self._deadline is not None and time.monotonic() > self._deadline:
+                if _own_process(self.task, main=False):
+                    log.warning("job %s: the run did not stop in time; leaving now",
+                                self.task.job_id)
+                    os._exit(3)
             self.beat()
 
     def close(self) -> None:
@@ -69,8 +97,12 @@ class Monitor(threading.Thread):
         self.beat()
 
 
-def _own_process(task: WorkerTask) -> bool:
-    return task.parent_pid is not None and threading.current_thread() is threading.main_thread()
+def _own_process(task: WorkerTask, main: bool = True) -> bool:
+    """Whether this attempt runs in a worker process of its own (a local worker), and, with
+    ``main``, on that process's main thread."""
+    if task.parent_pid is None:
+        return False
+    return not main or threading.current_thread() is threading.main_thread()
 
 
 def _import_engine(task: WorkerTask) -> Any:
@@ -141,9 +173,28 @@ def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: thread
         monitor.close()
         if engine is not None and isinstance(exc, engine.Cancelled):
             return "stopped"
-        files.log.write_text(traceback.format_exc())
-        store.fail(task.job_id, f"{type(exc).__name__}: {exc}", task.attempt)
+        _record_failure(task, store, files, exc)
         return "failed"
     monitor.close()
     store.succeed(task.job_id, task.attempt, summary)
     return "successful"
+
+
+def _record_failure(task: WorkerTask, store: JobStore, files: JobFiles, exc: Exception) -> None:
+    """The job's final status first, then its traceback (which a full disk may refuse). On a
+    full disk the data directory's reserve is freed so that the status can be written."""
+    message = f"{type(exc).__name__}: {exc}"
+    if disk_full(exc):
+        message = f"the data directory is full ({exc}); free space and resubmit"
+        DiskReserve(files.data_dir).release()
+    try:
+        store.fail(task.job_id, message, task.attempt)
+    except Exception as db_exc:  # noqa: BLE001 - the scheduler's heartbeat check takes over
+        if not disk_full(db_exc):
+            raise
+        DiskReserve(files.data_dir).release()
+        store.fail(task.job_id, message, task.attempt)
+    try:
+        files.log.write_text(traceback.format_exc())
+    except OSError:
+        log.warning("job %s failed and its log could not be written: %s", task.job_id, message)

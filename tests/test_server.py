@@ -284,9 +284,9 @@ def test_invalid_scenes_get_422_with_key_paths(http: httpx.Client):
     big = tiny_scene()
     big["numerics"]["dx"] = 2.5e-5  # 40^3 cells > PIPEBED_MAX_CELLS
     response = http.post("/jobs", json=big)
-    assert paths(response) == ["numerics"] and response.json()["detail"][0]["type"] == "limit"
+    assert paths(response) == ["numerics.dx"] and response.json()["detail"][0]["type"] == "limit"
     long = tiny_scene(steps=10_000_000)
-    assert paths(http.post("/jobs", json=long)) == ["run"]
+    assert paths(http.post("/jobs", json=long)) == ["run.steps"]
 
     plain = http.post("/jobs", content="x", headers={"Content-Type": "text/plain"})
     assert plain.status_code == 415

@@ -6,6 +6,7 @@ import asyncio
 import html
 import json
 import math
+import sqlite3
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -21,7 +22,7 @@ from engine import Scene
 from engine.scene import Derived, parse_text
 from server import limits
 from server.deps import JobDep, SettingsDep, StoreDep, require_token
-from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus
+from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, disk_full
 from server.models import JobList, JobPublic
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
@@ -159,13 +160,20 @@ def create_job(
     shortfall = limits.disk_shortfall(submitted.derived, settings)
     if shortfall:
         raise HTTPException(status.HTTP_507_INSUFFICIENT_STORAGE, shortfall)
-    job = store.create(
-        submitted.scene.name,
-        json.dumps(submitted.data),
-        submitted.n_cells,
-        submitted.n_steps,
-        max_queued=settings.max_queued,
-    )
+    try:
+        job = store.create(
+            submitted.scene.name,
+            json.dumps(submitted.data),
+            submitted.n_cells,
+            submitted.n_steps,
+            max_queued=settings.max_queued,
+        )
+    except sqlite3.OperationalError as exc:
+        if not disk_full(exc):
+            raise
+        raise HTTPException(
+            status.HTTP_507_INSUFFICIENT_STORAGE, f"the data directory is full: {exc}"
+        ) from exc
     if job is None:
         raise HTTPException(
             status.HTTP_429_TOO_MANY_REQUESTS,
