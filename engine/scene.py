@@ -152,7 +152,7 @@ class Flow(Model):
 
 
 class Species(Model):
-    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_]+$")]
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_]+$")]
     diameter: PositiveFloat
     density: PositiveFloat
     volume_fraction: Annotated[float, Field(ge=0.0, lt=1.0)] | None = None
@@ -246,8 +246,8 @@ class Run(Model):
 class Scene(Model):
     """A validated scene document (``shared/interface.md`` section 1)."""
 
-    name: Annotated[str, Field(min_length=1)] = "scene"
-    description: str = ""
+    name: Annotated[str, Field(min_length=1, max_length=200)] = "scene"
+    description: Annotated[str, Field(max_length=10_000)] = ""
     fluid: Fluid
     domain: Domain
     flow: Flow | None = None

@@ -290,3 +290,10 @@ def test_second_server_on_a_data_directory_is_refused(tmp_path: Path):
     second = DataDirLock(tmp_path)
     second.acquire()
     second.release()
+
+
+def test_names_are_bounded():
+    scene = small_scene()
+    scene["name"] = "x" * 201
+    with pytest.raises(ValidationError, match="at most 200"):
+        Scene.model_validate(scene)
