@@ -251,7 +251,7 @@ def test_path_traversal_is_refused(server: ServerProcess, http: httpx.Client):
         response = http.get(f"/jobs/{job_id}/store/{sneaky}")
         assert response.status_code in (403, 404), (sneaky, response.status_code)
         assert b"SQLite" not in response.content and b"root:" not in response.content
-    raw = f"GET /jobs/{job_id}/store/../../jobs.sqlite HTTP/1.1\r\nHost: x\r\n"
+    raw = f"GET /jobs/{job_id}/store/../../jobs.sqlite HTTP/1.1\r\nHost: 127.0.0.1\r\n"
     raw += f"Authorization: Bearer {TOKEN}\r\nConnection: close\r\n\r\n"
     with socket.create_connection(("127.0.0.1", server.port)) as sock:
         sock.sendall(raw.encode())
