@@ -251,7 +251,7 @@ def test_path_traversal_is_refused(server: ServerProcess, http: httpx.Client):
         response = http.get(f"/jobs/{job_id}/store/{sneaky}")
         assert response.status_code in (403, 404), (sneaky, response.status_code)
         assert b"SQLite" not in response.content and b"root:" not in response.content
-    raw = f"GET /jobs/{job_id}/store/../../jobs.sqlite HTTP/1.1\r\nHost: x\r\n"
+    raw = f"GET /jobs/{job_id}/store/../../jobs.sqlite HTTP/1.1\r\nHost: 127.0.0.1\r\n"
     raw += f"Authorization: Bearer {TOKEN}\r\nConnection: close\r\n\r\n"
     with socket.create_connection(("127.0.0.1", server.port)) as sock:
         sock.sendall(raw.encode())
@@ -284,9 +284,9 @@ def test_invalid_scenes_get_422_with_key_paths(http: httpx.Client):
     big = tiny_scene()
     big["numerics"]["dx"] = 2.5e-5  # 40^3 cells > PIPEBED_MAX_CELLS
     response = http.post("/jobs", json=big)
-    assert paths(response) == ["numerics"] and response.json()["detail"][0]["type"] == "limit"
+    assert paths(response) == ["numerics.dx"] and response.json()["detail"][0]["type"] == "limit"
     long = tiny_scene(steps=10_000_000)
-    assert paths(http.post("/jobs", json=long)) == ["run"]
+    assert paths(http.post("/jobs", json=long)) == ["run.steps"]
 
     plain = http.post("/jobs", content="x", headers={"Content-Type": "text/plain"})
     assert plain.status_code == 415
