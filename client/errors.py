@@ -73,21 +73,44 @@ class JobFailed(PipebedError):
         self.job_id, self.status = job_id, status
 
 
+MAX_DETAIL_CHARS = 2000
+"""An error body that is not the server's JSON (a proxy's page, say) is quoted up to this."""
+
+
+def _detail(response: httpx.Response) -> Any:
+    """The ``detail`` of an error answer, whatever shape the body has."""
+    try:
+        body = response.json()
+    except ValueError:
+        return response.text[:MAX_DETAIL_CHARS]
+    return body.get("detail", body) if isinstance(body, dict) else body
+
+
+def _loc(error: dict[str, Any]) -> list[Any]:
+    loc = error.get("loc")
+    return list(loc) if isinstance(loc, list | tuple) else []
+
+
+def _retry_after(response: httpx.Response) -> float:
+    try:
+        return float(response.headers.get("retry-after", 30))
+    except ValueError:  # an HTTP date, or garbage
+        return 30.0
+
+
 def raise_for(response: httpx.Response) -> None:
+    """The client's exception for an error answer; any body, JSON or not, gives one."""
     if response.is_success:
         return
-    try:
-        detail = response.json().get("detail")
-    except ValueError:
-        detail = response.text
+    detail = _detail(response)
     code = response.status_code
-    errors = detail if isinstance(detail, list) else []
-    if code == 422 and all((err.get("loc") or ["body"])[0] == "body" for err in errors):
+    errors = [e for e in detail if isinstance(e, dict)] if isinstance(detail, list) else []
+    if code == 422 and all((_loc(err) or ["body"])[0] == "body" for err in errors):
         lines = [f"{err.get('path') or '(scene)'}: {err.get('msg')}" for err in errors]
         raise SceneRejected("scene rejected:\n  " + "\n  ".join(lines), code, detail)
     if code == 422:
         lines = [
-            f"{'.'.join(str(p) for p in err.get('loc', [])[1:])}: {err.get('msg')}"
+            f"{'.'.join(str(p) for p in _loc(err)[1:])}: {err.get('msg')}"
             for err in errors
         ]
         raise InvalidRequest(
@@ -102,5 +125,5 @@ def raise_for(response: httpx.Response) -> None:
     if code == 404:
         raise NotFound(text, code, detail)
     if code == 429:
-        raise QueueFull(text, code, detail, float(response.headers.get("retry-after", 30)))
+        raise QueueFull(text, code, detail, _retry_after(response))
     raise PipebedError(text, code, detail)

@@ -27,6 +27,11 @@ class Settings(BaseSettings):
     token_file: Path | None = Field(
         None, description="file holding the token (kept out of the process list)"
     )
+    public_url: str | None = Field(
+        None,
+        description="base URL of the links the server writes (default: from the Host header, "
+        "which allowed_hosts restricts)",
+    )
     allowed_hosts: list[str] = Field(
         ["127.0.0.1", "localhost", "::1"],
         description="Host header names answered (DNS-rebinding guard); the host served on is added",

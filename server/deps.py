@@ -21,6 +21,13 @@ async def get_store(request: Request) -> JobStore:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def base_url(request: Request) -> str:
+    """The base of every link and ``Location`` the server writes: ``public_url`` when set,
+    else the request's own (its Host header has passed the allowed_hosts check)."""
+    configured = request.app.state.settings.public_url
+    return (configured or str(request.base_url)).rstrip("/") + "/"
 StoreDep = Annotated[JobStore, Depends(get_store)]
 
 _bearer = HTTPBearer(auto_error=False, description="the server's --token")

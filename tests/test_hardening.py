@@ -297,3 +297,37 @@ def test_names_are_bounded():
     scene["name"] = "x" * 201
     with pytest.raises(ValidationError, match="at most 200"):
         Scene.model_validate(scene)
+
+
+@pytest.mark.parametrize("status, body, headers", [
+    (500, b"<html>proxy error</html>", {}),
+    (422, b'["not", "a", "dict"]', {"content-type": "application/json"}),
+    (422, b'{"detail": [1, {"loc": 5, "msg": "odd"}, {"loc": ["query", "x"]}]}',
+     {"content-type": "application/json"}),
+    (429, b'{"detail": "full"}', {"content-type": "application/json",
+                                  "retry-after": "Wed, 21 Oct 2015 07:28:00 GMT"}),
+    (404, b"", {}),
+    (502, b"\xff\xfe" * 10_000, {"content-type": "application/json"}),
+])
+def test_client_errors_never_crash_on_odd_bodies(status: int, body: bytes, headers: dict):
+    """Whatever an error answer holds, the client raises its own error with a bounded text."""
+    import httpx
+
+    from client.errors import PipebedError, raise_for
+
+    request = httpx.Request("GET", "http://127.0.0.1:1/jobs")
+    response = httpx.Response(status, content=body, headers=headers, request=request)
+    with pytest.raises(PipebedError) as info:
+        raise_for(response)
+    assert len(str(info.value)) < 5000
+
+
+def test_links_come_from_configuration(tmp_path: Path):
+    """``Location`` and links use ``public_url`` when set, never a forged Host."""
+    http = client(tmp_path, public_url="https://pipebed.lab/api")
+    response = post(http, small_scene())
+    assert response.status_code == 201
+    job = response.json()["id"]
+    assert response.headers["location"] == f"https://pipebed.lab/api/jobs/{job}"
+    assert all(link["href"].startswith("https://pipebed.lab/api/")
+               for link in response.json()["links"])

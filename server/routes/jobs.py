@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from engine import Scene
 from engine.scene import Derived, parse_text
 from server import limits
-from server.deps import JobDep, SettingsDep, StoreDep, require_token
+from server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
 from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, disk_full
 from server.models import JobList, JobPublic
 
@@ -132,9 +132,7 @@ SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
 
 
 def _public(request: Request, job: JobRecord) -> JobPublic:
-    return JobPublic.from_record(
-        job, str(request.base_url), viewer=request.app.state.viewers.available
-    )
+    return JobPublic.from_record(job, base_url(request), viewer=request.app.state.viewers.available)
 
 
 @router.post(
@@ -180,7 +178,7 @@ def create_job(
             f"{settings.max_queued} jobs are already waiting; try again later",
             headers={"Retry-After": "60"},
         )
-    response.headers["Location"] = str(request.url_for("read_job", job_id=job.id))
+    response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
     return _public(request, job)
 
 

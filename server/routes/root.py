@@ -10,6 +10,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from server.config import Settings
+from server.deps import base_url
 
 router = APIRouter(tags=["health"])
 
@@ -74,7 +75,7 @@ def landing(request: Request) -> Any:
     """Links to the API docs, the schema, the jobs, the health check and the 3D view."""
     settings: Settings = request.app.state.settings
     links = service_links(
-        str(request.base_url), settings, viewer=request.app.state.viewers.available
+        base_url(request), settings, viewer=request.app.state.viewers.available
     )
     if not _wants_html(request):
         return JSONResponse({"title": request.app.title, "links": links})
@@ -86,7 +87,7 @@ def landing(request: Request) -> Any:
         ).join(("<li>", f" &mdash; {html.escape(link['title'])}</li>"))
         for link in links[1:]
     )
-    base = str(request.base_url).rstrip("/")
+    base = base_url(request).rstrip("/")
     token = ", token=TOKEN" if settings.token is not None else ""
     page = (
         "<!doctype html><html><head><meta charset='utf-8'><title>pipebed</title></head>"
