@@ -44,6 +44,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         poll_s=settings.poll_s,
         shutdown_s=settings.shutdown_s,
         heartbeat_timeout_s=settings.heartbeat_timeout_s,
+        retention_s=settings.retention_s,
+        max_history=settings.max_history,
     )
     await run_in_threadpool(scheduler.start)
     try:

@@ -51,6 +51,12 @@ class Settings(BaseSettings):
         None, gt=0, description="wall-clock s between checkpoints; default the scene's"
     )
     max_restarts: int = Field(3, ge=0, description="resumes after worker deaths before failing")
+    retention_s: float | None = Field(
+        None, gt=0, description="finished jobs older than this are deleted, files and record"
+    )
+    max_history: int = Field(
+        10_000, ge=1, description="finished job records kept; the oldest beyond are deleted"
+    )
     heartbeat_timeout_s: float = Field(
         60.0, gt=0, description="a running job silent this long is resumed elsewhere or failed"
     )

@@ -177,11 +177,14 @@ class Scheduler:
         poll_s: float,
         shutdown_s: float,
         heartbeat_timeout_s: float = 60.0,
+        retention_s: float | None = None,
+        max_history: int = 10_000,
     ) -> None:
         self.store, self.executor, self.data_dir = store, executor, Path(data_dir)
         self.threads, self.checkpoint_interval = threads, checkpoint_interval
         self.max_restarts, self.poll_s, self.shutdown_s = max_restarts, poll_s, shutdown_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.retention_s, self.max_history = retention_s, max_history
         self.reserve = DiskReserve(self.data_dir)
         self._unsettled: list[WorkerTask] = []
         """Ended attempts whose job could not be updated yet (a full disk): retried each tick."""
@@ -270,15 +273,23 @@ class Scheduler:
             self._ended(self._task(job))
 
     def _purge(self) -> None:
-        """Free the files of dismissed jobs once no worker holds them."""
+        """Free the files of dismissed jobs once no worker holds them, and forget finished jobs
+        past the retention time or beyond the history kept (files and record)."""
         busy = {task.job_id for task in self.executor.active()}
         for job_id in self.store.to_purge():
-            if job_id in busy:
-                continue
-            files = JobFiles.of(self.data_dir, job_id)
-            if files.root.exists():
-                with exclusive(files.lock) as locked:
-                    if not locked:
-                        continue
-                    shutil.rmtree(files.root)
-            self.store.mark_purged(job_id)
+            if job_id not in busy and self._remove_files(job_id):
+                self.store.mark_purged(job_id)
+        before = None if self.retention_s is None else time.time() - self.retention_s
+        for job_id in self.store.expired(before, self.max_history):
+            if job_id not in busy and self._remove_files(job_id):
+                self.store.delete(job_id)
+
+    def _remove_files(self, job_id: str) -> bool:
+        """Delete a job's folder under its lock; False while a worker still holds it."""
+        files = JobFiles.of(self.data_dir, job_id)
+        if files.root.exists():
+            with exclusive(files.lock) as locked:
+                if not locked:
+                    return False
+                shutil.rmtree(files.root)
+        return True

@@ -14,6 +14,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import json
+import math
 import os
 import shutil
 import sqlite3
@@ -359,6 +360,25 @@ class JobStore:
             .fetchall()
         )
         return [JobRecord.from_row(r) for r in rows]
+
+    def expired(self, before: float | None, keep: int) -> list[str]:
+        """Finished jobs to forget: those that finished before ``before`` (a time.time()) and
+        all but the ``keep`` most recently finished."""
+        marks = ", ".join("?" * len(FINISHED))
+        rows = (
+            self._conn()
+            .execute(
+                f"SELECT id FROM jobs WHERE status IN ({marks}) AND finished < ?"
+                f" UNION SELECT id FROM (SELECT id FROM jobs WHERE status IN ({marks})"
+                " ORDER BY finished DESC, id LIMIT -1 OFFSET ?)",
+                (*FINISHED, -math.inf if before is None else before, *FINISHED, keep),
+            )
+            .fetchall()
+        )
+        return [r[0] for r in rows]
+
+    def delete(self, job_id: str) -> None:
+        self._update("DELETE FROM jobs WHERE id = ?", (job_id,))
 
     def to_purge(self) -> list[str]:
         rows = (
