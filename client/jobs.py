@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import httpx
+import stamina
+from httpx_sse import connect_sse
 from tqdm.auto import tqdm
 
 from client.errors import JobFailed, NotFound, ServerUnavailable, raise_for
@@ -29,6 +31,14 @@ FIRST_CONTACT_S = 1.5
 """Before a server has answered once, refused connections are retried this long only."""
 CONNECT_TIMEOUT_S = 3.0
 SceneLike = Any  # engine.Scene, a dict, or the path of a TOML / JSON file
+
+
+class _Busy(Exception):
+    """A 502-504 answer, retried like a transport error."""
+
+    def __init__(self, response: httpx.Response) -> None:
+        super().__init__(response.status_code)
+        self.response = response
 
 
 def _scene_dict(scene: SceneLike) -> dict[str, Any]:
@@ -167,28 +177,33 @@ class Client:
         self._http.close()
 
     def request(self, method: str, path: str, *, idempotent: bool = True, **kw: Any) -> Any:
-        """One call of the API; raises the typed errors of ``client.errors`` for 4xx."""
+        """One call of the API; raises the typed errors of ``client.errors`` for 4xx.
+
+        Retried with exponential back-off (``stamina``) within the retry window: a connection
+        error always when nothing was sent, other transport errors and 502-504 answers when the
+        call is idempotent."""
         window = self.retry_for if self._answered else min(self.retry_for, FIRST_CONTACT_S)
-        deadline = time.monotonic() + window
-        pause = 0.2
-        while True:
-            try:
-                response = self._http.request(method, path, **kw)
-            except httpx.TransportError as exc:
-                unsent = isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)
-                if not (idempotent or unsent) or time.monotonic() + pause > deadline:
-                    if unsent:
-                        raise ServerUnavailable(self.url, str(exc) or type(exc).__name__) from exc
-                    raise
-            else:
-                self._answered = True
-                if response.status_code not in (502, 503, 504) or not idempotent:
-                    raise_for(response)
-                    return response
-                if time.monotonic() + pause > deadline:
-                    raise_for(response)
-            time.sleep(pause)
-            pause = min(2 * pause, 5.0)
+
+        def retryable(exc: Exception) -> bool:
+            unsent = isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout)
+            return unsent or (idempotent and isinstance(exc, httpx.TransportError | _Busy))
+
+        try:
+            for attempt in stamina.retry_context(
+                on=retryable, attempts=None, timeout=window, wait_initial=0.2, wait_max=5.0,
+                wait_jitter=0.1,
+            ):
+                with attempt:
+                    response = self._http.request(method, path, **kw)
+                    self._answered = True
+                    if idempotent and response.status_code in (502, 503, 504):
+                        raise _Busy(response)
+        except _Busy as busy:
+            response = busy.response
+        except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
+            raise ServerUnavailable(self.url, str(exc) or type(exc).__name__) from exc
+        raise_for(response)
+        return response
 
     def health(self) -> dict[str, Any]:
         return self.request("GET", "/health").json()
@@ -238,10 +253,10 @@ class Client:
         *,
         progress: bool = True,
         wait: bool = True,
-        poll_s: float = 0.5,
     ) -> Sweep:
         """Submit every combination of ``grid`` ({"flow.bulk_velocity": [...], ...}) over the
-        base scene; with ``wait``, gather the summaries (a failed point carries its error)."""
+        base scene; with ``wait``, gather the summaries (a failed point carries its error),
+        following every job on one event stream."""
         base = _scene_dict(base_scene)
         keys = list(grid)
         points = Sweep()
@@ -250,17 +265,35 @@ class Client:
             points.append(SweepPoint(params, self.submit(_with(base, params))))
         if not wait:
             return points
+        by_id = {point.job.id: point for point in points}
         with tqdm(total=len(points), desc="sweep", unit="job", disable=not progress) as bar:
-            pending = list(points)
-            while pending:
-                for point in list(pending):
-                    if point.job.status() in FINISHED:
-                        pending.remove(point)
-                        self._gather(point)
+            while by_id:
+                for info in self.events(list(by_id)):
+                    point = by_id.get(info["id"])
+                    if point is not None and info["status"] in FINISHED:
+                        point.job._info = info
+                        self._gather(by_id.pop(info["id"]))
                         bar.update()
-                if pending:
-                    time.sleep(poll_s)
         return points
+
+    def events(self, job_ids: Sequence[str]) -> Iterator[dict[str, Any]]:
+        """Server-sent events of several jobs on one connection (``GET /jobs/events``): each
+        job's status document each time it changes, until all have ended. A dropped stream
+        is opened again within the retry window (it starts with every job's current state)."""
+        params = [("id", job_id) for job_id in job_ids]
+        for attempt in stamina.retry_context(
+            on=httpx.TransportError, attempts=None, timeout=self.retry_for, wait_initial=0.2,
+            wait_max=5.0,
+        ):
+            with attempt, connect_sse(self._http, "GET", "/jobs/events", params=params,
+                                      timeout=httpx.Timeout(None, connect=CONNECT_TIMEOUT_S)
+                                      ) as source:
+                if not source.response.is_success:
+                    source.response.read()
+                    raise_for(source.response)
+                for sse in source.iter_sse():
+                    yield json.loads(sse.data)
+                return
 
     @staticmethod
     def _gather(point: SweepPoint) -> None:
@@ -388,13 +421,7 @@ class Job:
 
     def events(self) -> Iterator[dict[str, Any]]:
         """The server-sent progress events, each a status document, until the job ends."""
-        with self.client._http.stream("GET", f"/jobs/{self.id}/events", timeout=None) as r:
-            if not r.is_success:
-                r.read()
-                raise_for(r)
-            for line in r.iter_lines():
-                if line.startswith("data:"):
-                    yield json.loads(line[5:])
+        yield from self.client.events([self.id])
 
 
 def _postfix(info: dict[str, Any]) -> str:

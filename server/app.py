@@ -17,7 +17,7 @@ from server.config import Settings
 from server.deps import require_token
 from server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
 from server.jobs import DataDirLock, JobStore
-from server.routes import health, jobs, root, view
+from server.routes import health, jobs, processes, root, view
 from server.views import Viewers
 
 log = logging.getLogger("pipebed.server")
@@ -78,6 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(root.router)
     app.include_router(health.router)
     app.include_router(jobs.router)
+    app.include_router(processes.router)
+    app.include_router(processes.protected)
     app.include_router(view.router)
     _with_scene_schema(app)
     if protected:

@@ -282,6 +282,13 @@ class JobStore:
     def get(self, job_id: str) -> JobRecord | None:
         return self._one("SELECT * FROM jobs WHERE id = ?", (job_id,))
 
+    def get_many(self, job_ids: list[str]) -> list[JobRecord]:
+        """The jobs of ``job_ids`` that exist, in that order."""
+        marks = ", ".join("?" * len(job_ids))
+        rows = self._conn().execute(f"SELECT * FROM jobs WHERE id IN ({marks})", job_ids)
+        found = {r["id"]: JobRecord.from_row(r) for r in rows.fetchall()}
+        return [found[j] for j in job_ids if j in found]
+
     def list(
         self, statuses: list[JobStatus] | None = None, limit: int = 100, offset: int = 0
     ) -> list[JobRecord]:

@@ -21,10 +21,17 @@ def _when(ts: float | None) -> datetime | None:
     return None if ts is None else datetime.fromtimestamp(ts, UTC)
 
 
+PROCESS_ID = "pipebed-simulation"
+"""The one OGC API - Processes process of this service: run a scene."""
+
+
 class JobPublic(BaseModel):
     """A job's status, as in OGC API - Processes ``statusInfo`` plus the simulation's progress."""
 
     id: str
+    jobID: str = Field(description="OGC API - Processes: the job's id (the same as id)")
+    processID: str = PROCESS_ID
+    type: str = Field("process", description="OGC API - Processes: the kind of job")
     name: str
     status: JobStatus
     message: str = Field(description="what happened last; the error when failed")
@@ -64,6 +71,7 @@ class JobPublic(BaseModel):
             links.append(Link(href=f"{href}/view", rel="view", type="text/html", title="3D view"))
         return cls(
             id=job.id,
+            jobID=job.id,
             name=job.name,
             status=job.status,
             message=job.message,
@@ -88,6 +96,7 @@ class JobPublic(BaseModel):
 class JobList(BaseModel):
     jobs: list[JobPublic]
     count: int = Field(description="jobs in this page")
+    links: list[Link] = []
 
 
 class Health(BaseModel):

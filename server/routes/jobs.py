@@ -21,9 +21,10 @@ from pydantic import ValidationError
 from engine import Scene
 from engine.scene import Derived, parse_text
 from server import limits
+from server.config import Settings
 from server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
-from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, disk_full
-from server.models import JobList, JobPublic
+from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
+from server.models import JobList, JobPublic, Link
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
 
@@ -64,26 +65,36 @@ class Submitted:
         return int(math.ceil(self.derived.n_steps))
 
 
-def _error(loc: tuple[Any, ...], msg: str, kind: str) -> dict[str, Any]:
+def _error(
+    loc: tuple[Any, ...], msg: str, kind: str, within: tuple[Any, ...] = ()
+) -> dict[str, Any]:
+    """One 422 entry: ``loc`` in the request body (the scene sits at ``within``), ``path`` the
+    scene's own key path."""
     return {
         "type": kind,
-        "loc": ["body", *loc],
+        "loc": ["body", *within, *loc],
         "path": ".".join(str(part) for part in loc),
         "msg": msg,
     }
 
 
-def _rejected(loc: tuple[Any, ...], msg: str, kind: str = "scene") -> RequestValidationError:
-    return RequestValidationError([_error(loc, msg, kind)])
+def _rejected(
+    loc: tuple[Any, ...], msg: str, kind: str = "scene", within: tuple[Any, ...] = ()
+) -> RequestValidationError:
+    return RequestValidationError([_error(loc, msg, kind, within)])
 
 
 DOMAIN_TAGS = ("pipe", "box", "periodic")
 
 
-def _validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
+def _validation_errors(
+    exc: ValidationError, within: tuple[Any, ...] = ()
+) -> list[dict[str, Any]]:
     """pydantic's errors with scene key paths (the domain's union tag left out)."""
     return [
-        _error(tuple(p for p in err["loc"] if p not in DOMAIN_TAGS), err["msg"], err["type"])
+        _error(
+            tuple(p for p in err["loc"] if p not in DOMAIN_TAGS), err["msg"], err["type"], within
+        )
         for err in exc.errors(include_url=False)
     ]
 
@@ -108,16 +119,21 @@ def _parse(raw: bytes, content_type: str) -> Any:
 
 
 def _validated(raw: bytes, content_type: str) -> Submitted:
-    data = _parse(raw, content_type)
+    return validated_scene(_parse(raw, content_type))
+
+
+def validated_scene(data: Any, within: tuple[Any, ...] = ()) -> Submitted:
+    """Scene data as a validated scene with its derived numbers, or 422 naming the key paths
+    (the scene sits at ``within`` in the request body)."""
     if not isinstance(data, dict):
-        raise _rejected((), "a scene is a JSON object or a TOML document")
+        raise _rejected((), "a scene is a JSON object or a TOML document", within=within)
     try:
         scene = Scene.model_validate(data)
         derived = scene.derived()
     except ValidationError as exc:
-        raise RequestValidationError(_validation_errors(exc)) from exc
+        raise RequestValidationError(_validation_errors(exc, within)) from exc
     except (ValueError, ArithmeticError, RecursionError) as exc:
-        raise _rejected((), f"the scene's numbers do not work out: {exc}") from exc
+        raise _rejected((), f"the scene's numbers do not work out: {exc}", within=within) from exc
     return Submitted(data, scene, derived)
 
 
@@ -153,6 +169,13 @@ def create_job(
     store: StoreDep,
 ) -> JobPublic:
     """Queue a scene. Answers 201 with the job and its ``Location``."""
+    job = admit(submitted, settings, store)
+    response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
+    return _public(request, job)
+
+
+def admit(submitted: Submitted, settings: Settings, store: JobStore) -> JobRecord:
+    """Queue a validated scene within the server's limits (422, 429, 507 otherwise)."""
     for excess in limits.exceeded(submitted.scene, submitted.derived, settings):
         raise _rejected(excess.loc, excess.message, "limit")
     shortfall = limits.disk_shortfall(submitted.derived, settings)
@@ -178,8 +201,7 @@ def create_job(
             f"{settings.max_queued} jobs are already waiting; try again later",
             headers={"Retry-After": "60"},
         )
-    response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
-    return _public(request, job)
+    return job
 
 
 @router.get("")
@@ -192,7 +214,58 @@ def list_jobs(
 ) -> JobList:
     """The jobs, newest first; ``?status=running&status=accepted`` filters."""
     jobs = [_public(request, job) for job in store.list(job_status, limit, offset)]
-    return JobList(jobs=jobs, count=len(jobs))
+    href = f"{base_url(request)}jobs"
+    return JobList(jobs=jobs, count=len(jobs),
+                   links=[Link(href=href, rel="self", type="application/json", title="the jobs")])
+
+
+async def _follow(
+    request: Request, store: JobStore, job_ids: list[str]
+) -> AsyncIterator[ServerSentEvent]:
+    """Each job (as ``GET /jobs/{id}``) each time it changes, until all have ended; the event
+    name is the status. One database read per period for all of them."""
+    poll_s = request.app.state.settings.poll_s
+    last: dict[str, float] = {}
+    while True:
+        jobs = await run_in_threadpool(store.get_many, job_ids)
+        for job in jobs:
+            if last.get(job.id) != job.updated:
+                last[job.id] = job.updated
+                yield ServerSentEvent(
+                    data=_public(request, job).model_dump(mode="json"),
+                    event=str(job.status),
+                    id=f"{job.id}:{job.updated:.6f}",
+                )
+        if all(job.status in FINISHED for job in jobs) or await request.is_disconnected():
+            return
+        await asyncio.sleep(poll_s)
+
+
+async def _known_jobs(
+    store: StoreDep,
+    job_ids: Annotated[list[str], Query(alias="id", min_length=1, max_length=1000)],
+) -> list[str]:
+    """The ``?id=`` jobs, each once; 404 naming the first that does not exist."""
+    wanted = list(dict.fromkeys(job_ids))
+    known = {job.id for job in await run_in_threadpool(store.get_many, wanted)}
+    missing = [job_id for job_id in wanted if job_id not in known]
+    if missing:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {missing[0]!r}")
+    return wanted
+
+
+@router.get(
+    "/events",
+    response_class=EventSourceResponse,
+    responses={404: {"description": "no such job"}},
+)
+async def jobs_events(
+    request: Request, store: StoreDep, job_ids: Annotated[list[str], Depends(_known_jobs)]
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events for several jobs at once (``?id=A&id=B``): each job each time it
+    changes, until all have ended (a sweep follows its points on one connection)."""
+    async for event in _follow(request, store, job_ids):
+        yield event
 
 
 @router.get("/{job_id}", responses={404: {"description": "no such job"}})
@@ -271,18 +344,5 @@ async def job_events(
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-sent events: the job (as ``GET /jobs/{id}``) each time it changes, until it ends.
     The event name is the status."""
-    poll_s = request.app.state.settings.poll_s
-    last: float | None = None
-    current: JobRecord | None = job
-    while current is not None:
-        if current.updated != last:
-            last = current.updated
-            yield ServerSentEvent(
-                data=_public(request, current).model_dump(mode="json"),
-                event=str(current.status),
-                id=f"{current.updated:.6f}",
-            )
-        if current.status in FINISHED or await request.is_disconnected():
-            return
-        await asyncio.sleep(poll_s)
-        current = await run_in_threadpool(store.get, job.id)
+    async for event in _follow(request, store, [job.id]):
+        yield event

@@ -46,6 +46,24 @@ def service_links(base_url: str, settings: Settings, viewer: bool) -> list[dict[
             + (" (send the token)" if protected else ""),
         },
         {"href": f"{base}/health", "rel": "health", "type": "application/json", "title": "alive?"},
+        {
+            "href": f"{base}/conformance",
+            "rel": "http://www.opengis.net/def/rel/ogc/1.0/conformance",
+            "type": "application/json",
+            "title": "OGC API - Processes conformance classes",
+        },
+        {
+            "href": f"{base}/processes",
+            "rel": "http://www.opengis.net/def/rel/ogc/1.0/processes",
+            "type": "application/json",
+            "title": "OGC API - Processes: the simulation as a process",
+        },
+        {
+            "href": f"{base}/jobs",
+            "rel": "http://www.opengis.net/def/rel/ogc/1.0/job-list",
+            "type": "application/json",
+            "title": "OGC API - Processes: the jobs",
+        },
     ]
     if viewer:
         query = "?token=TOKEN" if protected else ""
