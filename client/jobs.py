@@ -411,7 +411,7 @@ class Job:
 
         options = {"client_kwargs": {"headers": self.client.headers}}
         return xarray.open_zarr(
-            self.store_url, group=group, consolidated=False, storage_options=options, **kwargs
+            self.store_url, group=group, storage_options=options, **kwargs
         )
 
     def cancel(self) -> dict[str, Any]:

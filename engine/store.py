@@ -2,10 +2,16 @@
 
 Layout (``shared/interface.md`` section 2, docs/conventions.md): root ``time``, ``step``
 (frame); groups ``particles``, ``series``, ``stats``, ``fields`` and ``checkpoint``. Every array
-carries ``dimension_names``. Frames are appended; a reader sees a consistent prefix because the
-frame arrays are resized before ``time`` is, last. The checkpoint has two slots written in turn,
-and the group attribute ``current`` names the complete one, so a kill during a write leaves the
-previous checkpoint valid.
+carries ``dimension_names``.
+
+Never half-written: every write puts the data and the arrays' own metadata first, then publishes
+the whole hierarchy's metadata at once as zarr's consolidated metadata in the root
+``zarr.json`` (one file, replaced atomically by zarr's local store). A reader that opens the
+store with its consolidated metadata (xarray's default) therefore sees one frame count in every
+array, whatever the writer is doing, and a writer killed mid-write leaves the last published
+state readable; a resumed run truncates the torn tail and publishes again. The checkpoint has two
+slots written in turn, and the group attribute ``current`` names the complete one, so a kill
+during a write leaves the previous checkpoint valid.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -69,13 +76,24 @@ class ResultStore:
         root.create_group("stats")
         root.create_group("fields")
         root.create_group("checkpoint")
+        store.publish()
         return store
 
     @classmethod
     def open(cls, path: str | Path) -> ResultStore:
+        """The store to continue writing: opened from the arrays' own metadata (the truth on
+        disk, which may run ahead of the published state after a kill)."""
         if not Path(path).exists():
             raise FileNotFoundError(f"no store at {path}")
-        return cls(zarr.open_group(str(path), mode="r+", zarr_format=3), Path(path))
+        root = zarr.open_group(str(path), mode="r+", zarr_format=3, use_consolidated=False)
+        return cls(root, Path(path))
+
+    def publish(self) -> None:
+        """Make everything written so far visible to readers at once: the hierarchy's metadata,
+        consolidated into the root ``zarr.json`` (written last, atomically)."""
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Consolidated metadata is currently not")
+            zarr.consolidate_metadata(self.root.store)
 
     @staticmethod
     def _frame_array(group: zarr.Group, name: str, shape: tuple[int, ...],
@@ -97,6 +115,7 @@ class ResultStore:
         arr = g.create_array(name, shape=data.shape, dtype=data.dtype, dimension_names=dims,
                              chunks=data.shape if data.ndim else None)
         arr[...] = data
+        self.publish()
 
     # ---- frames -----------------------------------------------------------------------------
     @property
@@ -112,6 +131,7 @@ class ResultStore:
             _append(self.root["series"][name], n, np.asarray(value))
         _append(self.root["step"], n, np.asarray(step))
         _append(self.root["time"], n, np.asarray(time))
+        self.publish()
 
     def append_fields(self, time: float, fields: dict[str, np.ndarray]) -> None:
         g = self.root["fields"]
@@ -125,6 +145,7 @@ class ResultStore:
         for name, value in fields.items():
             _append(g[name], n, value)
         _append(g["time"], n, np.asarray(time))
+        self.publish()
 
     def truncate(self, n_frames: int, n_snapshots: int) -> None:
         """Drop frames written after the checkpoint that a resumed run continues from."""
@@ -137,6 +158,7 @@ class ResultStore:
                 arr.resize((n_frames, *arr.shape[1:]))
             if dims and dims[0] == "snapshot" and arr.shape[0] > n_snapshots:
                 arr.resize((n_snapshots, *arr.shape[1:]))
+        self.publish()
 
     @property
     def n_snapshots(self) -> int:
@@ -159,6 +181,7 @@ class ResultStore:
             arr[...] = value
         target.attrs["meta"] = json.loads(json.dumps(meta))
         group.attrs["current"] = slot
+        self.publish()
 
     def read_checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         group = self.root["checkpoint"]
@@ -171,6 +194,7 @@ class ResultStore:
 
     def set_attrs(self, **attrs: Any) -> None:
         self.root.attrs.update(json.loads(json.dumps(attrs, default=_jsonable)))
+        self.publish()
 
 
 def _append(arr: zarr.Array, n: int, value: np.ndarray) -> None:
