@@ -176,38 +176,41 @@ class Simulation:
             self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
         self._keep_previous()
         dt = self.dt = self.time_step()
-        nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
-        gx = self.flow.gx if self.flow is not None else 0.0
         self._gx_step = 0.0
-        lap = self._lap
         for k in range(3):
-            zeta_dt = rk3.ZETA[k] * dt
-            clock = perf_counter()
-            us, vs, ws = self._star
-            predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs, nu, dx, dt,
-                      rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
-            self._star = [self.u, self.v, self.w]
-            self.u, self.v, self.w = us, vs, ws
-            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
-            clock = lap("advection_diffusion", clock)
-            if self.wall is not None:
-                self.wall.force(self.u, self.v, self.w)
-                clock = lap("wall_forcing", clock)
-            if self.particle_model is not None:
-                self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
-                clock = lap("particles", clock)
-            self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
-            clock = lap("pressure", clock)
-            if self.flow is not None:
-                self.flow.correct(self.u, zeta_dt)
-                gx = self.flow.gx
-                self._gx_step += rk3.ZETA[k] * gx
-            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
-            fill_ghosts(self.p, PRESSURE, self.walled)
-            lap("correction", clock)
+            self.stage(k, dt)
         self.t += dt
         self.step_count += 1
         self._guard()
+
+    def stage(self, k: int, dt: float) -> None:
+        """RK3 stage k (0, 1, 2) of a step of length dt."""
+        zeta_dt = rk3.ZETA[k] * dt
+        gx = self.flow.gx if self.flow is not None else 0.0
+        lap = self._lap
+        clock = perf_counter()
+        us, vs, ws = self._star
+        predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs,
+                  self.scene.fluid.kinematic_viscosity, self.grid.dx, dt,
+                  rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
+        self._star = [self.u, self.v, self.w]
+        self.u, self.v, self.w = us, vs, ws
+        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+        clock = lap("advection_diffusion", clock)
+        if self.wall is not None:
+            self.wall.force(self.u, self.v, self.w)
+            clock = lap("wall_forcing", clock)
+        if self.particle_model is not None:
+            self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
+            clock = lap("particles", clock)
+        self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
+        clock = lap("pressure", clock)
+        if self.flow is not None:
+            self.flow.correct(self.u, zeta_dt)
+            self._gx_step += rk3.ZETA[k] * self.flow.gx
+        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+        fill_ghosts(self.p, PRESSURE, self.walled)
+        lap("correction", clock)
 
     def _lap(self, part: str, since: float) -> float:
         now = perf_counter()
