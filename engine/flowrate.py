@@ -8,13 +8,16 @@ otherwise):
     G_x <- G_x + (Q_target - Q) / (A_d zeta_k dt),
 
 with A_d the discrete fluid area. A correction uniform on each grid line along x is
-divergence-free, so the projection is not undone. -dp/dx = rho_f G_x is the friction loss.
+divergence-free, so the projection is not undone; the ghost layers of u are refilled after it.
+-dp/dx = rho_f G_x is the friction loss.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
+
+from .boundary import fill_ghosts
 
 
 @njit(parallel=True, cache=True)
@@ -42,8 +45,9 @@ class FlowRateControl:
     """Holds the flow rate at ``bulk_velocity * area`` and records the pressure gradient."""
 
     def __init__(self, fluid_j: np.ndarray, fluid_k: np.ndarray, dx: float, area: float,
-                 bulk_velocity: float) -> None:
+                 bulk_velocity: float, walled: np.ndarray) -> None:
         self.fj, self.fk, self.dx = fluid_j, fluid_k, dx
+        self.walled = walled
         self.discrete_area = fluid_j.size * dx * dx
         self.target = bulk_velocity * area
         self.gx = 0.0
@@ -51,6 +55,7 @@ class FlowRateControl:
     def correct(self, u: np.ndarray, zeta_dt: float) -> None:
         delta = (self.target - flow_rate(u, self.fj, self.fk, self.dx)) / self.discrete_area
         add_uniform(u, self.fj, self.fk, delta)
+        fill_ghosts(u, 0, self.walled)
         self.gx += delta / zeta_dt
 
     def flow_rate(self, u: np.ndarray) -> float:

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.fft as sfft
 from numba import get_num_threads, njit, prange
 
-from .boundary import PRESSURE, fill_ghosts
+from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
 from .grid import Grid
 
 
@@ -236,9 +236,12 @@ class PoissonSolver:
 
     def project(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 zeta_dt: float) -> None:
-        """Make (u, v, w) discretely divergence-free, (9)-(11); ghosts of u, v, w filled."""
+        """Make (u, v, w) discretely divergence-free, (9)-(11). The ghosts of u, v, w must be
+        filled on entry (the divergence reads them); those of u, v, w and p are on exit."""
         divergence(u, v, w, self.grid.dx, 1.0 / zeta_dt, self.rhs)
         phi = self.solve(self.rhs, overwrite=True)
         _to_padded(np.ascontiguousarray(phi), self.phi)
         fill_ghosts(self.phi, PRESSURE, self.walled)
         correct(u, v, w, p, self.phi, self.grid.dx, zeta_dt)
+        fill_velocity_ghosts(u, v, w, self.walled)
+        fill_ghosts(p, PRESSURE, self.walled)

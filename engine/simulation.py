@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import rk3
-from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .boundary import fill_velocity_ghosts
 from .contacts import ContactState
 from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
@@ -79,7 +79,7 @@ class Simulation:
             fj, fk = jj.ravel(), kk.ravel()
             area = grid.lengths[1] * grid.lengths[2]
         return FlowRateControl(fj.astype(np.int64), fk.astype(np.int64), grid.dx, area,
-                               scene.flow.bulk_velocity)
+                               scene.flow.bulk_velocity, self.walled)
 
     def _build_particles(self) -> None:
         """Particles placed at random (seeded) and by hand, their contacts and their IBM."""
@@ -153,7 +153,6 @@ class Simulation:
             self.wall.force(self.u, self.v, self.w)
         self.flow.correct(self.u, 1.0)
         self.flow.gx = 0.0
-        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
 
     # ---- time stepping -------------------------------------------------------------------
     def time_step(self) -> float:
@@ -184,7 +183,9 @@ class Simulation:
         self._guard()
 
     def stage(self, k: int, dt: float) -> None:
-        """RK3 stage k (0, 1, 2) of a step of length dt."""
+        """RK3 stage k (0, 1, 2) of a step of length dt. Every operator that writes velocities
+        leaves their ghost layers filled, so each reader (the divergence of (9) first of all)
+        sees the field it acts on; the predictor's are filled here."""
         zeta_dt = rk3.ZETA[k] * dt
         gx = self.flow.gx if self.flow is not None else 0.0
         lap = self._lap
@@ -208,8 +209,6 @@ class Simulation:
         if self.flow is not None:
             self.flow.correct(self.u, zeta_dt)
             self._gx_step += rk3.ZETA[k] * self.flow.gx
-        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
-        fill_ghosts(self.p, PRESSURE, self.walled)
         lap("correction", clock)
 
     def _lap(self, part: str, since: float) -> float:

@@ -8,7 +8,9 @@ For each velocity component, on its own staggered points of the cross-section:
   that line;
 - G = (U - u*) / (zeta_k dt)  (12),  so u** = u* + zeta_k dt G = U  (7).
 Targets are computed from u* first and then written, so the result does not depend on the order.
-The masks and weights are built once; the pipe is invariant along x.
+The ghost layers are refilled after the forcing (it writes the planes next to the periodic seams),
+so the divergence of (9) sees the field it corrects. The masks and weights are built once; the
+pipe is invariant along x.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from .boundary import fill_velocity_ghosts
 from .grid import Grid
 
 
@@ -89,8 +92,11 @@ class PipeWall:
         self.centre = (grid.lengths[1] / 2.0, grid.lengths[2] / 2.0)
         self.points = [forcing_points(grid, c, self.radius, self.centre) for c in range(3)]
         self.buffers = [np.zeros((grid.shape[0], p.j.size)) for p in self.points]
+        self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
 
     def force(self, u: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
+        """u** = U in place, (7) and (12); the ghost layers of u, v, w refilled."""
         for f, pts, buf in zip((u, v, w), self.points, self.buffers, strict=True):
             force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, pts.solid_j,
                        pts.solid_k, buf)
+        fill_velocity_ghosts(u, v, w, self.walled)
