@@ -2,17 +2,25 @@
 
 The loop holds no I/O of its own: output writers are objects on a simulated-time or wall-clock
 schedule (frames, field snapshots, checkpoints), and stopping is one ``proceed`` check
-(the scene's t_end / t_star_end / steps, and a cancellation request).
+(the scene's t_end / t_star_end / steps, a cancellation request, SIGINT or SIGTERM).
+
+SIGINT (Ctrl-C) and SIGTERM only set a flag: the loop sees it at the next step boundary, writes
+its checkpoint there and raises KeyboardInterrupt (status "interrupted"), so ``--resume``
+continues bit for bit. A second signal stops at once without writing a checkpoint (the store keeps
+its last complete one). A process that installed its own handlers (the job worker) keeps them.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -37,6 +45,35 @@ class Progress:
     wall_s: float
     eta_s: float
     fraction: float
+
+
+class StopSignals:
+    """Once installed, SIGINT and SIGTERM record their number in ``signum`` instead of
+    interrupting; a second one raises KeyboardInterrupt at once. Installed only in the main
+    thread and only over the default handlers; ``restore`` puts those back."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                if signal.getsignal(sig) in (signal.default_int_handler, signal.SIG_DFL):
+                    self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopped mid-step")
+        self.signum = signum
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
 
 
 class Schedule:
@@ -186,7 +223,8 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
 
     A store that exists is refused unless ``resume`` (continue from its checkpoint, bit for bit)
     or ``overwrite``. A checkpoint is written every ``checkpoint_interval`` wall-clock seconds
-    (default: the scene's), at the end, on cancellation and on Ctrl-C.
+    (default: the scene's), at the end, on cancellation, and at the step boundary after
+    SIGINT (Ctrl-C) or SIGTERM (``StopSignals``).
     """
     out = Path(out)
     sim = Simulation(scene)
@@ -230,8 +268,13 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
             "t": sim.t, "wall_s": wall_before + time.monotonic() - start})
 
     step0 = sim.step_count
+    signals = StopSignals().install()
     try:
         while sim.proceed():
+            if signals.signum is not None:
+                checkpoint()
+                raise KeyboardInterrupt(f"{signal.Signals(signals.signum).name} at step "
+                                        f"{sim.step_count}")
             if should_stop is not None and should_stop():
                 checkpoint()
                 store.set_attrs(status="cancelled")
@@ -251,9 +294,12 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
         store.set_attrs(status="failed", error=str(exc))
         raise
     except KeyboardInterrupt:
-        checkpoint()
+        # at a step boundary after its checkpoint (a signal), or anywhere (a second signal, or
+        # no handler of ours): a mid-step state is never written, the last checkpoint stands
         store.set_attrs(status="interrupted")
         raise
+    finally:
+        signals.restore()
     if progress is not None:  # also when a resumed run had nothing left to do
         now = time.monotonic()
         progress(_progress(sim, now - start, sim.step_count - step0, wall_before + now - start))

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import zarr
 
 from engine import Cancelled, Scene, run
 from engine.stats import ParticleStatistics, bed_height
+from engine.store import ResultStore
 
 COARSE = ["run.steps=150", "run.output_interval=2e-3", "run.average_from_t_star=0.0"]
 CELLS = {"case1": 6, "case2": 6, "case3": 8}
@@ -149,34 +149,99 @@ def test_existing_store_is_refused_and_resume_needs_a_store(scenes_dir, tmp_path
         run(other, tmp_path / "a.zarr", resume=True)
 
 
-def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):
-    """SIGKILL a `pipebed run` after its first checkpoint, resume, compare with an unbroken run."""
-    scene_file = tmp_path / "scene.json"
-    scene = small_case(scenes_dir, steps=60)
-    scene_file.write_text(scene.to_json())
+SIGNAL_HOOK = """
+import os, signal, sys, time
+import engine.simulation, engine.store
+from engine.cli import main
+
+kind, at = os.environ["PIPEBED_TEST_SIGNAL"].split(":")
+at = int(at)
+stage, checkpoint = engine.simulation.Simulation.stage, engine.store.ResultStore.write_checkpoint
+first_checkpoint = []
+
+def write_checkpoint(self, state, meta):
+    checkpoint(self, state, meta)
+    first_checkpoint.append(meta["step"])
+
+def signalling_stage(self, k, dt):
+    stage(self, k, dt)
+    if kind == "SIGKILL":  # slow until the first periodic checkpoint, killed `at` steps after it
+        if not first_checkpoint:
+            time.sleep(0.01)
+        elif self.step_count == first_checkpoint[0] + at and k == 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+    elif self.step_count + 1 == at and k == 1:
+        os.kill(os.getpid(), getattr(signal, kind))
+
+engine.simulation.Simulation.stage = signalling_stage
+engine.store.ResultStore.write_checkpoint = write_checkpoint
+sys.exit(main())
+"""
+"""Runs `pipebed run` (engine.cli.main) with a hook that sends the process a signal in the
+middle of a step (between RK stages 2 and 3): SIGINT or SIGTERM during step N, or SIGKILL N
+steps after the first periodic checkpoint, the steps slowed until that checkpoint so it comes
+before the end. The hook only signals: the run itself is the CLI's."""
+
+
+@pytest.fixture(scope="module")
+def cli_runs(scenes_dir, tmp_path_factory):
+    """The scene of the signal tests and its unbroken run, from `pipebed run`."""
+    base = tmp_path_factory.mktemp("signals")
+    scene_file = base / "scene.json"
+    scene_file.write_text(small_case(scenes_dir, steps=60).to_json())
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
-    cmd = [sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet",
-           "--set", "run.checkpoint_interval=0.5"]
-    subprocess.run(cmd + ["--out", str(tmp_path / "whole.zarr")], check=True, env=env,
+    cmd = [sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet"]
+    subprocess.run(cmd + ["--out", str(base / "whole.zarr")], check=True, env=env,
                    capture_output=True)
-    proc = subprocess.Popen(cmd + ["--out", str(tmp_path / "killed.zarr")], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    ckpt = tmp_path / "killed.zarr" / "checkpoint" / "zarr.json"
-    while time.monotonic() < deadline and proc.poll() is None:
-        if ckpt.exists() and '"current"' in ckpt.read_text():
-            break
-        time.sleep(0.05)
-    if proc.poll() is not None:
-        pytest.skip("the run finished before it could be killed")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert xr.open_zarr(tmp_path / "killed.zarr", consolidated=False).sizes["frame"] >= 1
-    subprocess.run(cmd + ["--out", str(tmp_path / "killed.zarr"), "--resume"], check=True,
-                   env=env, capture_output=True)
-    whole, killed = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "killed.zarr")
+    return base, cmd, env
+
+
+def signalled_run(cli_runs, name: str, hook: str, extra: list[str]) -> tuple[Path, int]:
+    base, cmd, env = cli_runs
+    out = base / f"{name}.zarr"
+    hooked = [sys.executable, "-c", SIGNAL_HOOK, *cmd[3:]]
+    proc = subprocess.run(hooked + ["--out", str(out), *extra], env=env | {
+        "PIPEBED_TEST_SIGNAL": hook}, capture_output=True, timeout=600)
+    return out, proc.returncode
+
+
+def resume_and_compare(cli_runs, out: Path, extra: list[str]) -> None:
+    base, cmd, env = cli_runs
+    subprocess.run(cmd + ["--out", str(out), "--resume", *extra], check=True, env=env,
+                   capture_output=True)
+    assert zarr.open_group(str(out), mode="r").attrs["status"] == "finished"
+    whole, resumed = read_all(base / "whole.zarr"), read_all(out)
+    assert whole.keys() == resumed.keys()
+    assert resumed["time"].shape == whole["time"].shape, "frame count"
     for key in whole:
-        np.testing.assert_array_equal(whole[key], killed[key], err_msg=key)
+        np.testing.assert_array_equal(whole[key], resumed[key], err_msg=key)
+
+
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_signal_mid_step_stops_at_the_step_boundary_and_resumes_bit_identically(cli_runs, name):
+    """The signal arrives between stages of step 21 (no periodic checkpoint before): the run
+    finishes that step, checkpoints at its end, exits with status 130, and the resumed run
+    gives every frame, series and position of the unbroken run."""
+    out, rc = signalled_run(cli_runs, name.lower(), f"{name}:21", [])
+    assert rc == 130, f"exit status {rc}"
+    root = zarr.open_group(str(out), mode="r")
+    assert root.attrs["status"] == "interrupted"
+    _, meta = ResultStore.open(out).read_checkpoint()
+    assert meta["step"] == 21, "the checkpoint is not at the end of the step the signal hit"
+    assert root["time"].shape[0] < read_all(cli_runs[0] / "whole.zarr")["time"].shape[0]
+    resume_and_compare(cli_runs, out, [])
+
+
+def test_killed_run_resumes_to_the_same_result(cli_runs):
+    """SIGKILL mid-step 5 steps after the first periodic checkpoint: resume from that
+    checkpoint (the frames written after it are dropped) gives the unbroken run."""
+    extra = ["--set", "run.checkpoint_interval=0.2"]
+    out, rc = signalled_run(cli_runs, "killed", "SIGKILL:5", extra)
+    assert rc == -signal.SIGKILL, f"the run was not killed (exit status {rc})"
+    _, meta = ResultStore.open(out).read_checkpoint()
+    assert 0 < meta["step"] < 60
+    assert xr.open_zarr(out, consolidated=False).sizes["frame"] >= meta["n_frames"]
+    resume_and_compare(cli_runs, out, extra)
 
 
 def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
