@@ -156,7 +156,15 @@ class Simulation:
 
     # ---- time stepping -------------------------------------------------------------------
     def time_step(self) -> float:
-        """dt of the next step: fixed, or adapted to the CFL number when the scene gives cfl."""
+        """dt of the next step: fixed, or adapted to the CFL number when the scene gives cfl;
+        towards an end time, the time left split into the fewest equal steps no longer than that
+        (n = ceil((t_end - t) / dt)), so the run lands on t_end without a short last step.
+
+        A short step is not harmless: the particle forcing leaves at the markers a slip
+        proportional to the stage length (one forcing iteration), which the next stage removes
+        whatever its length, and the internal-fluid term carries the previous stage's pressure
+        correction, so a step of dt / 100 after steady steps of dt reports a hydrodynamic force
+        about 20x and a pressure gradient about 30x the steady values (docs/validation.md)."""
         d = self.derived
         dt = d.dt
         if self.scene.numerics.dt is None:
@@ -167,7 +175,10 @@ class Simulation:
             if speed > 0.0:
                 dt = min(dt, cfl * d.dx / speed)
         end = d.time_limit
-        return end - self.t if end is not None and self.t + dt > end else dt
+        if end is None:
+            return dt
+        left = end - self.t
+        return left / max(1, math.ceil(left / dt - 1e-9))
 
     def step(self) -> None:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""

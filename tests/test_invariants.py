@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -129,3 +131,57 @@ def test_every_writer_leaves_the_ghosts_filled_and_every_stage_is_divergence_fre
     sim.run_steps(4)
     assert len(worst) == 12
     assert not defects, "\n".join(defects[:6])
+
+
+def stokes_array(t_end_steps: float) -> Simulation:
+    """A small Zick & Homsy array (stokes_array.toml at 8 cells per diameter in a 2 mm cube):
+    one fixed sphere in a periodic box, Re = 1, run to t_end = t_end_steps nominal steps."""
+    data = {"name": "stokes_small", "gravity": [0.0, 0.0, 0.0],
+            "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-3},
+            "domain": {"kind": "periodic", "size": [2e-3, 2e-3, 2e-3]},
+            "flow": {"bulk_velocity": 1e-3},
+            "species": [SPHERE],
+            "particles": [{"species": "sphere", "position": [1e-3, 1e-3, 1e-3], "fixed": True}],
+            "numerics": {"cells_per_diameter": 8, "cfl": 0.5},
+            "run": {"t_end": 1.0}}
+    dt = Scene.model_validate(data).derived().dt
+    data["run"] = {"t_end": t_end_steps * dt}
+    return Simulation(Scene.model_validate(data))
+
+
+def reported(sim: Simulation) -> np.ndarray:
+    return np.array([sim.particle_model.hydrodynamic_force[0, 0], sim.pressure_gradient()])
+
+
+def test_a_run_ending_between_steps_reports_the_steady_force_in_its_last_frame():
+    """t_end = 360.37 nominal steps: the run takes 361 equal steps instead of 360 and a short
+    one (0.37 dt), whose frame reported the force and pressure gradient several times too
+    large; the last frame now matches the steady values of the frames before it."""
+    sim = stokes_array(360.37)
+    lengths, values = [], []
+    while sim.proceed():
+        sim.step()
+        lengths.append(sim.dt)
+        values.append(reported(sim))
+    assert sim.t == pytest.approx(sim.derived.time_limit, rel=1e-12)
+    steady = values[-10]
+    assert np.abs(values[-2] / steady - 1.0).max() < 1e-4, "not steady: the test is moot"
+    change = np.abs(values[-1] / steady - 1.0)
+    assert change.max() < 1e-3, f"last frame off by {change} (force, pressure gradient)"
+    assert len(lengths) == 361
+    assert max(lengths) / min(lengths) - 1.0 < 1e-9, "the steps are not of equal length"
+
+
+@pytest.mark.xfail(strict=True, reason="Uhlmann's forcing carries a slip proportional to the "
+                   "stage length into the next stage and the internal-fluid term the previous "
+                   "projection: one step of dt / 100 reports the force ~20x, the pressure "
+                   "gradient ~30x (engine.simulation.Simulation.time_step)")
+def test_one_short_step_after_a_steady_state_reports_the_steady_force():
+    sim = stokes_array(1e4)
+    sim.run_steps(360)
+    steady = reported(sim)
+    sim.derived = dataclasses.replace(sim.derived, time_limit=sim.t + sim.dt / 100.0)
+    sim.step()
+    assert sim.dt == pytest.approx(sim.derived.dt / 100.0, rel=1e-6)
+    change = np.abs(reported(sim) / steady - 1.0)
+    assert change.max() < 1e-3, f"changed by {change} (force, pressure gradient)"
