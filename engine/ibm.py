@@ -307,16 +307,18 @@ def place_markers(centre: NDArray[np.float64], owner: NDArray[np.int64],
 
 
 @njit(parallel=True, cache=True)
-def marker_forces(U: NDArray[np.float64], offset: NDArray[np.float64],
-                  owner: NDArray[np.int64], velocity: NDArray[np.float64],
-                  omega: NDArray[np.float64], inv_zdt: float, F: NDArray[np.float64],
-                  F_total: NDArray[np.float64]) -> None:
+def marker_forces(U: NDArray[np.float64], U_from: NDArray[np.float64], relax: float,
+                  offset: NDArray[np.float64], owner: NDArray[np.int64],
+                  velocity: NDArray[np.float64], omega: NDArray[np.float64], inv_zdt: float,
+                  F: NDArray[np.float64], F_total: NDArray[np.float64]) -> None:
     """Marker force (13), (14), accumulated over multi-direct forcing iterations:
 
         U_d = u_c + w_c x (X_l - x_c)                                             (13)
-        F_l = (U_d - U(X_l)) / (zeta_k dt),   F_total += F_l                     (14)
+        U_t = U_d  (relax = 1),  else  U_from + relax (U_d - U_from)
+        F_l = (U_t - U(X_l)) / (zeta_k dt),   F_total += F_l                     (14)
 
-    ``offset`` is X_l - x_c.
+    ``offset`` is X_l - x_c; ``U_from`` the fluid velocity at the markers when the stage began
+    (read only when relax != 1), so the slip carried into the stage is relaxed by ``relax``.
     """
     for ml in prange(U.shape[0]):
         p = owner[ml]
@@ -324,6 +326,10 @@ def marker_forces(U: NDArray[np.float64], offset: NDArray[np.float64],
         ud0 = velocity[p, 0] + omega[p, 1] * rz - omega[p, 2] * ry
         ud1 = velocity[p, 1] + omega[p, 2] * rx - omega[p, 0] * rz
         ud2 = velocity[p, 2] + omega[p, 0] * ry - omega[p, 1] * rx
+        if relax != 1.0:
+            ud0 = U_from[ml, 0] + relax * (ud0 - U_from[ml, 0])
+            ud1 = U_from[ml, 1] + relax * (ud1 - U_from[ml, 1])
+            ud2 = U_from[ml, 2] + relax * (ud2 - U_from[ml, 2])
         F[ml, 0] = (ud0 - U[ml, 0]) * inv_zdt
         F[ml, 1] = (ud1 - U[ml, 1]) * inv_zdt
         F[ml, 2] = (ud2 - U[ml, 2]) * inv_zdt
@@ -681,13 +687,24 @@ class ParticleModel:
 
     ``stage`` keeps the ghost layers of u, v, w valid (``refresh_ghosts``; the divergence of (9)
     reads them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
+
+    ``slip_time`` tau (None: Uhlmann's target U_d in every stage): one forcing iteration leaves
+    at the markers a slip proportional to the stage length, and the next stage, forcing to U_d,
+    removes it whatever its own length, so after a change of dt (a short last step) the force
+    and the flow-rate control's pressure gradient jump (20x and 30x for one step of dt / 100
+    after a steady Stokes array). With tau, each stage relaxes the slip it inherits at the rate
+    1 / tau, U_t = U_from + (zeta_k dt / tau) (U_d - U_from), U_from the fluid velocity at the
+    markers as the stage began, and removes its own change of the fluid velocity in full: the
+    slip and the force no longer depend on the step length (Simulation: tau = dt_max / 3, the
+    mean stage of the longest step, so the mean relaxation per stage is Uhlmann's).
     """
 
     def __init__(self, grid: Grid, particles: Any, *, rho_f: float, nu: float,
                  gravity: Sequence[float], n_markers: int | Sequence[int] | None = None,
                  retraction: float = DEFAULT_RETRACTION, forcing_iterations: int = 1,
                  contacts: Any = None,
-                 solid_masks: Sequence[NDArray[np.bool_]] | None = None) -> None:
+                 solid_masks: Sequence[NDArray[np.bool_]] | None = None,
+                 slip_time: float | None = None) -> None:
         self.grid = grid
         self.particles = particles
         self.rho_f = float(rho_f)
@@ -695,6 +712,7 @@ class ParticleModel:
         self.gravity = np.asarray(gravity, dtype=np.float64)
         self.retraction = float(retraction)
         self.forcing_iterations = int(forcing_iterations)
+        self.slip_time = slip_time
         self.contacts = contacts
         dx = grid.dx
         self.dx = dx
@@ -718,6 +736,7 @@ class ParticleModel:
         m = int(self.first[-1])
         self.X = np.empty((m, 3))
         self._U = np.empty((m, 3))
+        self._U_from = np.zeros((m, 3))
         self._F = np.empty((m, 3))
         self.marker_force = np.zeros((m, 3))
         self._kept = np.ones((m, 3))
@@ -768,10 +787,21 @@ class ParticleModel:
         internal_integrals(u, v, w, np.ascontiguousarray(p.position, dtype=np.float64),
                            self.radius, self.dx, self.origin, self.periodic, momentum, angular)
 
+    def begin_stage(self, u: NDArray[np.float64], v: NDArray[np.float64],
+                    w: NDArray[np.float64]) -> None:
+        """With a ``slip_time``: the fluid velocity at the markers as the stage begins (u^{k-1},
+        before the predictor), from which ``stage`` relaxes the slip."""
+        place_markers(np.ascontiguousarray(self.particles.position, dtype=np.float64),
+                      self.owner, self.offset, self.X)
+        interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U_from)
+
     def stage(self, u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
               k: int, zeta_dt: float) -> None:
         """RK stage k (0, 1, 2) of length zeta_dt = zeta_k dt: forcing (13), (14), (8) in place,
-        coupling (3), (4) with (30)-(33), then the particles advance over the stage."""
+        coupling (3), (4) with (30)-(33), then the particles advance over the stage. With a
+        ``slip_time`` tau (``begin_stage`` called first) the marker target is
+        U_from + (zeta_k dt / tau) (U_d - U_from)."""
+        relax = 1.0 if self.slip_time is None else zeta_dt / self.slip_time
         p = self.particles
         fixed = np.asarray(p.fixed, dtype=bool)
         position = np.ascontiguousarray(p.position, dtype=np.float64)
@@ -790,8 +820,8 @@ class ParticleModel:
         self.marker_force[:] = 0.0
         for _ in range(self.forcing_iterations):
             interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
-            marker_forces(self._U, self.offset, self.owner, velocity, omega, 1.0 / zeta_dt,
-                          self._F, self.marker_force)
+            marker_forces(self._U, self._U_from, relax, self.offset, self.owner, velocity, omega,
+                          1.0 / zeta_dt, self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
                    self.periodic, self._order, self._slab_start)
             for c, f in enumerate((u, v, w)):

@@ -223,8 +223,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
 
     A store that exists is refused unless ``resume`` (continue from its checkpoint, bit for bit)
     or ``overwrite``. A checkpoint is written every ``checkpoint_interval`` wall-clock seconds
-    (default: the scene's), at the end, on cancellation, and at the step boundary after
-    SIGINT (Ctrl-C) or SIGTERM (``StopSignals``).
+    (default: the scene's), at the end, on cancellation and on Ctrl-C.
     """
     out = Path(out)
     sim = Simulation(scene)

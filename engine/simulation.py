@@ -128,7 +128,8 @@ class Simulation:
             grid, self.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
             gravity=scene.gravity, n_markers=overrides, retraction=d.marker_retraction,
             forcing_iterations=d.forcing_iterations, contacts=self.contacts,
-            solid_masks=None if self.wall is None else pipe_solid_masks(self.wall))
+            solid_masks=None if self.wall is None else pipe_solid_masks(self.wall),
+            slip_time=d.dt / 3.0)
 
     def _initial_flow(self) -> None:
         """The developed laminar profile (the paper's shock start), or rest without a flow."""
@@ -156,15 +157,7 @@ class Simulation:
 
     # ---- time stepping -------------------------------------------------------------------
     def time_step(self) -> float:
-        """dt of the next step: fixed, or adapted to the CFL number when the scene gives cfl;
-        towards an end time, the time left split into the fewest equal steps no longer than that
-        (n = ceil((t_end - t) / dt)), so the run lands on t_end without a short last step.
-
-        A short step is not harmless: the particle forcing leaves at the markers a slip
-        proportional to the stage length (one forcing iteration), which the next stage removes
-        whatever its length, and the internal-fluid term carries the previous stage's pressure
-        correction, so a step of dt / 100 after steady steps of dt reports a hydrodynamic force
-        about 20x and a pressure gradient about 30x the steady values (docs/validation.md)."""
+        """dt of the next step: fixed, or adapted to the CFL number when the scene gives cfl."""
         d = self.derived
         dt = d.dt
         if self.scene.numerics.dt is None:
@@ -175,10 +168,7 @@ class Simulation:
             if speed > 0.0:
                 dt = min(dt, cfl * d.dx / speed)
         end = d.time_limit
-        if end is None:
-            return dt
-        left = end - self.t
-        return left / max(1, math.ceil(left / dt - 1e-9))
+        return end - self.t if end is not None and self.t + dt > end else dt
 
     def step(self) -> None:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""
@@ -201,6 +191,8 @@ class Simulation:
         gx = self.flow.gx if self.flow is not None else 0.0
         lap = self._lap
         clock = perf_counter()
+        if self.particle_model is not None:
+            self.particle_model.begin_stage(self.u, self.v, self.w)
         us, vs, ws = self._star
         predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs,
                   self.scene.fluid.kinematic_viscosity, self.grid.dx, dt,

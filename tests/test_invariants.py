@@ -154,29 +154,25 @@ def reported(sim: Simulation) -> np.ndarray:
 
 
 def test_a_run_ending_between_steps_reports_the_steady_force_in_its_last_frame():
-    """t_end = 360.37 nominal steps: the run takes 361 equal steps instead of 360 and a short
-    one (0.37 dt), whose frame reported the force and pressure gradient several times too
-    large; the last frame now matches the steady values of the frames before it."""
+    """t_end = 360.37 nominal steps: the last step is cut to 0.37 dt to land on t_end; its frame
+    reported the force 35 % and the pressure gradient 55 % off the steady values of the frames
+    before it."""
     sim = stokes_array(360.37)
-    lengths, values = [], []
+    values = []
     while sim.proceed():
         sim.step()
-        lengths.append(sim.dt)
         values.append(reported(sim))
     assert sim.t == pytest.approx(sim.derived.time_limit, rel=1e-12)
+    assert len(values) == 361 and sim.dt == pytest.approx(0.37 * sim.derived.dt, rel=1e-6)
     steady = values[-10]
     assert np.abs(values[-2] / steady - 1.0).max() < 1e-4, "not steady: the test is moot"
     change = np.abs(values[-1] / steady - 1.0)
     assert change.max() < 1e-3, f"last frame off by {change} (force, pressure gradient)"
-    assert len(lengths) == 361
-    assert max(lengths) / min(lengths) - 1.0 < 1e-9, "the steps are not of equal length"
 
 
-@pytest.mark.xfail(strict=True, reason="Uhlmann's forcing carries a slip proportional to the "
-                   "stage length into the next stage and the internal-fluid term the previous "
-                   "projection: one step of dt / 100 reports the force ~20x, the pressure "
-                   "gradient ~30x (engine.simulation.Simulation.time_step)")
 def test_one_short_step_after_a_steady_state_reports_the_steady_force():
+    """One step of dt / 100 after the steady state: Uhlmann's target (slip relaxed in full
+    every stage) reported the force 19x and the pressure gradient 31x too large."""
     sim = stokes_array(1e4)
     sim.run_steps(360)
     steady = reported(sim)
