@@ -156,6 +156,7 @@ from engine.cli import main
 
 kind, at = os.environ["PIPEBED_TEST_SIGNAL"].split(":")
 at = int(at)
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job inherits SIG_IGN
 stage, checkpoint = engine.simulation.Simulation.stage, engine.store.ResultStore.write_checkpoint
 first_checkpoint = []
 
