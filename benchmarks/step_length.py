@@ -27,10 +27,14 @@ SCENE = ROOT.parent / "shared" / "scenes" / "stokes_array.toml"
 RATIOS = (1.0, 0.37, 0.1, 0.01)
 
 
-def scene(cells: int, extra: list[str] | None = None) -> Scene:
+def scene(cells: int, dt: float | None = None) -> Scene:
+    """The scene at ``cells`` per diameter, with the CFL-adapted dt or a fixed ``dt``."""
     data = Scene.from_file(SCENE).model_dump(exclude_none=True)
-    return Scene.model_validate(apply_overrides(data, [
-        f"numerics.cells_per_diameter={cells}", "run.t_end=1.0", *(extra or [])]))
+    data = apply_overrides(data, [f"numerics.cells_per_diameter={cells}", "run.t_end=1.0"])
+    if dt is not None:
+        data["numerics"].pop("cfl")
+        data["numerics"]["dt"] = dt
+    return Scene.model_validate(data)
 
 
 def reported(sim: Simulation) -> np.ndarray:
@@ -38,6 +42,7 @@ def reported(sim: Simulation) -> np.ndarray:
 
 
 def steady(sim: Simulation, tolerance: float = 1e-9) -> np.ndarray:
+    sim.step()
     before = reported(sim)
     while True:
         sim.run_steps(50)
@@ -75,7 +80,7 @@ def start_up(cells: int, uhlmann: bool) -> list[str]:
     dt = scene(cells).derived().dt
     rows = []
     for f in (1.0, 0.5, 0.25):
-        sim = simulation(scene(cells, [f"numerics.dt={f * dt!r}"]), uhlmann)
+        sim = simulation(scene(cells, f * dt), uhlmann)
         sim.step()
         first = reported(sim)
         impulse = first * sim.dt
@@ -97,6 +102,7 @@ def main() -> None:
     for cells in (8, 12):
         for uhlmann in (True, False):
             lines += short_steps(cells, uhlmann)
+            print(lines[-1], flush=True)
     lines += ["", "K = F_x / (6 pi mu a U) (this box: phi = 0.065). Uhlmann's forcing (one "
               "iteration, target U_d every stage) leaves at the markers a slip proportional to "
               "the stage length, which the next stage removes whatever its own length; the "
@@ -113,11 +119,14 @@ def main() -> None:
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for uhlmann in (True, False):
         lines += start_up(8, uhlmann)
-    lines += ["", "The first step removes the initial slip (the plug flowing through the sphere) "
-              "in one forcing: an impulse, so the first frame's force and pressure gradient "
-              "scale as 1 / dt while their product with dt stays put. The same fault as a short "
-              "step (a velocity deficit at the markers charged to one stage), inherent to an "
-              "impulsive start; later frames do not depend on dt.", ""]
+    lines += ["", "The first step stops the plug that flows through the sphere at rest: an "
+              "impulse (F_x dt and dp/dx dt change by a few per cent from dt to dt / 4, the "
+              "added-mass and internal-fluid impulse of the shock start), so the first frame "
+              "reports that impulse over dt, as the mean force over a step that holds a delta "
+              "must. This is the physics of an impulsive start, not the fault of a short step "
+              "(where the steady state holds no impulse at all), and the relaxed forcing does "
+              "not change it; a few steps later the pressure gradient no longer depends on dt.",
+              ""]
     out = ROOT / "docs" / "validation_steps.md"
     out.write_text("\n".join(lines))
     print(out.read_text())
