@@ -27,7 +27,7 @@ NUMERICS = {"cells_per_diameter": 8, "cfl": 0.5}
 
 SCENES = {
     "pipe": {"domain": {"kind": "pipe", "diameter": 5e-3, "length": 1e-3, "box_width": 6e-3}},
-    "pipe_spheres": {  # case 1 at 8 cells per diameter, 3 mm long: 16 spheres at 15 %
+    "pipe_spheres": {  # case 1 at 8 cells per diameter, 3 mm long: 17 spheres at 15 %
         "domain": {"kind": "pipe", "diameter": 5e-3, "length": 3e-3, "box_width": 6e-3},
         "species": [SPHERE | {"volume_fraction": 0.15}],
         "gravity": [0.0, 0.0, -9.81],
