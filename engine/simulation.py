@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import rk3
-from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .boundary import fill_velocity_ghosts
 from .contacts import ContactState
 from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
@@ -79,7 +79,7 @@ class Simulation:
             fj, fk = jj.ravel(), kk.ravel()
             area = grid.lengths[1] * grid.lengths[2]
         return FlowRateControl(fj.astype(np.int64), fk.astype(np.int64), grid.dx, area,
-                               scene.flow.bulk_velocity)
+                               scene.flow.bulk_velocity, self.walled)
 
     def _build_particles(self) -> None:
         """Particles placed at random (seeded) and by hand, their contacts and their IBM."""
@@ -128,7 +128,8 @@ class Simulation:
             grid, self.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
             gravity=scene.gravity, n_markers=overrides, retraction=d.marker_retraction,
             forcing_iterations=d.forcing_iterations, contacts=self.contacts,
-            solid_masks=None if self.wall is None else pipe_solid_masks(self.wall))
+            solid_masks=None if self.wall is None else pipe_solid_masks(self.wall),
+            slip_time=d.dt / 3.0)
 
     def _initial_flow(self) -> None:
         """The developed laminar profile (the paper's shock start), or rest without a flow."""
@@ -153,7 +154,6 @@ class Simulation:
             self.wall.force(self.u, self.v, self.w)
         self.flow.correct(self.u, 1.0)
         self.flow.gx = 0.0
-        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
 
     # ---- time stepping -------------------------------------------------------------------
     def time_step(self) -> float:
@@ -176,38 +176,43 @@ class Simulation:
             self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
         self._keep_previous()
         dt = self.dt = self.time_step()
-        nu, dx = self.scene.fluid.kinematic_viscosity, self.grid.dx
-        gx = self.flow.gx if self.flow is not None else 0.0
         self._gx_step = 0.0
-        lap = self._lap
         for k in range(3):
-            zeta_dt = rk3.ZETA[k] * dt
-            clock = perf_counter()
-            us, vs, ws = self._star
-            predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs, nu, dx, dt,
-                      rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
-            self._star = [self.u, self.v, self.w]
-            self.u, self.v, self.w = us, vs, ws
-            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
-            clock = lap("advection_diffusion", clock)
-            if self.wall is not None:
-                self.wall.force(self.u, self.v, self.w)
-                clock = lap("wall_forcing", clock)
-            if self.particle_model is not None:
-                self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
-                clock = lap("particles", clock)
-            self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
-            clock = lap("pressure", clock)
-            if self.flow is not None:
-                self.flow.correct(self.u, zeta_dt)
-                gx = self.flow.gx
-                self._gx_step += rk3.ZETA[k] * gx
-            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
-            fill_ghosts(self.p, PRESSURE, self.walled)
-            lap("correction", clock)
+            self.stage(k, dt)
         self.t += dt
         self.step_count += 1
         self._guard()
+
+    def stage(self, k: int, dt: float) -> None:
+        """RK3 stage k (0, 1, 2) of a step of length dt. Every operator that writes velocities
+        leaves their ghost layers filled, so each reader (the divergence of (9) first of all)
+        sees the field it acts on; the predictor's are filled here."""
+        zeta_dt = rk3.ZETA[k] * dt
+        gx = self.flow.gx if self.flow is not None else 0.0
+        lap = self._lap
+        clock = perf_counter()
+        if self.particle_model is not None:
+            self.particle_model.begin_stage(self.u, self.v, self.w)
+        us, vs, ws = self._star
+        predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs,
+                  self.scene.fluid.kinematic_viscosity, self.grid.dx, dt,
+                  rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
+        self._star = [self.u, self.v, self.w]
+        self.u, self.v, self.w = us, vs, ws
+        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+        clock = lap("advection_diffusion", clock)
+        if self.wall is not None:
+            self.wall.force(self.u, self.v, self.w)
+            clock = lap("wall_forcing", clock)
+        if self.particle_model is not None:
+            self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
+            clock = lap("particles", clock)
+        self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
+        clock = lap("pressure", clock)
+        if self.flow is not None:
+            self.flow.correct(self.u, zeta_dt)
+            self._gx_step += rk3.ZETA[k] * self.flow.gx
+        lap("correction", clock)
 
     def _lap(self, part: str, since: float) -> float:
         now = perf_counter()
