@@ -31,6 +31,7 @@ from engine.contacts import (
     build_neighbours,
     compute_forces,
     kernel_parameters,
+    lubrication_reach,
 )
 from engine.rigid import ContactParams, Geometry, Particles
 
@@ -73,7 +74,7 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
         lambda: advance(p, state, geometry, params, None, None, ZETA[1] * params.fluid_dt, n_sub),
         repeat,
     )
-    prm = kernel_parameters(params)
+    prm = kernel_parameters(params, float(p.radius.max()))
     walls, pipe = geometry.wall_array(), np.zeros(3)
     xp, up, wp, um, wm, fnew, tnew = state.scratch
     h = ZETA[1] * params.fluid_dt / n_sub
@@ -86,7 +87,8 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
 
     def search() -> None:
         build_neighbours(p.position, p.radius, geometry.lengths, geometry.periodic, state.ncell,
-                         params.eps_pp_dx, state.skin, state.cell_of, state.cell_start,
+                         lubrication_reach(params, float(p.radius.max())), state.skin,
+                         state.cell_of, state.cell_start,
                          state.cell_order, state.old_index, state.old_count,
                          state.nb_need)  # fmt: skip
 

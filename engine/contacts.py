@@ -2,20 +2,28 @@
 
 Model (Costa et al. 2015, the corrected formulas of method.md):
 
-- Lubrication (17)-(19) for a gap h >= 0, switched on by ``ContactParams.lubrication``:
-  dF = -6 pi mu R_ij u_n [lambda(eps) - lambda(eps_dx)] n_ij, eps = h / R_ij, with eps clipped
-  to eps_sigma below it and no correction at eps >= eps_dx or in contact (h < 0).
+- Lubrication (17), (18'), (19) for a gap h >= 0, switched on by ``ContactParams.lubrication``:
+  dF = -6 pi mu a u_n [lambda(eps) - lambda(eps_dx)] n_ij, with eps clipped to eps_sigma below it
+  and no correction at eps >= eps_dx or in contact (h < 0). A wall: a = R_i, eps = h / R_i,
+  Brenner's lambda_pw (19); for the pipe wall h = R_pipe - |r_c| - R_i in the cross-section, the
+  normal is radial, and the singular term carries the concave-gap factor kappa
+  (``pipe_curvature``, +24 % for a 1 mm sphere in a 5 mm pipe). A pair: Jeffrey & Onishi's
+  near-field terms in the relative normal velocity (18'), a = a_1 = max(R_i, R_j),
+  beta = a_2 / a_1 <= 1, eps = xi = 2 h / (R_i + R_j); the singular term is
+  6 pi mu (R_i R_j / (R_i + R_j))^2 u_n / h, symmetric in the radii; the O(xi ln xi) term, which
+  is not, is the larger sphere's, and b gets exactly -F (momentum is conserved).
+- Cut-offs: with a grid (``ContactParams.grid_spacing`` dx > 0) the correction starts at the gap
+  h_dx = c dx (N / 8)^q below which the grid no longer resolves the squeeze flow (N = 2 R / dx
+  cells per diameter, R = R_i for a wall, (R_i + R_j) / 2 for a pair; c, q measured by
+  benchmarks/validate_squeeze.py, docs/validation_bounce.md; ``ContactParams.cutoff_gap``),
+  eps_dx = h_dx / R; without a grid, Costa's radius fractions eps_pp,dx, eps_pw,dx.
+  eps_sigma = 0.001 stays a fraction of the radius (roughness).
 - Soft-sphere contact for an overlap delta_n = -h > 0, linear spring-dashpot (20)-(25) with the
   Coulomb cap on magnitudes (23), torques (27).
 
 Unequal spheres (the two sizes of the paper) **[open]**: a pair uses its own radii R_i, R_j and
-its own reduced mass m_e = (1/m_i + 1/m_j)^-1 (22) in k_n, eta_n, k_t, eta_t. Lubrication uses the
-harmonic-mean radius R_ij = 2 R_i R_j / (R_i + R_j) both in eps = h / R_ij and in the Stokes
-prefactor 6 pi mu R_ij: two equal spheres recover (17), (18) exactly, and the singular term
-6 pi mu R_ij^2 u_n / (2 h) = 12 pi mu (R_i R_j / (R_i + R_j))^2 u_n / h scales with the square of
-the reduced radius as the exact two-sphere squeeze flow does (Jeffrey 1982). A wall takes the
-sphere's own radius (eps = h / R_i, (19)); for the pipe wall h = R_pipe - |r_c| - R_i in the
-cross-section and the normal is radial. A fixed particle has infinite mass in m_e (like a wall).
+its own reduced mass m_e = (1/m_i + 1/m_j)^-1 (22) in k_n, eta_n, k_t, eta_t, and the unequal-radii
+lubrication above. A fixed particle has infinite mass in m_e (like a wall).
 
 Tangential history **[open]**: each contact keeps delta_t (the integral of the tangential
 contact-point velocity), rotated into the current tangent plane (its length kept) every sub-step
@@ -36,7 +44,7 @@ predicted state reused as the old force of the next sub-step):
 
 x* - x^q = O(h^3), so the scheme is second order. It is stable for the spring while omega h < 2
 (omega = pi / T_c at most: a collision takes T_c / h ~ 10^3 sub-steps) and for the lubrication
-damping while h 6 pi mu R_ij lambda(eps_sigma) / m_e < 2 (about 0.02 at the paper's values).
+damping while h 6 pi mu a lambda(eps_sigma) / m_e < 2 (about 0.02 at the paper's values).
 """
 
 from __future__ import annotations
@@ -58,35 +66,67 @@ PARTICLES_PER_THREAD = 2000
 
 
 @njit(cache=True)
-def lambda_pp(eps: float) -> float:
-    """lambda_pp(eps) = 1/(2 eps) - (9/20) ln eps - (3/56) eps ln eps, eq. (18)."""
+def lambda_pp(eps: float, beta: float) -> float:
+    """Jeffrey & Onishi (1984) near-field squeeze resistance in the relative normal velocity,
+    eq. (18'): lambda_pp = g_1 / eps - g_2 ln eps - g_3 eps ln eps, eps = xi = 2 h / (a_1 + a_2),
+    beta = a_2 / a_1, g_1 = 2 beta^2 / (1 + beta)^3, g_2 = beta (1 + 7 beta + beta^2) /
+    (5 (1 + beta)^3), g_3 = beta (1 + 18 beta - 29 beta^2 + 18 beta^3 + beta^4) /
+    (42 (1 + beta)^3); the force is -6 pi mu a_1 u_n lambda_pp.
+    beta = 1: 1/(4 eps) - (9/40) ln eps - (3/112) eps ln eps."""
+    b3 = (1.0 + beta) ** 3
+    g1 = 2.0 * beta * beta / b3
+    g2 = beta * (1.0 + 7.0 * beta + beta * beta) / (5.0 * b3)
+    g3 = beta * (1.0 + beta * (18.0 + beta * (-29.0 + beta * (18.0 + beta)))) / (42.0 * b3)
     le = math.log(eps)
-    return 0.5 / eps - 0.45 * le - (3.0 / 56.0) * eps * le
+    return g1 / eps - g2 * le - g3 * eps * le
 
 
 @njit(cache=True)
-def lambda_pw(eps: float) -> float:
-    """lambda_pw(eps) = 1/eps - (1/5) ln eps - (1/21) eps ln eps, eq. (19)."""
+def lambda_pw(eps: float, kappa: float) -> float:
+    """lambda_pw(eps) = kappa / eps - (1/5) ln eps - (1/21) eps ln eps, eq. (19), eps = h / a.
+
+    ``kappa`` scales the singular term for a curved wall: 1 for a plane, ``pipe_curvature`` for
+    the concave pipe wall."""
     le = math.log(eps)
-    return 1.0 / eps - 0.2 * le - (1.0 / 21.0) * eps * le
+    return kappa / eps - 0.2 * le - (1.0 / 21.0) * eps * le
 
 
 @njit(cache=True)
-def lubrication_factor(eps: float, eps_sigma: float, eps_dx: float, wall: bool) -> float:
-    """dF_lub / (-6 pi mu R u_n) of eq. (17): lambda(max(eps, eps_sigma)) - lambda(eps_dx) for
-    0 <= eps < eps_dx, zero otherwise; lambda = lambda_pw (19) for a wall, lambda_pp (18) else."""
-    return _lubrication(eps, eps_sigma, eps_dx, lambda_pw(eps_dx) if wall else lambda_pp(eps_dx),
-                        wall)  # fmt: skip
+def pipe_curvature(radius: float, pipe_radius: float) -> float:
+    """kappa of a sphere of ``radius`` a inside a pipe of radius R_c (concave wall).
+
+    Near contact the gap is h + x^2 / (2 R_x) + y^2 / (2 R_y) with R_x = a along the axis and
+    R_y = a R_c / (R_c - a) in the azimuth. Reynolds' squeeze equation div(h^3 grad p) = -12 mu U
+    has the exact solution p = 6 mu U / ((1/R_x + 1/R_y) h^2), whose force is
+    6 pi mu U a^2 kappa / h, kappa = 2 (R_x R_y)^{3/2} / ((R_x + R_y) a^2) = 2 q^{3/2} / (1 + q),
+    q = R_c / (R_c - a) (kappa = 1 for a plane; 1.242 for a 1 mm sphere in a 5 mm pipe)."""
+    q = pipe_radius / (pipe_radius - radius)
+    return 2.0 * q**1.5 / (1.0 + q)
 
 
 @njit(cache=True)
-def _lubrication(eps: float, eps_sigma: float, eps_dx: float, lambda_dx: float, wall: bool
-                 ) -> float:  # fmt: skip
-    """(17) with lambda(eps_dx) = ``lambda_dx`` given (the kernels precompute it)."""
-    if eps < 0.0 or eps >= eps_dx:
+def lubrication_factor(eps: float, eps_sigma: float, eps_dx: float, wall: bool, shape: float
+                       ) -> float:  # fmt: skip
+    """dF_lub / (-6 pi mu a u_n) of eq. (17): lambda(max(eps, eps_sigma)) - lambda(eps_dx) for
+    0 <= eps < eps_dx, zero otherwise (and zero when eps_dx <= eps_sigma: a grid fine enough to
+    resolve the gap down to the roughness needs no correction). For a wall lambda = lambda_pw (19)
+    with kappa = ``shape``, eps = h / a; for a pair lambda = lambda_pp (18') with beta = ``shape``
+    = a_2 / a_1 <= 1, eps = 2 h / (a_1 + a_2), and a = a_1 the larger radius."""
+    if eps < 0.0 or eps >= eps_dx or eps_dx <= eps_sigma:
         return 0.0
     e = max(eps, eps_sigma)
-    return (lambda_pw(e) if wall else lambda_pp(e)) - lambda_dx
+    if wall:
+        return lambda_pw(e, shape) - lambda_pw(eps_dx, shape)
+    return lambda_pp(e, shape) - lambda_pp(eps_dx, shape)
+
+
+@njit(cache=True)
+def _cutoff(fraction: float, cdx: float, q: float, dx: float, radius: float) -> float:
+    """eps_dx of (17): with a grid (cdx = c dx > 0) the cut-off gap h_dx = c dx (R / (4 dx))^q
+    (= c dx (N / 8)^q, N = 2 R / dx cells per diameter) over R; without, the radius fraction."""
+    if cdx > 0.0:
+        return cdx * (radius / (4.0 * dx)) ** q / radius
+    return fraction
 
 
 @njit(cache=True)
@@ -96,10 +136,23 @@ def spring_dashpot(m_e: float, restitution: float, contact_time: float) -> tuple
     return m_e * (math.pi**2 + le * le) / contact_time**2, -2.0 * m_e * le / contact_time
 
 
-def kernel_parameters(params: ContactParams) -> np.ndarray:
+def lubrication_reach(params: ContactParams, r_max: float) -> float:
+    """The largest gap (m) at which a pair of spheres of radius at most ``r_max`` still feels
+    lubrication: the grid cut-off h_pp,dx, or eps_pp,dx r_max without a grid; zero with
+    lubrication off (the extra neighbour distance)."""
+    if not params.lubrication:
+        return 0.0
+    gap = params.cutoff_gap(False, r_max)
+    return gap if gap > 0.0 else params.eps_pp_dx * r_max
+
+
+def kernel_parameters(params: ContactParams, r_max: float = 0.0) -> np.ndarray:
     """The parameters as one float64 array for the kernels: [T_c, e_n, e_t, mu_c, mu, lubrication,
     eps_sigma, eps_pp_dx, eps_pw_dx, k_n / m_e, eta_n / m_e, k_t / m_e, eta_t / m_e,
-    lambda_pp(eps_pp_dx), lambda_pw(eps_pw_dx)] (k, eta of (21), (24), (25) per unit m_e)."""
+    c_pp dx, c_pw dx, lubrication reach, dx, q_pp, q_pw] (k, eta of (21), (24), (25) per unit
+    m_e; the grid cut-offs h_dx = c dx (N / 8)^q of ``ContactParams.cutoff_gap``, c dx = 0
+    without a grid, when the radius fractions eps_dx apply; the reach of ``lubrication_reach``
+    for particles of radius at most ``r_max``)."""
     tc = params.contact_time
     kn, etan = spring_dashpot(1.0, params.restitution_normal, tc)
     kt, etat = spring_dashpot(1.0 / _SEVEN_HALVES, params.restitution_tangential, tc)
@@ -118,8 +171,12 @@ def kernel_parameters(params: ContactParams) -> np.ndarray:
             etan,
             kt,
             etat,
-            lambda_pp(params.eps_pp_dx),
-            lambda_pw(params.eps_pw_dx),
+            params.cutoff_cells_pp * params.grid_spacing,
+            params.cutoff_cells_pw * params.grid_spacing,
+            lubrication_reach(params, r_max),
+            params.grid_spacing,
+            params.cutoff_power_pp,
+            params.cutoff_power_pw,
         ]
     )
 
@@ -210,16 +267,18 @@ def _pair(
     n = (x_b - x_a) / |x_b - x_a| (minimum image), gap h = |x_b - x_a| - R_a - R_b,
     contact-point relative velocity u_ab = u_a - u_b + (R_a w_a + R_b w_b) x n, u_n = u_ab . n;
     contact (h < 0): F = -(k_n delta_n + eta_n u_n) n + F_t (20), (23);
-    else lubrication (17) with eps = h / R_ab, R_ab = 2 R_a R_b / (R_a + R_b).
+    else lubrication (17), (18') with eps = 2 h / (R_a + R_b), beta = min / max radius and the
+    prefactor 6 pi mu max(R_a, R_b) (equal and opposite on b).
     Returns (F on a, c = n x F_t (torque on a: R_a c, on b: R_b c), new delta_t)."""
     z = 0.0
     sinv = minv[a] + minv[b]
     if sinv == 0.0:
         return z, z, z, z, z, z, z, z, z
     ra, rb = radius[a], radius[b]
-    rab = 2.0 * ra * rb / (ra + rb)
+    rm = 0.5 * (ra + rb)
+    eps_dx = _cutoff(prm[7], prm[13], prm[17], prm[16], rm)
     lub = prm[5] > 0.0
-    reach = ra + rb + (prm[7] * rab if lub else 0.0)
+    reach = ra + rb + (eps_dx * rm if lub else 0.0)
     dx = _min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
     dy = _min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
     dz = _min_image(x[b, 2] - x[a, 2], lengths[2], periodic[2])
@@ -238,8 +297,9 @@ def _pair(
     vz = u[a, 2] - u[b, 2] + ox * ny - oy * nx
     un = vx * nx + vy * ny + vz * nz
     if gap >= 0.0:
-        c = _lubrication(gap / rab, prm[6], prm[7], prm[13], False)
-        c *= -6.0 * math.pi * prm[4] * rab * un
+        a1 = max(ra, rb)
+        c = lubrication_factor(gap / rm, prm[6], eps_dx, False, min(ra, rb) / a1)
+        c *= -6.0 * math.pi * prm[4] * a1 * un
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / sinv
     kn, etan, kt, etat = me * prm[9], me * prm[10], me * prm[11], me * prm[12]
@@ -303,7 +363,8 @@ def _wall(
     """Force of wall object k on particle i, eqs (17), (19)-(25) with m_e = m_i (22).
 
     n from the particle to the wall, u_iw = u_i + R_i w_i x n, u_n = u_iw . n;
-    contact: F = -(k_n delta_n + eta_n u_n) n + F_t; else lubrication (17), (19), eps = h / R_i.
+    contact: F = -(k_n delta_n + eta_n u_n) n + F_t; else lubrication (17), (19), eps = h / R_i,
+    with the concave pipe's kappa (``pipe_curvature``) in the singular term.
     Returns (F, c = n x F_t (torque R_i c), new delta_t)."""
     z = 0.0
     if minv[i] == 0.0:
@@ -311,14 +372,16 @@ def _wall(
     ri = radius[i]
     gap, nx, ny, nz = _wall_gap(i, k, x, radius, walls, pipe)
     lub = prm[5] > 0.0
-    if gap >= (prm[8] * ri if lub else 0.0):
+    eps_dx = _cutoff(prm[8], prm[14], prm[18], prm[16], ri)
+    if gap >= (eps_dx * ri if lub else 0.0):
         return z, z, z, z, z, z, z, z, z
     vx = u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny)
     vy = u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz)
     vz = u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx)
     un = vx * nx + vy * ny + vz * nz
     if gap >= 0.0:
-        c = _lubrication(gap / ri, prm[6], prm[8], prm[14], True)
+        kappa = 1.0 if k < walls.shape[0] else pipe_curvature(ri, pipe[0])
+        c = lubrication_factor(gap / ri, prm[6], eps_dx, True, kappa)
         c *= -6.0 * math.pi * prm[4] * ri * un
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     me = 1.0 / minv[i]
@@ -425,7 +488,8 @@ def build_neighbours(
     nb_need: np.ndarray,
 ) -> bool:
     """Verlet lists from a cell list (linear time): j is a neighbour of i when
-    |x_j - x_i| < R_i + R_j + eps_pp,dx R_ij + skin (minimum image along periodic axes); cells
+    |x_j - x_i| < R_i + R_j + reach_pp + skin (minimum image along periodic axes; reach_pp of
+    ``lubrication_reach``); cells
     are at least the largest such distance wide. Counting sort of the particles into cells, then
     each particle scans the 27 (fewer for small periodic axes) cells around its own.
     Returns False (and the needed lengths in nb_need) when a list does not fit nb_index."""
@@ -482,7 +546,7 @@ def build_neighbours(
                         if j == i:
                             continue
                         rj = radius[j]
-                        cut = ri + rj + reach_pp * 2.0 * ri * rj / (ri + rj) + skin
+                        cut = ri + rj + reach_pp + skin
                         dx = _min_image(x[j, 0] - x[i, 0], lengths[0], periodic[0])
                         dy = _min_image(x[j, 1] - x[i, 1], lengths[1], periodic[1])
                         dz = _min_image(x[j, 2] - x[i, 2], lengths[2], periodic[2])
@@ -677,7 +741,7 @@ def _substeps(
                 old_index[:, :] = nb_index
                 old_count[:] = nb_count
                 old_disp[:, :, :] = nb_disp
-                if not build_neighbours(xp, radius, lengths, periodic, ncell, prm[7] * prm[5],
+                if not build_neighbours(xp, radius, lengths, periodic, ncell, prm[15],
                                         skin, cell_of, cell_start, cell_order, nb_index,
                                         nb_count, nb_need):  # fmt: skip
                     nb_index[:, :] = old_index
@@ -839,7 +903,7 @@ class ContactState:
     def prepare(self, particles: Particles, geometry: Geometry, params: ContactParams) -> None:
         """Sizes the buffers for these particles and this geometry (keeps the history when the
         sizes match), and lays out the cell grid: cells at least as wide as the largest
-        neighbour distance 2 R_max + eps_pp,dx R_max + skin."""
+        neighbour distance 2 R_max + (lubrication reach) + skin."""
         n = len(particles)
         n_obj = geometry.n_walls
         if n != self.n or self.wall_disp.shape[1] != n_obj:
@@ -849,7 +913,7 @@ class ContactState:
         if skin != self.skin:
             self.skin = skin
             self.valid = False
-        reach = 2.0 * r_max + (params.eps_pp_dx * r_max if params.lubrication else 0.0) + skin
+        reach = 2.0 * r_max + lubrication_reach(params, r_max) + skin
         ncell = np.maximum(1, np.floor(geometry.lengths / max(reach, 1e-300))).astype(np.int64)
         for a in range(3):
             if geometry.periodic[a] and n > 1 and geometry.lengths[a] < 2.0 * reach:
@@ -942,7 +1006,7 @@ def advance(
     state.prepare(particles, geometry, params)
     state.dv[:] = dv / n_sub
     state.dw[:] = dw / n_sub
-    prm = kernel_parameters(params)
+    prm = kernel_parameters(params, float(particles.radius.max()))
     walls = geometry.wall_array()
     pipe = _pipe_array(geometry)
     pairs = n > 1
@@ -1005,7 +1069,7 @@ def _ensure_neighbours(
     state.old_disp[:] = state.nb_disp
     while not build_neighbours(
         particles.position, particles.radius, geometry.lengths, geometry.periodic, state.ncell,
-        params.eps_pp_dx if params.lubrication else 0.0, state.skin, state.cell_of,
+        lubrication_reach(params, float(particles.radius.max())), state.skin, state.cell_of,
         state.cell_start, state.cell_order, state.nb_index, state.nb_count, state.nb_need,
     ):  # fmt: skip
         state.grow(int(state.nb_need.max()) + 8)
@@ -1026,7 +1090,8 @@ def elastic_energy(
         energy = _elastic_energy(
             particles.position, particles.radius, state.minv, state.nb_index, state.nb_count,
             state.nb_disp, state.wall_disp, geometry.lengths, geometry.periodic,
-            geometry.wall_array(), _pipe_array(geometry), kernel_parameters(params),
+            geometry.wall_array(), _pipe_array(geometry),
+            kernel_parameters(params, float(particles.radius.max())),
         )  # fmt: skip
     return float(energy)
 

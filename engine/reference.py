@@ -195,3 +195,134 @@ def stokes_array_drag(base: Scene, cells_per_diameter: float, overrides: list[st
             break
         k_old = k
     return StokesArrayResult(scene.species[0].diameter / sim.grid.dx, float(k), sim.step_count)
+
+
+def brenner_wall(h: float, a: float, terms: int = 400) -> float:
+    """F / (6 pi mu a U) of a sphere of radius a moving normally towards a plane wall at gap h in
+    Stokes flow (Brenner 1961, the exact bispherical series; near contact a / h + (1/5) ln(a / h)
+    + 0.97, eq. (19))."""
+    al = math.acosh((a + h) / a)
+    s = 0.0
+    for n in range(1, terms + 1):
+        k = 2 * n + 1
+        num = 2.0 * math.sinh(k * al) + k * math.sinh(2.0 * al)
+        den = 4.0 * math.sinh((n + 0.5) * al) ** 2 - (k * math.sinh(al)) ** 2
+        term = n * (n + 1) / ((2 * n - 1) * (2 * n + 3)) * (num / den - 1.0)
+        s += term
+        if abs(term) < 1e-14 * abs(s):
+            break
+    return 4.0 / 3.0 * math.sinh(al) * s
+
+
+def brenner_free_surface(h: float, a: float, terms: int = 400) -> float:
+    """F / (6 pi mu a U) of a sphere moving normally towards a flat free surface at gap h
+    (Brenner 1961). Two equal spheres approaching each other, each at U, have this plane of
+    symmetry at gap h = (their gap) / 2: near contact it tends to Jeffrey & Onishi's
+    a / (4 h) = (1/2) a / (their gap) per unit U, i.e. (18') in the relative velocity 2 U."""
+    al = math.acosh((a + h) / a)
+    s = 0.0
+    for n in range(1, terms + 1):
+        k = 2 * n + 1
+        num = 4.0 * math.cosh((n + 0.5) * al) ** 2 + (k * math.sinh(al)) ** 2
+        den = 2.0 * math.sinh(k * al) - k * math.sinh(2.0 * al)
+        term = n * (n + 1) / ((2 * n - 1) * (2 * n + 3)) * (num / den - 1.0)
+        s += term
+        if abs(term) < 1e-14 * abs(s):
+            break
+    return 4.0 / 3.0 * math.sinh(al) * s
+
+
+@dataclass(frozen=True)
+class Squeeze:
+    """A resolved approach at constant velocity: per fluid step the mid-step gap (m), the resolved
+    IBM force and the engine's lubrication force at that gap (the contact kernel with the
+    simulation's own ``ContactParams``; zero with lubrication off), both resisting the approach
+    of sphere 0 (N)."""
+
+    case: str
+    cells: float
+    reynolds: float
+    grid: tuple[int, int, int]
+    dx: float
+    mu: float
+    radius: float
+    speed: float
+    """Relative approach velocity U (m/s)."""
+    gap: np.ndarray
+    force_ibm: np.ndarray
+    force_lub: np.ndarray
+
+    def exact(self, h: np.ndarray) -> np.ndarray:
+        """The Stokes force at gaps h in an unbounded fluid: Brenner's wall series, or for the
+        pair (each sphere at U / 2) the free-surface series at h / 2 (N)."""
+        a, scale = self.radius, 6.0 * math.pi * self.mu * self.radius * self.speed
+        if self.case == "wall":
+            return scale * np.array([brenner_wall(float(x), a) for x in h])
+        return 0.5 * scale * np.array([brenner_free_surface(0.5 * float(x), a) for x in h])
+
+
+def squeeze_approach(case: str, cells: float, reynolds: float = 1.0, width: float = 3.0,
+                     length: float | None = None, gap0: float = 1.4, gap_end: float = 5e-4,
+                     diameter: float = 1e-3, nu: float = 1e-4) -> Squeeze:
+    """Drives a sphere at the constant velocity U = Re nu / d from gap ``gap0`` d down to
+    ``gap_end`` d (the last step ends above it) with the real engine, recording F(h)
+    (``Squeeze``).
+
+    ``case`` "wall": a box periodic in x, y (``width`` d), walls at z = 0 and ``length`` d (3.5),
+    the sphere moving down. "pair": a triply periodic box ``length`` d (4.5) along x, ``width`` d
+    across, two spheres moving towards each other at U / 2. No gravity; the spheres are 10^5
+    times denser than the fluid and their velocities are reset to the prescribed ones before
+    every step, so the motion is prescribed whatever the fluid and the lubrication do."""
+    length = length if length is not None else (3.5 if case == "wall" else 4.5)
+    d, speed = diameter, reynolds * nu / diameter
+    w = width * d
+    if case == "wall":
+        domain = {"kind": "box", "size": [w, w, length * d], "walls": ["z-", "z+"]}
+        placed = [([w / 2, w / 2, 0.5 * d + gap0 * d], [0.0, 0.0, -speed])]
+    elif case == "pair":
+        c, off = 0.5 * length * d, 0.5 * (gap0 + 1.0) * d
+        domain = {"kind": "periodic", "size": [length * d, w, w]}
+        placed = [([c - off, w / 2, w / 2], [0.5 * speed, 0.0, 0.0]),
+                  ([c + off, w / 2, w / 2], [-0.5 * speed, 0.0, 0.0])]
+    else:
+        raise ValueError(f"unknown case {case!r}")
+    scene = Scene.model_validate({
+        "name": f"squeeze_{case}", "gravity": [0.0, 0.0, 0.0],
+        "fluid": {"density": 1000.0, "kinematic_viscosity": nu}, "domain": domain,
+        "species": [{"name": "s", "diameter": d, "density": 1e8}],
+        "particles": [{"species": "s", "position": x, "velocity": v} for x, v in placed],
+        "numerics": {"cells_per_diameter": cells, "cfl": 0.5, "particle_substeps": 1},
+        "run": {"t_end": 1e3},
+    })
+    from .contacts import ContactState, advance
+
+    sim = Simulation(scene)
+    p = sim.particles
+    velocity = p.velocity.copy()
+    axis = 2 if case == "wall" else 0
+    sign = -1.0 if case == "wall" else 1.0  # direction of motion of sphere 0
+    probe = p.copy()
+
+    def gap() -> float:
+        if case == "wall":
+            return float(p.position[0, 2]) - 0.5 * d
+        return float(p.position[1, 0] - p.position[0, 0]) - d
+
+    gaps, f_ibm, f_lub = [], [], []
+    while (g0 := gap()) - speed * sim.time_step() >= gap_end * d:  # the step ends above it
+        start = p.position.copy()
+        p.velocity[:] = velocity
+        p.angular_velocity[:] = 0.0
+        sim.step()
+        gaps.append(0.5 * (g0 + gap()))
+        f_ibm.append(-sign * float(sim.particle_model.hydrodynamic_force[0, axis]))
+        probe.position[:] = 0.5 * (start + p.position)
+        probe.velocity[:] = velocity
+        probe.angular_velocity[:] = 0.0
+        state = ContactState()
+        c = sim.contacts
+        advance(probe, state, c.geometry, c.params, None, None, 1e-18, 1)
+        f_lub.append(-sign * float(state.force[0, axis]))
+    return Squeeze(case=case, cells=cells, reynolds=reynolds, grid=sim.derived.grid,
+                   dx=sim.grid.dx, mu=1000.0 * nu, radius=0.5 * d, speed=speed,
+                   gap=np.array(gaps), force_ibm=np.array(f_ibm), force_lub=np.array(f_lub))

@@ -12,6 +12,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+CUTOFF_CELLS_PP = 0.55
+"""Pair lubrication cut-off h_pp,dx / dx at 8 cells per diameter (docs/validation_bounce.md,
+resolved squeeze test)."""
+CUTOFF_POWER_PP = 0.55
+"""q of h_pp,dx = c dx (N / 8)^q, N cells per (mean) diameter."""
+CUTOFF_CELLS_PW = 0.8
+"""Wall lubrication cut-off h_pw,dx / dx at 8 cells per diameter."""
+CUTOFF_POWER_PW = 0.45
+"""q of h_pw,dx = c dx (N / 8)^q."""
 _FACES = {"x-": (0, -1), "x+": (0, 1), "y-": (1, -1), "y+": (1, 1), "z-": (2, -1), "z+": (2, 1)}
 
 
@@ -215,7 +224,13 @@ class ContactParams:
 
     ``fluid_dt`` is the fluid time step dt of (21): a collision lasts ``stretch_steps * fluid_dt``.
     ``viscosity`` is the fluid's dynamic viscosity mu (Pa s) in the lubrication force (17).
-    The eps thresholds are gap widths over the (reduced) radius, see ``engine.contacts``.
+    ``eps_sigma`` is a gap over the radius (the roughness, see ``engine.contacts``). The
+    lubrication cut-offs follow the grid: with ``grid_spacing`` dx > 0 they are the gaps
+    ``cutoff_gap`` = c dx (N / 8)^q (pairs: ``cutoff_cells_pp``, ``cutoff_power_pp``; walls:
+    ``*_pw``), where the resolved IBM force stops following the squeeze flow (measured by
+    benchmarks/validate_squeeze.py); with
+    dx = 0 (contacts without a fluid) the radius fractions ``eps_pp_dx``, ``eps_pw_dx`` of Costa
+    et al. (calibrated at 16 cells per diameter) apply.
     """
 
     fluid_dt: float
@@ -229,6 +244,11 @@ class ContactParams:
     eps_sigma: float = 0.001
     eps_pp_dx: float = 0.025
     eps_pw_dx: float = 0.075
+    grid_spacing: float = 0.0
+    cutoff_cells_pp: float = CUTOFF_CELLS_PP
+    cutoff_cells_pw: float = CUTOFF_CELLS_PW
+    cutoff_power_pp: float = CUTOFF_POWER_PP
+    cutoff_power_pw: float = CUTOFF_POWER_PW
 
     def __post_init__(self) -> None:
         if self.fluid_dt <= 0.0:
@@ -239,6 +259,18 @@ class ContactParams:
             raise ValueError("stretch_steps must be at least 1")
         if not 0.0 < self.eps_sigma < min(self.eps_pp_dx, self.eps_pw_dx):
             raise ValueError("need 0 < eps_sigma < eps_pp_dx, eps_pw_dx")
+        if self.grid_spacing < 0.0 or self.cutoff_cells_pp <= 0.0 or self.cutoff_cells_pw <= 0.0:
+            raise ValueError("grid_spacing must be >= 0 and the cut-offs in cells positive")
+
+    def cutoff_gap(self, wall: bool, radius: float) -> float:
+        """The lubrication cut-off gap h_dx = c dx (N / 8)^q (m) for a sphere of ``radius`` R at a
+        wall, or a pair of mean radius R (N = 2 R / dx cells per diameter; c, q the measured
+        ``cutoff_cells_*``, ``cutoff_power_*``); 0 without a grid."""
+        if self.grid_spacing == 0.0:
+            return 0.0
+        c, q = ((self.cutoff_cells_pw, self.cutoff_power_pw) if wall
+                else (self.cutoff_cells_pp, self.cutoff_power_pp))
+        return c * self.grid_spacing * (radius / (4.0 * self.grid_spacing)) ** q
 
     @property
     def contact_time(self) -> float:

@@ -116,7 +116,8 @@ class Simulation:
                 fluid_dt=d.dt, viscosity=scene.fluid.dynamic_viscosity, friction=col.friction,
                 restitution_normal=col.restitution_normal,
                 restitution_tangential=col.restitution_tangential,
-                stretch_steps=col.stretch_steps, lubrication=col.lubrication)
+                stretch_steps=col.stretch_steps, lubrication=col.lubrication,
+                grid_spacing=d.dx)
             self.contacts = ContactSetup(ContactState(), geometry, params, d.particle_substeps)
             if scene.run.initial == "settled":
                 self.settle_info = settle(self.particles, geometry, params, scene.fluid.density,

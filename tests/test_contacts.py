@@ -10,6 +10,7 @@ import pytest
 
 from engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
 from engine.placement import random_positions
+from engine.reference import squeeze_approach
 from engine.rigid import ContactParams, Geometry, Particles
 
 ALPHA = np.array([32.0, 25.0, 45.0]) / 60.0
@@ -194,8 +195,12 @@ def test_dry_gas_never_gains_energy() -> None:
     assert np.all(p.position > 0.0) and np.all(p.position < size[0])
 
 
-def lambda_pp(eps: float) -> float:
-    return 1 / (2 * eps) - 9 / 20 * math.log(eps) - 3 / 56 * eps * math.log(eps)
+def jeffrey_onishi(xi: float, beta: float) -> float:
+    """g_1 / xi + g_2 ln(1/xi) + g_3 xi ln(1/xi), Jeffrey & Onishi (1984), beta = a_2 / a_1."""
+    g1 = 2 * beta**2 / (1 + beta) ** 3
+    g2 = beta * (1 + 7 * beta + beta**2) / (5 * (1 + beta) ** 3)
+    g3 = beta * (1 + 18 * beta - 29 * beta**2 + 18 * beta**3 + beta**4) / (42 * (1 + beta) ** 3)
+    return g1 / xi + g2 * math.log(1 / xi) + g3 * xi * math.log(1 / xi)
 
 
 def lambda_pw(eps: float) -> float:
@@ -204,13 +209,18 @@ def lambda_pw(eps: float) -> float:
 
 @pytest.mark.parametrize("eps", [-0.01, 0.0002, 0.001, 0.003, 0.01, 0.02, 0.024, 0.03, 0.07, 0.1])
 def test_lubrication_factor_formula(eps: float) -> None:
-    """(17)-(19), with the regularisation below eps_sigma and no correction beyond eps_dx."""
-    for wall, lam, eps_dx in ((False, lambda_pp, 0.025), (True, lambda_pw, 0.075)):
+    """(17), (18'), (19), with the regularisation below eps_sigma and no correction beyond
+    eps_dx; (18') for equal spheres is 1/(4 eps) - (9/40) ln eps - (3/112) eps ln eps."""
+    def pp(e: float) -> float:
+        return 1 / (4 * e) - 9 / 40 * math.log(e) - 3 / 112 * e * math.log(e)
+
+    for wall, lam, eps_dx in ((False, pp, 0.025), (True, lambda_pw, 0.075)):
         if eps < 0.0 or eps >= eps_dx:
             expected = 0.0
         else:
             expected = lam(max(eps, 0.001)) - lam(eps_dx)
-        assert lubrication_factor(eps, 0.001, eps_dx, wall) == pytest.approx(expected, rel=1e-12)
+        got = lubrication_factor(eps, 0.001, eps_dx, wall, 1.0)
+        assert got == pytest.approx(expected, rel=1e-12)
 
 
 @pytest.mark.parametrize("eps", [0.0005, 0.005, 0.05])
@@ -225,20 +235,67 @@ def test_lubrication_force_on_sphere_near_wall(eps: float) -> None:
     assert np.allclose(state.force[0, :2], 0.0) and np.allclose(state.torque, 0.0)
 
 
-@pytest.mark.parametrize("eps", [0.0005, 0.005, 0.02, 0.03])
-def test_lubrication_force_between_unequal_spheres(eps: float) -> None:
-    """eps = gap / R_ij with R_ij = 2 R_1 R_2 / (R_1 + R_2), prefactor 6 pi mu R_ij."""
-    params = ContactParams(fluid_dt=DT, viscosity=1e-3)
-    r1, r2 = 5e-4, 2.5e-4
-    r12 = 2 * r1 * r2 / (r1 + r2)
-    x = [[0.004, 0.005, 0.005], [0.004 + r1 + r2 + eps * r12, 0.005, 0.005]]
+def pair_force(r1: float, r2: float, gap: float, params: ContactParams) -> np.ndarray:
+    """Lubrication force on both spheres from the pair kernel (one tiny sub-step of
+    ``advance``, too short to move them): sphere 1 moving at +0.01 m/s, sphere 2 at -0.02 m/s
+    along x, u_n = 0.03."""
+    x = [[0.004, 0.005, 0.005], [0.004 + r1 + r2 + gap, 0.005, 0.005]]
     p = Particles.create(x, [r1, r2], 2500.0, velocity=[[0.01, 0, 0], [-0.02, 0, 0]])
     state = ContactState()
-    advance(p, state, Geometry.periodic([0.01, 0.01, 0.01]), params, None, None, 1e-12, 1)
-    lam = 0.0 if eps >= 0.025 else lambda_pp(max(eps, 0.001)) - lambda_pp(0.025)
-    expected = -6 * math.pi * 1e-3 * r12 * 0.03 * lam
-    assert state.force[0, 0] == pytest.approx(expected, rel=1e-6, abs=1e-18)
-    assert state.force[1, 0] == -state.force[0, 0]
+    advance(p, state, Geometry.periodic([0.01, 0.01, 0.01]), params, None, None, 1e-18, 1)
+    return state.force
+
+
+@pytest.mark.parametrize("grid", [False, True])
+@pytest.mark.parametrize("beta", [1.0, 0.5, 0.25])
+def test_pair_lubrication_is_jeffrey_onishi(beta: float, grid: bool) -> None:
+    """The pair kernel's force is Jeffrey & Onishi's squeeze force in the relative normal
+    velocity, (17) with (18'): F_1 = -6 pi mu a_1 u_n [S(xi) - S(xi_dx)], xi = 2 h / (a_1 + a_2),
+    for eps_sigma <= xi < eps_dx (to 1e-6; the former (18) in u_n gave twice this for beta = 1),
+    the value at eps_sigma below it, and zero from the cut-off on. With a grid the cut-off is the
+    gap cutoff_cells_pp dx; without, the radius fraction eps_pp_dx."""
+    a1 = 5e-4
+    a2 = beta * a1
+    am = 0.5 * (a1 + a2)
+    dx = 2 * a1 / 4  # 4 cells per diameter: a cut-off wide enough to span the range
+    params = ContactParams(fluid_dt=DT, viscosity=1e-3, grid_spacing=dx if grid else 0.0)
+    xi_dx = params.cutoff_gap(False, am) / am if grid else params.eps_pp_dx
+    for xi in [0.3 * params.eps_sigma, *np.geomspace(params.eps_sigma, xi_dx, 7)[:-1],
+               0.999 * xi_dx, xi_dx, 1.5 * xi_dx]:
+        f = pair_force(a1, a2, xi * am, params)
+        lam = 0.0 if xi >= xi_dx else (jeffrey_onishi(max(xi, params.eps_sigma), beta)
+                                       - jeffrey_onishi(xi_dx, beta))
+        expected = -6 * math.pi * 1e-3 * a1 * 0.03 * lam
+        assert f[0, 0] == pytest.approx(expected, rel=1e-6, abs=1e-18)
+        assert f[1, 0] == -f[0, 0]
+        assert np.all(f[:, 1:] == 0.0)
+    # the leading term is 6 pi mu (a_1 a_2 / (a_1 + a_2))^2 u_n / h, the same either way round
+    h = 1e-3 * am
+    lead = 6 * math.pi * 1e-3 * (a1 * a2 / (a1 + a2)) ** 2 * 0.03 / h
+    assert -pair_force(a1, a2, h, params)[0, 0] == pytest.approx(lead, rel=0.05)
+    assert np.array_equal(pair_force(a2, a1, h, params), pair_force(a1, a2, h, params))
+
+
+@pytest.mark.parametrize("eps", [0.0005, 0.005, 0.05])
+def test_pipe_wall_lubrication_has_the_concave_gap(eps: float) -> None:
+    """Inside the pipe the gap is curved in the azimuth: the singular term of (19) carries
+    kappa = 2 q^1.5 / (1 + q), q = R_c / (R_c - a) (1.242 for d = 1 mm in a 5 mm pipe)."""
+    geometry = Geometry.pipe(0.02, 0.006, 0.005)
+    params = ContactParams(fluid_dt=DT, viscosity=1e-3)
+    r, v, rc = 5e-4, 0.01, 0.0025
+    p = Particles.create([[0.01, 0.003, 0.003 - rc + r + eps * r]], r, 2500.0,
+                         velocity=[[0.0, 0.0, -v]])
+    state = ContactState()
+    advance(p, state, geometry, params, None, None, 1e-12, 1)
+    q = rc / (rc - r)
+    kappa = 2 * q**1.5 / (1 + q)
+    assert kappa == pytest.approx(1.242, abs=1e-3)
+
+    def lam(e: float) -> float:
+        return kappa / e - 1 / 5 * math.log(e) - 1 / 21 * e * math.log(e)
+
+    expected = 6 * math.pi * 1e-3 * r * v * (lam(max(eps, 0.001)) - lam(0.075))
+    assert state.force[0, 2] == pytest.approx(expected, rel=1e-6)
 
 
 def test_lubrication_slows_approach_to_wall() -> None:
@@ -311,3 +368,22 @@ def test_periodic_wrap_and_pipe_wall() -> None:
     collide(p, geometry, params)
     assert 0.0 <= p.position[0, 0] < 0.02
     assert p.velocity[0, 2] == pytest.approx(0.1 * params.restitution_normal, rel=2e-3)
+
+
+@pytest.mark.parametrize("case", ["wall", "pair"])
+def test_resolved_squeeze_plus_lubrication_is_stokes(case: str) -> None:
+    """A sphere driven at Re = 1 towards a wall / towards a second sphere, 8 cells per diameter,
+    the real engine (``reference.squeeze_approach``): the resolved IBM force plus the contact
+    kernel's lubrication force (cut-off from the grid) is within 12 % of the exact Stokes force
+    (Brenner's wall / free-surface series) from h = 0.1 d, where the small box adds little, down
+    to eps_sigma a; the largest misfit is where the correction starts (h ~ 1 dx: up to 12 % for
+    the wall, 8 % for the pair, docs/validation_bounce.md, benchmarks/validate_squeeze.py for
+    8, 12, 16 cells from h = d). With the former radius-fraction cut-offs (0.3 dx for the wall at
+    8 cells) and the doubled pair formula this fails (0.7 of Brenner at h = 0.06 d; 1.8 of the
+    pair force at 0.0015 d)."""
+    r = squeeze_approach(case, 8, reynolds=1.0, gap0=0.6, gap_end=4e-4)
+    d = 2.0 * r.radius
+    ratio = (r.force_ibm + r.force_lub) / r.exact(r.gap)
+    for hd in (0.1, 0.07, 0.05, 0.035, 0.025, 0.015, 0.01, 0.004, 0.0015, 0.0005):
+        k = int(np.argmin(np.abs(np.log(r.gap / (hd * d)))))  # the step nearest that gap
+        assert abs(ratio[k] - 1.0) < 0.12, (r.gap[k] / d, ratio[k])
