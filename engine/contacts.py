@@ -146,7 +146,7 @@ def lubrication_reach(params: ContactParams, r_max: float) -> float:
     return gap if gap > 0.0 else params.eps_pp_dx * r_max
 
 
-def kernel_parameters(params: ContactParams, r_max: float = 0.0) -> np.ndarray:
+def kernel_parameters(params: ContactParams, r_max: float) -> np.ndarray:
     """The parameters as one float64 array for the kernels: [T_c, e_n, e_t, mu_c, mu, lubrication,
     eps_sigma, eps_pp_dx, eps_pw_dx, k_n / m_e, eta_n / m_e, k_t / m_e, eta_t / m_e,
     c_pp dx, c_pw dx, lubrication reach, dx, q_pp, q_pw] (k, eta of (21), (24), (25) per unit
