@@ -659,7 +659,10 @@ class ParticleModel:
     density ratios 0.5 to 100 (0.5 checked over 500 steps to its terminal velocity); 0.4 grows
     slowly and blows up after ~85 steps, 0.3 at 12 cells per diameter oscillates. The rigid-body
     approximation I = V_p u_c (Uhlmann 2005) would fail below about 1.2. On the very first stage
-    (no history) I_{k-1} is taken from u** at the same position.
+    (no history) I_{k-1} is taken from u** at the same position. The sphere's inertia in an
+    acceleration is that of a sphere about 0.5 dx larger, whose kernel shell the forcing moves
+    with it: added-mass coefficient 1.18, 0.92, 0.80 at 8, 12, 16 cells per diameter against
+    1/2 (tests/test_ibm.py, docs/validation_particles.md); it converges at first order in dx.
 
     Gravity: the fluid carries no hydrostatic pressure; each particle feels its net weight
     (rho_p - rho_f) V_p g, so a sphere of density ratio 1 feels no net force and a bed at rest

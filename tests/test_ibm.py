@@ -1,5 +1,6 @@
 """Kernels of the particle IBM (method.md section 5): markers, delta kernel, interpolation,
-spreading, volume fractions, and one forcing stage of the particle model."""
+spreading, volume fractions, one forcing stage of the particle model, and the inertia of a
+released sphere (the particle model coupled to the flow through ``Simulation``)."""
 
 from __future__ import annotations
 
@@ -415,3 +416,47 @@ def test_kept_shares_match_spreading_on_pipe_fluid_points() -> None:
             got = (df * xa).sum()
             want = (F[:, c] * dV * (X[:, a] * kept[:, c] + moment[:, c, a])).sum()
             np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)
+
+
+# ---- coupled: the inertia of a released sphere --------------------------------------------
+def _added_mass(cells: int) -> float:
+    """Effective added-mass coefficient C of a sphere of ten Cate's density ratio (1120 / 960)
+    released from rest at the centre of a closed cube of side 4 d, in a nearly inviscid liquid
+    (the Basset force is below 1 % over the six steps): from the acceleration a over steps
+    4-6, (rho_p + C rho_f) V a = (rho_p - rho_f) V g."""
+    from engine.scene import Scene
+    from engine.simulation import Simulation
+
+    ratio, d, side, dt = 1120.0 / 960.0, 1e-3, 4e-3, 2e-4
+    sim = Simulation(Scene.model_validate({
+        "name": "released", "gravity": [0.0, 0.0, -9.81],
+        "domain": {"kind": "box", "size": [side] * 3,
+                   "walls": ["x-", "x+", "y-", "y+", "z-", "z+"]},
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-9},
+        "species": [{"name": "s", "diameter": d, "density": 1000.0 * ratio}],
+        "particles": [{"species": "s", "position": [0.5 * side] * 3}],
+        "collisions": {"enabled": False},
+        "numerics": {"cells_per_diameter": cells, "dt": dt},
+        "run": {"steps": 100},
+    }))
+    w = []
+    for _ in range(6):
+        sim.step()
+        w.append(-sim.particles.velocity[0, 2])
+    a = (w[5] - w[3]) / (2.0 * dt)
+    return (ratio - 1.0) * 9.81 / a - ratio
+
+
+def test_released_sphere_added_mass() -> None:
+    """The added mass of a sphere accelerating from rest is 1/2 rho_f V in potential flow
+    (the cube raises it by less than 5 %). The IBM sphere carries more: its forcing moves the
+    fluid of the kernel shell outside R with it, as if the sphere had the radius R + delta,
+    delta about 0.5 dx (C = 1.5 (R_e / R)^3 - 1). Measured C = 1.18, 0.92, 0.80 at 8, 12, 16
+    cells per diameter (delta = 0.53, 0.52, 0.50 dx; docs/validation_particles.md, ten Cate
+    levers): first order in dx. Without the internal-fluid term rho_f dI/dt of (3) C is 2.2
+    and 1.9 (delta 1.6 dx). Checked here at 8 and 12 cells."""
+    c8, c12 = _added_mass(8), _added_mass(12)
+    assert 0.5 < c12 < c8
+    for cells, c in ((8, c8), (12, c12)):
+        delta = (((c + 1.0) / 1.5) ** (1.0 / 3.0) - 1.0) * 0.5 * cells
+        assert 0.35 < delta < 0.75, (cells, c, delta)
