@@ -30,7 +30,7 @@ from engine.rigid import Geometry, Particles
 from engine.scene import Scene
 from engine.simulation import Simulation
 
-SCENE = Path(__file__).resolve().parents[2] / "shared" / "scenes" / "case3.toml"
+SCENE = Path(__file__).resolve().parents[1] / "scenes" / "case3.toml"
 
 
 def _median(fn: Callable[[], object], repeat: int) -> float:

@@ -19,7 +19,7 @@ from numba import get_num_threads
 from engine.scene import Scene
 from engine.simulation import Simulation
 
-SCENES = Path(__file__).resolve().parents[2] / "shared" / "scenes"
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
 def variants(cells: float) -> dict[str, Scene]:

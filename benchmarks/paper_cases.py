@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/paper_cases.py [--cells 6] [--t-star 50] [--average-from 20]
         [--dt-factor 1.0] [--out runs/]
 
-Runs shared/scenes/case1.toml, case2.toml and case3.toml (resolution, end time and start of the
+Runs scenes/case1.toml, case2.toml and case3.toml (resolution, end time and start of the
 averaging window overridden), plots each store (``pipebed plot``) and checks the paper's findings
 (method.md section 8): a bed forms in every case; at theta = 0.04 (case 2) the particles move
 faster than at theta = 0.02 (case 1); with small particles added (case 3) the large particles
@@ -24,7 +24,7 @@ from engine import Scene, run
 from engine.plots import plot_store
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ROOT.parent / "shared" / "scenes"
+SCENES = ROOT / "scenes"
 
 
 def averaged(store: Path, average_from: float, u_b: float, d: float) -> dict[str, float]:

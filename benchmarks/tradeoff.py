@@ -55,7 +55,7 @@ from engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402
 from engine.simulation import Simulation  # noqa: E402
 from engine.stats import ParticleStatistics  # noqa: E402
 
-SCENES = ROOT.parent / "shared" / "scenes"
+SCENES = ROOT / "scenes"
 K_REF = ZICK_HOMSY_K[0.064]
 SETTLING_CASE = "E4"
 BOUNCE_NU = {"St 27": 1.036e-4, "St 500": 1.0e-5}

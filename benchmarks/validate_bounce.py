@@ -7,7 +7,7 @@ dry value above St ~ 500; a common fit is e / e_dry = exp(-35 / St).
 
 Method
 ------
-Each case is ``shared/scenes/bounce_st27.toml`` (a steel sphere, d = 6 mm, rho_p = 8083 kg/m3,
+Each case is ``scenes/bounce_st27.toml`` (a steel sphere, d = 6 mm, rho_p = 8083 kg/m3,
 falling onto the bottom wall of a closed box of liquid) with a few keys overridden:
 
 - ``numerics.cells_per_diameter`` = ``--cells`` (the scene asks for 12; default here 8);
@@ -71,8 +71,7 @@ import numpy as np  # noqa: E402
 from engine import Scene, Simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENE_CANDIDATES = (ROOT / "shared/scenes/bounce_st27.toml",
-                    ROOT.parent / "shared/scenes/bounce_st27.toml")
+SCENE = ROOT / "scenes" / "bounce_st27.toml"
 EPS_PW_DX = 0.075
 """Outer edge of the particle-wall lubrication range, eps = h / R (method.md section 6)."""
 FIT_ST = 35.0
@@ -136,12 +135,7 @@ class Result:
 
 
 def scene_path(path: Path | None) -> Path:
-    if path is not None:
-        return path
-    for p in SCENE_CANDIDATES:
-        if p.exists():
-            return p
-    raise FileNotFoundError("shared/scenes/bounce_st27.toml not found; give --scene")
+    return SCENE if path is None else path
 
 
 def case_overrides(path: Path, nu: float, cells: float, box: str, height: float, gap: float,

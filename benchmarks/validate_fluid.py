@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/validate_fluid.py
 
-Laminar pipe flow (shared/scenes/poiseuille.toml, the wall not aligned with the grid) at
+Laminar pipe flow (scenes/poiseuille.toml, the wall not aligned with the grid) at
 D/dx = 20 ... 60 from a plug to the steady state; plane channels; Taylor-Green space and time
 orders. CI runs the small-grid versions of the same checks (tests/test_fluid.py).
 """
@@ -27,13 +27,12 @@ from engine.reference import (  # noqa: E402
 from engine.scene import Scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
 
 
 def main() -> None:
     lines = ["# Fluid validation", "",
              "Command: `.venv/bin/python benchmarks/validate_fluid.py` (2-core machine).", ""]
-    base = Scene.from_file(SHARED / "scenes" / "poiseuille.toml")
+    base = Scene.from_file(ROOT / "scenes" / "poiseuille.toml")
     lines += ["## Laminar pipe flow (Poiseuille), seamless virtual boundary", "",
               "Reference: u = 2 U_b (1 - (r/R)^2), -dp/dx = 32 mu U_b / D^2 (Re_b = 100). "
               "Interpolation along the grid line most aligned with the wall normal.", "",

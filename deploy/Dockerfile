@@ -20,9 +20,14 @@ RUN groupadd --system --gid 10001 pipebed \
     && useradd --system --uid 10001 --gid 10001 --create-home pipebed \
     && mkdir -p /data /cache/numba \
     && chown pipebed:pipebed /data /cache/numba
-VOLUME ["/data", "/cache/numba"]
 USER 10001:10001
 WORKDIR /home/pipebed
+# Compile every kernel into the image's cache (minutes, once, at build time), so that the first
+# job starts stepping in seconds. This comes before VOLUME: a build step's writes to a volume
+# path are discarded. A new named volume starts as a copy of this cache. Numba keys the cache by
+# CPU: on a host whose CPU differs from the build machine's, the first job compiles again.
+RUN pipebed compile
+VOLUME ["/data", "/cache/numba"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4)"]

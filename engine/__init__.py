@@ -2,10 +2,15 @@
 
 __version__ = "0.1.0"
 
+# The kernel cache is chosen before any kernel is defined (engine/cache.py).
+from .cache import configure_cache  # noqa: E402
+
+CACHE_DIR = configure_cache()
+
 from .run import Cancelled, Progress, run  # noqa: E402
 from .scene import Scene, apply_overrides  # noqa: E402
 from .simulation import Simulation, SimulationError  # noqa: E402
 from .store import StoreExists  # noqa: E402
 
-__all__ = ["Cancelled", "Progress", "Scene", "Simulation", "SimulationError", "StoreExists",
-           "__version__", "apply_overrides", "run"]
+__all__ = ["CACHE_DIR", "Cancelled", "Progress", "Scene", "Simulation", "SimulationError",
+           "StoreExists", "__version__", "apply_overrides", "run"]

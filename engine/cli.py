@@ -1,10 +1,15 @@
-"""The command line: ``pipebed check | run | plot | serve | view`` (shared/interface.md §3)."""
+"""The command line: ``pipebed check | run | compile | plot | serve | view``.
+
+The contract of ``check``, ``run``, ``plot``, ``serve`` and ``view`` is the project's interface
+statement (section 3); ``compile`` fills the kernel cache ahead of the first run.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -75,20 +80,39 @@ def check(args: argparse.Namespace) -> int:
     return 0
 
 
+BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
+"""tqdm's own rate and ETA would count the compilation: the ETA shown is the engine's."""
+
+
+def _clock(seconds: float) -> str:
+    minutes, s = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{s:02d}" if hours else f"{minutes:02d}:{s:02d}"
+
+
 def run_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .run import Progress, run
+    from .run import COMPILING, Progress, run
     from .simulation import SimulationError
     from .store import StoreExists
 
     scene = _load(args.scene, args.set)
     d = scene.derived()
-    bar = tqdm(total=d.n_steps, unit="step", dynamic_ncols=True, disable=args.quiet)
+    bar = tqdm(total=d.n_steps, unit="step", dynamic_ncols=True, disable=args.quiet,
+               bar_format=BAR_FORMAT, desc="starting")
 
     def progress(p: Progress) -> None:
         bar.total, bar.n = p.n_steps, p.step
-        bar.set_postfix_str(f"t*={p.t_star:.2f} t={p.t:.3e}s", refresh=False)
+        if p.phase == COMPILING:
+            bar.set_description_str("compiling", refresh=False)
+            bar.set_postfix_str("building the simulation and compiling the kernels (cached "
+                                "after the first run; `pipebed compile` does it ahead)",
+                                refresh=False)
+        else:
+            eta = "?" if p.eta_s is None else _clock(p.eta_s)
+            bar.set_description_str("running", refresh=False)
+            bar.set_postfix_str(f"ETA {eta}, t*={p.t_star:.2f} t={p.t:.3e}s", refresh=False)
         bar.refresh()
 
     try:
@@ -113,6 +137,21 @@ def run_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def compile_command(args: argparse.Namespace) -> int:
+    from . import CACHE_DIR
+    from .warmup import WARMUP_SCENES, compile_kernels
+
+    print(f"compiling the engine's kernels into {CACHE_DIR} ({len(WARMUP_SCENES)} tiny scenes; "
+          "minutes the first time, seconds once cached)", flush=True)
+
+    def report(name: str, seconds: float) -> None:
+        print(f"  {name:<24} {seconds:7.1f} s", flush=True)
+
+    seconds = compile_kernels(report)
+    print(f"done in {sum(seconds.values()):.1f} s")
+    return 0
+
+
 def plot_command(args: argparse.Namespace) -> int:
     from .plots import plot_store
 
@@ -124,7 +163,8 @@ def plot_command(args: argparse.Namespace) -> int:
 def serve_command(args: argparse.Namespace) -> int:
     from server.app import serve
 
-    serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
+    data_dir = args.data_dir or os.environ.get("PIPEBED_DATA_DIR") or "data"
+    serve(host=args.host, port=args.port, data_dir=data_dir, workers=args.workers,
           dask=args.dask, token=args.token)
     return 0
 
@@ -159,19 +199,27 @@ def parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=run_command)
 
+    sp = sub.add_parser("compile", aliases=["warmup"],
+                        help="compile the kernels into the cache ahead of the first run")
+    sp.set_defaults(func=compile_command)
+
     sp = sub.add_parser("plot", help="write PNGs of the paper's figure types from a store")
     sp.add_argument("store")
     sp.add_argument("--out", help="directory for the PNGs (default: next to the store)")
     sp.set_defaults(func=plot_command)
 
-    sp = sub.add_parser("serve", help="the job server with its workers and the 3D viewer")
-    sp.add_argument("--host", default="127.0.0.1")
-    sp.add_argument("--port", type=int, default=8000)
-    sp.add_argument("--data-dir", default="data")
-    sp.add_argument("--workers", type=int, default=1)
+    sp = sub.add_parser("serve", help="the job server with its workers and the 3D viewer",
+                        description="Options left out come from the environment (PIPEBED_HOST, "
+                        "PIPEBED_PORT, ..., PIPEBED_THREADS_PER_WORKER: server/config.py).")
+    sp.add_argument("--host", default=None, help="default PIPEBED_HOST or 127.0.0.1")
+    sp.add_argument("--port", type=int, default=None, help="default PIPEBED_PORT or 8000")
+    sp.add_argument("--data-dir", default=None, help="default PIPEBED_DATA_DIR or ./data")
+    sp.add_argument("--workers", type=int, default=None,
+                    help="jobs at once; default PIPEBED_WORKERS or 1")
     sp.add_argument("--dask", default=None, metavar="ADDRESS",
-                    help="run jobs on a Dask distributed scheduler")
-    sp.add_argument("--token", default=None, help="require this bearer token")
+                    help="run jobs on a Dask distributed scheduler (PIPEBED_DASK)")
+    sp.add_argument("--token", default=None,
+                    help="require this bearer token (PIPEBED_TOKEN)")
     sp.set_defaults(func=serve_command)
 
     sp = sub.add_parser("view", help="open a store in the 3D viewer")

@@ -28,6 +28,12 @@ class Cancelled(RuntimeError):
     """The run was asked to stop; its store holds a checkpoint to resume from."""
 
 
+COMPILING = "compiling"
+"""The phase before the first step ends: the simulation is built and the Numba kernels are
+compiled (or, once cached, loaded: ``pipebed compile`` fills the cache beforehand)."""
+STEPPING = "stepping"
+
+
 @dataclass(frozen=True)
 class Progress:
     step: int
@@ -35,8 +41,11 @@ class Progress:
     t: float
     t_star: float
     wall_s: float
-    eta_s: float
+    eta_s: float | None
+    """Wall-clock seconds left, from the rate of the steps after the first (the first step
+    carries the compilation); None until two steps have run."""
     fraction: float
+    phase: str = STEPPING
 
 
 class Schedule:
@@ -178,6 +187,21 @@ def _domain_attrs(sim: Simulation) -> dict[str, Any]:
     return out
 
 
+CONTINUABLE = ("t_end", "t_star_end", "steps", "checkpoint_interval")
+"""The ``run`` keys a resumed store may change: a finished (or stopped) run continues to a later
+end; every other key is the scene the store was run with."""
+
+
+def continues(stored: Scene, scene: Scene) -> bool:
+    """Whether ``scene`` is ``stored`` with at most the end of the run (``CONTINUABLE``) changed."""
+    def fixed(s: Scene) -> dict[str, Any]:
+        data = s.model_dump()
+        for key in CONTINUABLE:
+            data["run"].pop(key, None)
+        return data
+    return fixed(stored) == fixed(scene)
+
+
 def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool = False,
         progress: Callable[[Progress], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
@@ -185,28 +209,41 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
     """Run ``scene`` into the zarr store ``out`` and return its summary statistics.
 
     A store that exists is refused unless ``resume`` (continue from its checkpoint, bit for bit)
-    or ``overwrite``. A checkpoint is written every ``checkpoint_interval`` wall-clock seconds
-    (default: the scene's), at the end, on cancellation and on Ctrl-C.
+    or ``overwrite``. Resuming with a later end (``run.t_end``, ``run.t_star_end``,
+    ``run.steps``) continues a finished run. A checkpoint is written every
+    ``checkpoint_interval`` wall-clock seconds (default: the scene's), at the end, on
+    cancellation and on Ctrl-C. ``progress`` hears of the compiling phase (set-up and first step)
+    at once, then every ``progress_every`` steps.
     """
     out = Path(out)
-    sim = Simulation(scene)
+    start = time.monotonic()
+    state: dict[str, np.ndarray] = {}
+    meta: dict[str, Any] = {"step": 0, "t": 0.0}
     if resume:
         if not out.exists():
             raise FileNotFoundError(f"{out}: no store to resume")
         store = ResultStore.open(out)
-        stored = json.loads(json.dumps(store.root.attrs["scene"]))
-        if Scene.model_validate(stored) != scene:
-            raise ValueError(f"{out} holds another scene: resume takes the scene it was run with")
-        recorder = Recorder(sim, store)
+        stored = Scene.model_validate(json.loads(json.dumps(store.root.attrs["scene"])))
+        if not continues(stored, scene):
+            raise ValueError(f"{out} holds another scene: resume takes the scene it was run "
+                             f"with, and may change only run.{', run.'.join(CONTINUABLE)}")
         state, meta = store.read_checkpoint()
+    elif out.exists() and not overwrite:
+        raise StoreExists(f"{out} exists: pass --resume to continue it or --overwrite "
+                          "to replace it")
+    wall_before = float(meta.get("wall_s", 0.0))
+    if progress is not None:
+        progress(_compiling(scene, int(meta["step"]), float(meta["t"]), wall_before))
+    sim = Simulation(scene)
+    if resume:
+        recorder = Recorder(sim, store)
         sim.load_state(state)
         recorder.load_state(state, meta["series_names"])
         store.truncate(meta["n_frames"], meta["n_snapshots"])
-        wall_before = float(meta.get("wall_s", 0.0))
+        if stored != scene:
+            store.set_attrs(scene=json.loads(scene.to_json()), derived=_derived_attrs(sim),
+                            status="running")
     else:
-        if out.exists() and not overwrite:
-            raise StoreExists(f"{out} exists: pass --resume to continue it or --overwrite "
-                              "to replace it")
         attrs = {"scene": json.loads(scene.to_json()), "code_version": __version__,
                  "models": sim.models, "species": [s.name for s in scene.species],
                  "domain": _domain_attrs(sim), "derived": _derived_attrs(sim)}
@@ -217,10 +254,8 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
             store.write_static("particles", "species", sim.particles.species, ["particle"])
         recorder = Recorder(sim, store)
         recorder.record()
-        wall_before = 0.0
     interval = checkpoint_interval or scene.run.checkpoint_interval
-    start = time.monotonic()
-    last_checkpoint = start
+    last_checkpoint = time.monotonic()
 
     def checkpoint() -> None:
         state = {**sim.state_arrays(), **recorder.state_arrays()}
@@ -230,6 +265,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
             "t": sim.t, "wall_s": wall_before + time.monotonic() - start})
 
     step0 = sim.step_count
+    rate = _StepRate()
     try:
         while sim.proceed():
             if should_stop is not None and should_stop():
@@ -239,13 +275,13 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
             sim.step()
             recorder.record(last=not sim.proceed())
             now = time.monotonic()
+            rate.stepped(now)
             if now - last_checkpoint >= interval:
                 checkpoint()
                 last_checkpoint = now
             if progress is not None and (sim.step_count % progress_every == 0
-                                         or not sim.proceed()):
-                progress(_progress(sim, now - start, sim.step_count - step0,
-                                   wall_before + now - start))
+                                         or sim.step_count == step0 + 1 or not sim.proceed()):
+                progress(_progress(sim, rate, wall_before + now - start))
     except SimulationError as exc:
         checkpoint()
         store.set_attrs(status="failed", error=str(exc))
@@ -255,8 +291,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
         store.set_attrs(status="interrupted")
         raise
     if progress is not None:  # also when a resumed run had nothing left to do
-        now = time.monotonic()
-        progress(_progress(sim, now - start, sim.step_count - step0, wall_before + now - start))
+        progress(_progress(sim, rate, wall_before + time.monotonic() - start))
     checkpoint()
     summary = recorder.summary()
     summary["wall_s"] = wall_before + time.monotonic() - start
@@ -264,18 +299,57 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
     return summary
 
 
-def _progress(sim: Simulation, elapsed: float, steps_done: int, wall: float) -> Progress:
+class _StepRate:
+    """Wall-clock seconds per step, counted from the end of the first step of this call: the
+    first step carries the compilation of the kernels, which would swamp the ETA."""
+
+    def __init__(self) -> None:
+        self.first: float | None = None
+        self.last = 0.0
+        self.steps = 0
+
+    def stepped(self, now: float) -> None:
+        if self.first is None:
+            self.first = now
+        else:
+            self.steps += 1
+        self.last = now
+
+    @property
+    def seconds_per_step(self) -> float | None:
+        if self.first is None or not self.steps:
+            return None
+        return (self.last - self.first) / self.steps
+
+
+def _compiling(scene: Scene, step: int, t: float, wall: float) -> Progress:
+    """The report before the simulation exists: at the start, or at the checkpoint resumed."""
+    d = scene.derived()
+    parts = [step / d.step_limit] if d.step_limit is not None else []
+    if d.time_limit is not None:
+        parts.append(t / d.time_limit)
+    u_b = abs(scene.flow.bulk_velocity) if scene.flow else 0.0
+    return Progress(step=step, n_steps=max(d.n_steps, step), t=t,
+                    t_star=t * u_b / scene.reference_length if u_b else 0.0, wall_s=wall,
+                    eta_s=None, fraction=min(1.0, max(parts, default=0.0)), phase=COMPILING)
+
+
+def _progress(sim: Simulation, rate: _StepRate, wall: float) -> Progress:
     fraction = sim.fraction_done()
     n_steps = sim.derived.n_steps  # refined from the steps so far once dt has adapted
     if fraction >= 0.02:
         n_steps = max(sim.step_count, round(sim.step_count / fraction))
-    rate = elapsed / max(steps_done, 1)
+    per_step = rate.seconds_per_step
+    remaining = max(n_steps - sim.step_count, 0)
+    eta = 0.0 if remaining == 0 else (None if per_step is None else remaining * per_step)
     return Progress(step=sim.step_count, n_steps=n_steps, t=sim.t, t_star=sim.t_star,
-                    wall_s=wall, eta_s=(n_steps - sim.step_count) * rate, fraction=fraction)
+                    wall_s=wall, eta_s=eta, fraction=fraction,
+                    phase=STEPPING if rate.first is not None or not sim.proceed() else COMPILING)
 
 
 def _derived_attrs(sim: Simulation) -> dict[str, Any]:
     return json.loads(json.dumps(sim.derived.as_dict(), default=lambda x: None))
 
 
-__all__ = ["Cancelled", "Progress", "StoreExists", "run"]
+__all__ = ["COMPILING", "CONTINUABLE", "STEPPING", "Cancelled", "Progress", "StoreExists",
+           "continues", "run"]

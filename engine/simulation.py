@@ -167,8 +167,11 @@ class Simulation:
                 speed = max(speed, float(np.abs(self.particles.velocity).sum(axis=1).max()))
             if speed > 0.0:
                 dt = min(dt, cfl * d.dx / speed)
+        # The last step is shortened to land on the end time; an overshoot of rounding size
+        # keeps the full step, so that a run ending on a step boundary takes the same steps as
+        # a longer one (a finished run continued later is then bit for bit the longer run).
         end = d.time_limit
-        return end - self.t if end is not None and self.t + dt > end else dt
+        return end - self.t if end is not None and self.t + dt > end * (1.0 + 1e-12) else dt
 
     def step(self) -> None:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""

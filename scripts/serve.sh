@@ -2,8 +2,13 @@
 # The main job: the job server with its worker processes and the 3D viewer, on embedded
 # defaults (data under ./data, SQLite, local worker processes). Extra arguments go to
 # `pipebed serve` (e.g. --port 8001 --workers 2).
+#
+# Before the server starts, `pipebed compile` fills the kernel cache (NUMBA_CACHE_DIR, default
+# .cache/numba of this checkout, shared by the CLI, the server and its workers): about 4 minutes
+# the first time on a 2-core machine, seconds afterwards, so that the first job starts stepping
+# at once.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.cache/numba}
+.venv/bin/pipebed compile
 exec .venv/bin/pipebed serve --data-dir "${PIPEBED_DATA_DIR:-data}" "$@"

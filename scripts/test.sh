@@ -4,7 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh test
-export NUMBA_CACHE_DIR=${NUMBA_CACHE_DIR:-$PWD/.cache/numba}
 export NUMBA_NUM_THREADS=${NUMBA_NUM_THREADS:-2}
 .venv/bin/ruff check .
 .venv/bin/python -m pytest -q --timeout=900 "$@"

@@ -289,7 +289,8 @@ class JobStore:
         return job
 
     def heartbeat(self, job_id: str, attempt: int, progress: dict[str, Any] | None) -> bool:
-        """Record liveness (and progress); False when this attempt no longer owns the job."""
+        """Record liveness (and progress, with the message of its phase when it has one);
+        False when this attempt no longer owns the job."""
         now = time.time()
         if progress is None:
             return self._update(
@@ -298,7 +299,7 @@ class JobStore:
             )
         return self._update(
             "UPDATE jobs SET heartbeat = ?, updated = ?, step = ?, n_steps = ?, t = ?,"
-            " t_star = ?, wall_s = ?, eta_s = ?, fraction = ?"
+            " t_star = ?, wall_s = ?, eta_s = ?, fraction = ?, message = COALESCE(?, message)"
             " WHERE id = ? AND attempt = ? AND status = ?",
             (
                 now,
@@ -310,6 +311,7 @@ class JobStore:
                 float(progress["wall_s"]),
                 progress["eta_s"],
                 float(progress["fraction"]),
+                progress.get("message"),
                 job_id,
                 attempt,
                 JobStatus.running,

@@ -18,6 +18,11 @@ from typing import Any
 from server.jobs import JobFiles, JobStore, exclusive
 
 PROGRESS_FIELDS = ("step", "n_steps", "t", "t_star", "wall_s", "eta_s", "fraction")
+PHASE_MESSAGES = {
+    "compiling": "compiling: building the simulation and compiling (or loading) the kernels",
+    "stepping": "running",
+}
+"""The job's status message for each phase of the engine's progress (``engine.run``)."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,7 @@ class Monitor(threading.Thread):
     def report(self, progress: Any) -> None:
         """The engine's progress callback: keep the latest, the thread writes it."""
         self._latest = {name: getattr(progress, name) for name in PROGRESS_FIELDS}
+        self._latest["message"] = PHASE_MESSAGES.get(progress.phase)
 
     def beat(self) -> None:
         latest, self._latest = self._latest, None

@@ -1,4 +1,9 @@
-"""Shared fixtures: the contract's scene files and small scene builders."""
+"""Shared fixtures: the repository's scene files, and the contract's scenes beside the repository.
+
+``scenes_dir`` is the repository's own ``scenes/`` (always present). ``shared_scenes_dir`` is the
+contract's ``../shared/scenes`` next to the checkout; only the tests of the contract itself use
+it, and they skip when the checkout stands alone.
+"""
 
 from __future__ import annotations
 
@@ -9,12 +14,18 @@ import pytest
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "2")
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-SCENES = SHARED / "scenes"
+REPO = Path(__file__).resolve().parents[1]
+SCENES = REPO / "scenes"
+SHARED_SCENES = REPO.parent / "shared" / "scenes"
 
 
 @pytest.fixture(scope="session")
 def scenes_dir() -> Path:
-    if not SCENES.is_dir():
-        pytest.fail(f"the contract's scenes are missing: {SCENES}")
     return SCENES
+
+
+@pytest.fixture(scope="session")
+def shared_scenes_dir() -> Path:
+    if not SHARED_SCENES.is_dir():
+        pytest.skip(f"no contract beside the repository ({SHARED_SCENES})")
+    return SHARED_SCENES

@@ -1,7 +1,7 @@
 """Particles coupled to the flow through ``Simulation`` (method.md sections 2, 3, 5).
 
 References: Zick & Homsy (1982) for the drag of a simple cubic array
-(shared/reference/validation.md); the others are exact properties (Galilean invariance, symmetry,
+(docs/validation.md); the others are exact properties (Galilean invariance, symmetry,
 a neutrally buoyant sphere at rest).
 """
 
@@ -21,9 +21,7 @@ from engine.extremes import sphere_in_box
 from engine.scene import Scene, apply_overrides
 from engine.simulation import Simulation
 
-SCENES = Path(__file__).resolve().parents[2] / "shared" / "scenes"
-if not SCENES.exists():
-    SCENES = Path("/work/shared/scenes")
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
 K_ZICK_HOMSY = 2.810  # phi = 0.064
 
 

@@ -144,9 +144,59 @@ def test_existing_store_is_refused_and_resume_needs_a_store(scenes_dir, tmp_path
     run(scene, tmp_path / "a.zarr", overwrite=True)
     with pytest.raises(FileNotFoundError):
         run(scene, tmp_path / "missing.zarr", resume=True)
-    other = small_case(scenes_dir, steps=3)
-    with pytest.raises(ValueError):
+    other = Scene.from_file(scenes_dir / "case3.toml", [
+        "numerics.cells_per_diameter=8", "domain.length=1e-2", "run.steps=2",
+        "run.output_interval=1e-3", "run.field_interval=2e-3", "run.average_from_t_star=0.0",
+        "run.seed=2"])
+    with pytest.raises(ValueError, match="another scene.*may change only run.t_end"):
         run(other, tmp_path / "a.zarr", resume=True)
+
+
+DT_STAR = 0.003
+"""The fixed step of the continuation tests in bulk time units (dt = 0.003 D / U_b)."""
+
+
+def continuation_case(scenes_dir: Path, t_star_end: float) -> Scene:
+    dt = DT_STAR * 5e-3 / 0.1839
+    return Scene.from_file(scenes_dir / "case3.toml", [
+        "numerics.cells_per_diameter=8", "domain.length=1e-2", f"numerics.dt={dt!r}",
+        f"run.t_star_end={t_star_end}", f"run.output_interval={5 * dt!r}",
+        f"run.field_interval={10 * dt!r}", "run.average_from_t_star=0.0"])
+
+
+def test_a_finished_run_continues_to_a_later_end_bit_for_bit(scenes_dir, tmp_path):
+    """Run to t* = 0.06 (20 steps), continue with --resume --set run.t_star_end=0.12: the store
+    is the unbroken run's to t* = 0.12, bit for bit (the first end falls on a step and a frame)."""
+    run(continuation_case(scenes_dir, 0.12), tmp_path / "whole.zarr")
+    first = run(continuation_case(scenes_dir, 0.06), tmp_path / "split.zarr")
+    assert first["steps"] == 20
+    scene_file = tmp_path / "scene.json"
+    scene_file.write_text(continuation_case(scenes_dir, 0.06).to_json())
+    env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
+    subprocess.run([sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet",
+                    "--out", str(tmp_path / "split.zarr"), "--resume",
+                    "--set", "run.t_star_end=0.12"], check=True, env=env, capture_output=True)
+    whole, split = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "split.zarr")
+    assert whole.keys() == split.keys() and len(whole["time"]) == 9
+    for key in whole:
+        np.testing.assert_array_equal(whole[key], split[key], err_msg=key)
+    attrs = zarr.open_group(str(tmp_path / "split.zarr"), mode="r").attrs
+    assert attrs["scene"]["run"]["t_star_end"] == 0.12 and attrs["status"] == "finished"
+    assert attrs["summary"]["steps"] == 40
+
+
+def test_a_run_that_ended_inside_a_step_continues_to_the_same_end(scenes_dir, tmp_path):
+    """An end inside a step shortens that step; continued, the run takes one step more than the
+    unbroken one and ends at the same time with the same flow up to the time error of the one
+    shortened step (not bit for bit)."""
+    whole = run(continuation_case(scenes_dir, 0.12), tmp_path / "whole.zarr")
+    run(continuation_case(scenes_dir, 0.0615), tmp_path / "split.zarr")
+    split = run(continuation_case(scenes_dir, 0.12), tmp_path / "split.zarr", resume=True)
+    assert split["steps"] == whole["steps"] + 1
+    assert split["t"] == pytest.approx(whole["t"], rel=1e-12)
+    a = open_group(tmp_path / "whole.zarr", "particles")["position"].values[-1]
+    b = open_group(tmp_path / "split.zarr", "particles")["position"].values[-1]
+    assert 0 < np.abs(a - b).max() < 1e-3 * 5e-4  # far below a thousandth of a small radius
 
 
 def test_killed_run_resumes_to_the_same_result(scenes_dir, tmp_path):

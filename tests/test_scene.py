@@ -1,4 +1,5 @@
-"""The scene model: every contract scene validates; every rule names the offending key."""
+"""The scene model: every repository and contract scene validates; every rule names the offending
+key."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import sys
 import pytest
 from pydantic import ValidationError
 
+from engine.cli import main
 from engine.scene import PRESETS, Scene, apply_overrides, format_errors, set_values
 
 PIPE = {
@@ -40,12 +42,35 @@ def with_change(base: dict, path: str, value) -> dict:
     return set_values(base, {path: value})
 
 
-def test_contract_scenes_validate(scenes_dir):
+CONTRACT_SCENES = ["bounce_st27", "case1", "case2", "case3", "poiseuille", "stokes_array"]
+
+
+def test_repository_scenes_validate(scenes_dir):
+    """The repository's scenes: the contract's, and the first-run scene, small enough for a
+    minute on the reference machine."""
     names = sorted(p.stem for p in scenes_dir.glob("*.toml"))
-    assert names == ["bounce_st27", "case1", "case2", "case3", "poiseuille", "stokes_array"]
+    assert names == sorted([*CONTRACT_SCENES, "first"])
     for path in scenes_dir.glob("*.toml"):
         scene = Scene.from_file(path)
         assert scene.derived().n_steps > 0
+    first = Scene.from_file(scenes_dir / "first.toml").derived()
+    assert first.estimated_wall_s < 60 and first.n_particles > 0
+    assert set(first.counts_random) == {"large", "small"}
+
+
+def test_contract_scenes_pass_the_check_command(shared_scenes_dir, capsys):
+    """The contract's scenes (../shared/scenes): each parses and `pipebed check` accepts it."""
+    names = sorted(p.stem for p in shared_scenes_dir.glob("*.toml"))
+    assert names == CONTRACT_SCENES
+    for name in names:
+        assert main(["check", str(shared_scenes_dir / f"{name}.toml")]) == 0
+        assert capsys.readouterr().out.split()[:2] == ["scene", name]
+
+
+def test_repository_scenes_are_the_contract(scenes_dir, shared_scenes_dir):
+    """The copies in scenes/ are the contract's files, byte for byte."""
+    for path in sorted(shared_scenes_dir.glob("*.toml")):
+        assert (scenes_dir / path.name).read_bytes() == path.read_bytes(), path.name
 
 
 def test_case_derived_numbers(scenes_dir):

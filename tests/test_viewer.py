@@ -552,7 +552,7 @@ def test_real_run_in_browser(browser: Any, tmp_path: Path) -> None:
 
     from engine import run
 
-    scenes = ROOT.parent / "shared" / "scenes"
+    scenes = ROOT / "scenes"
     data = tomllib.loads((scenes / "case3.toml").read_text())
     data["numerics"]["cells_per_diameter"] = 8
     data["run"] = {"steps": 4, "output_interval": data["numerics"]["dt"], "seed": 1}

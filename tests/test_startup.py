@@ -1,0 +1,208 @@
+"""The first run: one kernel cache for every entry point, compilation ahead of the first job
+(``pipebed compile``), a visible compiling phase and an ETA without the compilation in it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from engine import Progress, Scene, run
+from engine import run as run_module
+from engine.run import COMPILING, STEPPING
+from engine.simulation import Simulation
+from engine.warmup import WARMUP_SCENES
+from server.jobs import JobStore
+from server.worker import Monitor, WorkerTask
+
+REPO = Path(__file__).resolve().parents[1]
+
+SPAWNED = """
+import json, multiprocessing, os, sys
+import numba
+import engine
+
+def child(queue):
+    queue.put(os.environ.get("NUMBA_CACHE_DIR"))
+
+if __name__ == "__main__":
+    queue = multiprocessing.get_context("spawn").Queue()
+    proc = multiprocessing.get_context("spawn").Process(target=child, args=(queue,))
+    proc.start()
+    print(json.dumps({"engine": str(engine.CACHE_DIR), "numba": numba.config.CACHE_DIR,
+                      "spawned": queue.get(timeout=60)}))
+    proc.join()
+"""
+
+
+def cache_dirs(tmp_path: Path, env: dict[str, str]) -> dict[str, str]:
+    script = tmp_path / "spawned.py"
+    script.write_text(SPAWNED)
+    out = subprocess.run([sys.executable, str(script)], env=env, check=True,
+                         capture_output=True, text=True, cwd=tmp_path)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_one_cache_folder_for_the_engine_numba_and_spawned_workers(tmp_path):
+    """Without NUMBA_CACHE_DIR, importing the engine (even after Numba, as the server's worker
+    does) sets the checkout's .cache/numba, and a spawned worker process inherits it; a given
+    NUMBA_CACHE_DIR is kept."""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    default = str(REPO / ".cache" / "numba")
+    assert cache_dirs(tmp_path, env) == {"engine": default, "numba": default, "spawned": default}
+    given = str(tmp_path / "kernels")
+    assert cache_dirs(tmp_path, {**env, "NUMBA_CACHE_DIR": given}) == {
+        "engine": given, "numba": given, "spawned": given}
+
+
+TINY = {
+    "case1": ["numerics.cells_per_diameter=8", "domain.length=5e-3"],
+    "case2": ["numerics.cells_per_diameter=8", "domain.length=5e-3"],
+    "case3": ["numerics.cells_per_diameter=8", "domain.length=5e-3"],
+    "first": [],
+    "poiseuille": ["domain.length=5e-4"],
+    "stokes_array": ["numerics.cells_per_diameter=8"],
+    "bounce_st27": ["numerics.cells_per_diameter=6"],
+}
+"""Each repository scene on a coarse grid (the kernels' signatures do not depend on the size)."""
+
+COVERAGE = """
+import json, sys, tempfile
+from pathlib import Path
+import numba
+from numba.core.dispatcher import Dispatcher
+import engine
+from engine import Cancelled, Scene, run
+from engine.warmup import compile_kernels
+
+def signatures():
+    out = {}
+    for name, module in list(sys.modules.items()):
+        if name == "engine" or name.startswith("engine."):
+            for attr, obj in vars(module).items():
+                if isinstance(obj, Dispatcher):
+                    out[f"{name}.{attr}"] = {str(s) for s in obj.signatures}
+    return out
+
+compile_kernels()
+before = signatures()
+tiny = json.loads(sys.argv[1])
+with tempfile.TemporaryDirectory() as scratch:
+    for name, overrides in tiny.items():
+        for initial in ("random", "settled"):
+            scene = Scene.from_file(f"scenes/{name}.toml",
+                                    [*overrides, "run.steps=3", f"run.initial='{initial}'"])
+            out = Path(scratch) / f"{name}_{initial}.zarr"
+            calls = []
+            try:
+                run(scene, out, should_stop=lambda: calls.append(1) or len(calls) > 2)
+            except Cancelled:
+                run(scene, out, resume=True)
+after = signatures()
+new = {k: sorted(v - before.get(k, set())) for k, v in after.items() if v - before.get(k, set())}
+print(json.dumps(new))
+"""
+
+
+def test_compile_covers_every_kernel_of_the_scenes():
+    """After ``pipebed compile``, running (and resuming) every scene of scenes/, from a random
+    and from a settled start, needs no kernel signature that the warm-up did not compile."""
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", COVERAGE, json.dumps(TINY)], env=env,
+                         check=True, capture_output=True, text=True, cwd=REPO, timeout=1800)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
+
+
+class SlowFirstStep(Simulation):
+    """A simulation whose first step takes 2 s longer, as when it compiles the kernels."""
+
+    def step(self) -> None:
+        if self.step_count == 0:
+            time.sleep(2.0)
+        super().step()
+
+
+def test_progress_reports_compiling_then_an_eta_without_the_first_step(tmp_path, monkeypatch):
+    monkeypatch.setattr(run_module, "Simulation", SlowFirstStep)
+    scene = Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
+                                  "run": {"steps": 60, "output_interval": 1.0}})
+    reports: list[Progress] = []
+    run(scene, tmp_path / "slow.zarr", progress=reports.append)
+    assert reports[0].phase == COMPILING and reports[0].step == 0 and reports[0].eta_s is None
+    assert [r.phase for r in reports[1:]] == [STEPPING] * (len(reports) - 1)
+    assert reports[1].step == 1 and reports[1].eta_s is None  # no rate from one step
+    by_step = {r.step: r for r in reports}
+    per_step = (by_step[50].wall_s - by_step[20].wall_s) / 30
+    assert per_step < 0.02, "the steps are too slow for this test to tell the rates apart"
+    eta = by_step[20].eta_s
+    # counting the slow first step would give at least 40 * 2 s / 20 = 4 s
+    assert eta == pytest.approx(40 * per_step, rel=2.0) and eta < 1.0
+    assert reports[-1].eta_s == 0.0
+
+
+def test_a_resumed_run_reports_compiling_at_its_checkpoint(tmp_path):
+    scene = Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
+                                  "run": {"steps": 4, "output_interval": 1.0}})
+    run(scene, tmp_path / "a.zarr")
+    longer = Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
+                                   "run": {"steps": 8, "output_interval": 1.0}})
+    reports: list[Progress] = []
+    run(longer, tmp_path / "a.zarr", resume=True, progress=reports.append)
+    assert (reports[0].phase, reports[0].step, reports[0].fraction) == (COMPILING, 4, 0.5)
+    assert reports[-1].step == 8 and reports[-1].phase == STEPPING
+
+
+def test_the_job_message_says_compiling_then_running(tmp_path):
+    """The worker's progress callback carries the phase into the job's status message."""
+    store = JobStore(tmp_path / "jobs.sqlite")
+    job = store.create("x", "{}", 1, 10)
+    job = store.claim_next()
+    task = WorkerTask(job_id=job.id, attempt=job.attempt, db_path=str(store.path),
+                      job_dir=str(tmp_path / "job"), threads=1)
+    monitor = Monitor(store, task, threading.Event())
+    common = dict(n_steps=10, t=0.0, t_star=0.0, wall_s=1.0, fraction=0.0)
+    monitor.report(Progress(step=0, eta_s=None, phase=COMPILING, **common))
+    monitor.beat()
+    assert store.get(job.id).message.startswith("compiling")
+    monitor.report(Progress(step=1, eta_s=3.0, phase=STEPPING, **common))
+    monitor.beat()
+    assert store.get(job.id).message == "running" and store.get(job.id).step == 1
+
+
+def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
+    scene = tmp_path / "tiny.json"
+    scene.write_text(Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
+                                           "run": {"steps": 30, "output_interval": 1.0}})
+                     .to_json())
+    out = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(scene), "--out",
+                          str(tmp_path / "tiny.zarr")], check=True, capture_output=True,
+                         text=True, cwd=REPO)
+    bar = out.stderr.replace("\r", "\n")
+    assert "compiling:" in bar and "running:" in bar and "ETA" in bar
+    assert "step/s" not in bar  # tqdm's own rate would count the compilation
+
+
+def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_path):
+    """The README's table: PIPEBED_* variables set what `pipebed serve` is not told."""
+    import server.app as app
+    from engine.cli import main
+
+    seen: dict = {}
+    monkeypatch.setattr(app, "create_app", lambda settings: settings)
+    monkeypatch.setattr(app.uvicorn, "run", lambda settings, **kw: seen.update(kw, s=settings))
+    for name, value in {"PORT": "8123", "DATA_DIR": str(tmp_path / "d"), "TOKEN": "secret",
+                        "THREADS_PER_WORKER": "3", "WORKERS": "2"}.items():
+        monkeypatch.setenv(f"PIPEBED_{name}", value)
+    assert main(["serve"]) == 0
+    settings = seen["s"]
+    assert (seen["port"], settings.data_dir, settings.threads, settings.workers) == (
+        8123, tmp_path / "d", 3, 2)
+    assert settings.token.get_secret_value() == "secret"
+    assert main(["serve", "--port", "9000", "--data-dir", str(tmp_path / "e")]) == 0
+    assert (seen["port"], seen["s"].data_dir) == (9000, tmp_path / "e")
