@@ -1,11 +1,12 @@
 """Start-up: how long until the first time step, with an empty kernel cache and after
 ``pipebed compile`` (docs/performance.md, "First run").
 
-    .venv/bin/python benchmarks/bench_startup.py              # about 10 min on 2 busy cores
+    .venv/bin/python benchmarks/bench_startup.py              # all (minutes: two compilations)
     .venv/bin/python benchmarks/bench_startup.py --no-cold-run
+    .venv/bin/python benchmarks/bench_startup.py --cold-run-only
 
-Every figure is wall-clock seconds of a fresh process, with a fresh cache folder of its own
-(``NUMBA_CACHE_DIR``; the repository's cache is not touched):
+Every figure is the wall-clock (and CPU) seconds of a fresh process, with a fresh cache folder
+of its own (``NUMBA_CACHE_DIR``; the repository's cache is not touched):
 
 - ``cold run``: ``pipebed run scenes/first.toml`` with an empty cache, to its first step (what a
   new user met: the whole compilation inside the first job);
@@ -22,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import signal
 import socket
 import subprocess
@@ -57,21 +59,28 @@ def env_for(cache: Path, threads: int) -> dict[str, str]:
             "PIPEBED_THREADS_PER_WORKER": str(threads)}
 
 
-def first_step(cache: Path, scratch: Path, threads: int) -> float:
-    """Seconds from the start of a Python process to the end of the scene's first step."""
+def child_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def first_step(cache: Path, scratch: Path, threads: int) -> tuple[float, float]:
+    """Wall seconds from the start of a Python process to the end of the scene's first step,
+    and the CPU seconds of the whole process (it stops after that step)."""
     out = scratch / f"run-{time.monotonic_ns()}.zarr"
-    start = time.time()
+    start, cpu = time.time(), child_cpu()
     done = subprocess.run([sys.executable, "-c", FIRST_STEP, str(SCENE), str(out)],
                           env=env_for(cache, threads), cwd=REPO, check=True,
                           capture_output=True, text=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])["first_step"] - start
+    wall = json.loads(done.stdout.strip().splitlines()[-1])["first_step"] - start
+    return wall, child_cpu() - cpu
 
 
-def compile_once(cache: Path, threads: int) -> float:
-    start = time.time()
+def compile_once(cache: Path, threads: int) -> tuple[float, float]:
+    start, cpu = time.time(), child_cpu()
     subprocess.run([sys.executable, "-m", "engine.cli", "compile"], env=env_for(cache, threads),
                    cwd=REPO, check=True, capture_output=True)
-    return time.time() - start
+    return time.time() - start, child_cpu() - cpu
 
 
 def server_job(cache: Path, scratch: Path, threads: int) -> tuple[float, list[str]]:
@@ -121,31 +130,38 @@ def server_job(cache: Path, scratch: Path, threads: int) -> tuple[float, list[st
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=1, help="Numba threads (default 1)")
-    ap.add_argument("--no-cold-run", action="store_true",
-                    help="skip the first run with an empty cache (the longest figure)")
+    part = ap.add_mutually_exclusive_group()
+    part.add_argument("--no-cold-run", action="store_true",
+                      help="skip the first run with an empty cache (the longest figure)")
+    part.add_argument("--cold-run-only", action="store_true",
+                      help="only the first run with an empty cache")
     args = ap.parse_args()
-    rows: list[tuple[str, float]] = []
+    rows: list[tuple[str, float, float | None]] = []
+
+    def row(label: str, wall: float, cpu: float | None) -> None:
+        rows.append((label, wall, cpu))
+        print(f"{label}: {wall:.1f} s wall" + ("" if cpu is None else f", {cpu:.1f} s CPU"),
+              flush=True)
+
     with tempfile.TemporaryDirectory(prefix="pipebed-startup-") as tmp:
         scratch = Path(tmp)
         if not args.no_cold_run:
-            rows.append(("cold run: first step, empty cache",
-                         first_step(scratch / "cache-cold", scratch, args.threads)))
-            print(f"{rows[-1][0]}: {rows[-1][1]:.1f} s", flush=True)
-        cache = scratch / "cache"
-        for label, seconds in (("pipebed compile, empty cache", compile_once(cache, args.threads)),
-                               ("pipebed compile, cached", compile_once(cache, args.threads)),
-                               ("warm run: first step after compile",
-                                first_step(cache, scratch, args.threads))):
-            rows.append((label, seconds))
-            print(f"{label}: {seconds:.1f} s", flush=True)
-        seconds, messages = server_job(cache, scratch, args.threads)
-        rows.append(("server: submission to first step after compile", seconds))
-        print(f"{rows[-1][0]}: {seconds:.1f} s (messages: {messages})", flush=True)
-    print(f"\n{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            row("first step, empty cache", *first_step(scratch / "cold", scratch, args.threads))
+        if not args.cold_run_only:
+            cache = scratch / "cache"
+            row("pipebed compile, empty cache", *compile_once(cache, args.threads))
+            row("pipebed compile, cached", *compile_once(cache, args.threads))
+            row("first step after pipebed compile", *first_step(cache, scratch, args.threads))
+            seconds, messages = server_job(cache, scratch, args.threads)
+            row("server: submission to the job's first step, after pipebed compile", seconds,
+                None)
+            print(f"  job messages seen: {messages}")
+    load = os.getloadavg()
+    print(f"\n{platform.machine()}, {os.cpu_count()} cores, load average {load[0]:.1f}, "
           f"{args.threads} Numba thread(s), scene {SCENE.relative_to(REPO)}\n")
-    print("| start | seconds |\n| --- | ---: |")
-    for label, seconds in rows:
-        print(f"| {label} | {seconds:.1f} |")
+    print("| start | wall s | CPU s |\n| --- | ---: | ---: |")
+    for label, wall, cpu in rows:
+        print(f"| {label} | {wall:.1f} | {'' if cpu is None else f'{cpu:.1f}'} |")
 
 
 if __name__ == "__main__":

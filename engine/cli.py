@@ -194,7 +194,9 @@ def parser() -> argparse.ArgumentParser:
     with_scene(sp)
     sp.add_argument("--out", required=True, help="the result store (a directory STORE.zarr)")
     mode = sp.add_mutually_exclusive_group()
-    mode.add_argument("--resume", action="store_true", help="continue from the store's checkpoint")
+    mode.add_argument("--resume", action="store_true",
+                      help="continue from the store's checkpoint; with --set run.t_end, "
+                      "run.t_star_end or run.steps a finished run continues to a later end")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing store")
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=run_command)

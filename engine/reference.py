@@ -172,7 +172,7 @@ class StokesArrayResult:
 
 def stokes_array_drag(base: Scene, cells_per_diameter: float, overrides: list[str] | None = None,
                       tolerance: float = 1e-5, max_steps: int = 20000) -> StokesArrayResult:
-    """K = F_x / (6 pi mu a U) of the fixed sphere of ``base`` (shared/scenes/stokes_array.toml),
+    """K = F_x / (6 pi mu a U) of the fixed sphere of ``base`` (scenes/stokes_array.toml),
     U the superficial velocity (the bulk velocity over the whole box), run until K changes by
     less than ``tolerance`` (relative) over 25 steps."""
     data = base.model_dump(exclude_none=True)

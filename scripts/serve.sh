@@ -4,9 +4,9 @@
 # `pipebed serve` (e.g. --port 8001 --workers 2).
 #
 # Before the server starts, `pipebed compile` fills the kernel cache (NUMBA_CACHE_DIR, default
-# .cache/numba of this checkout, shared by the CLI, the server and its workers): about 4 minutes
-# the first time on a 2-core machine, seconds afterwards, so that the first job starts stepping
-# at once.
+# .cache/numba of this checkout, shared by the CLI, the server and its workers): about 2 minutes
+# the first time on a 2-core machine, 4 s afterwards, so that the first job starts stepping at
+# once (docs/performance.md, First run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

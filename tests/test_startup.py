@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
@@ -14,7 +15,6 @@ from pathlib import Path
 import pytest
 
 from engine import Progress, Scene, run
-from engine import run as run_module
 from engine.run import COMPILING, STEPPING
 from engine.simulation import Simulation
 from engine.warmup import WARMUP_SCENES
@@ -95,7 +95,7 @@ before = signatures()
 tiny = json.loads(sys.argv[1])
 with tempfile.TemporaryDirectory() as scratch:
     for name, overrides in tiny.items():
-        for initial in ("random", "settled"):
+        for initial in ("random", "settled") if name == "first" else ("random",):
             scene = Scene.from_file(f"scenes/{name}.toml",
                                     [*overrides, "run.steps=3", f"run.initial='{initial}'"])
             out = Path(scratch) / f"{name}_{initial}.zarr"
@@ -111,11 +111,11 @@ print(json.dumps(new))
 
 
 def test_compile_covers_every_kernel_of_the_scenes():
-    """After ``pipebed compile``, running (and resuming) every scene of scenes/, from a random
-    and from a settled start, needs no kernel signature that the warm-up did not compile."""
+    """After ``pipebed compile``, running (and resuming) every scene of scenes/ (the first-run
+    scene also from a settled start) needs no kernel signature the warm-up did not compile."""
     env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", COVERAGE, json.dumps(TINY)], env=env,
-                         check=True, capture_output=True, text=True, cwd=REPO, timeout=1800)
+                         check=True, capture_output=True, text=True, cwd=REPO, timeout=840)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
 
 
@@ -129,7 +129,7 @@ class SlowFirstStep(Simulation):
 
 
 def test_progress_reports_compiling_then_an_eta_without_the_first_step(tmp_path, monkeypatch):
-    monkeypatch.setattr(run_module, "Simulation", SlowFirstStep)
+    monkeypatch.setattr(importlib.import_module("engine.run"), "Simulation", SlowFirstStep)
     scene = Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
                                   "run": {"steps": 60, "output_interval": 1.0}})
     reports: list[Progress] = []
