@@ -365,11 +365,18 @@ def _alive(pid: int) -> bool:
 
 
 def test_sigkilled_worker_resumes_to_the_same_result(server: ServerProcess, http: httpx.Client):
-    scene = tiny_scene(steps=400, name="resumed")
-    reference = submit(http, tiny_scene(steps=400, name="reference"))
+    # long enough that the job is still running when its pid is read, on a fast idle machine too
+    scene = tiny_scene(steps=4000, name="resumed")
+    reference = submit(http, tiny_scene(steps=4000, name="reference"))
     killed = submit(http, scene)
     store = server.store(killed)
-    wait_for(http, killed, lambda i: i["progress"] >= 30 and has_checkpoint(store))
+
+    def running_with_checkpoint(info: dict[str, Any]) -> bool:
+        assert info["status"] in ("accepted", "running"), "the job ended before the kill"
+        return (info["status"] == "running" and info["progress"] >= 30 and has_checkpoint(store)
+                and server.db(killed)["worker_pid"] is not None)
+
+    wait_for(http, killed, running_with_checkpoint)
     pid = server.db(killed)["worker_pid"]
     os.kill(pid, signal.SIGKILL)
     info = wait_for(http, killed, finished)

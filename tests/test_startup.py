@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -194,8 +195,16 @@ def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_pa
     from engine.cli import main
 
     seen: dict = {}
-    monkeypatch.setattr(app, "create_app", lambda settings: settings)
-    monkeypatch.setattr(app.uvicorn, "run", lambda settings, **kw: seen.update(kw, s=settings))
+
+    class FakeApp:
+        """What serve() reads of the app: its viewers (for the banner); uvicorn gets it."""
+
+        def __init__(self, settings) -> None:
+            self.settings = settings
+            self.state = SimpleNamespace(viewers=SimpleNamespace(available=False))
+
+    monkeypatch.setattr(app, "create_app", FakeApp)
+    monkeypatch.setattr(app.uvicorn, "run", lambda fake, **kw: seen.update(kw, s=fake.settings))
     for name, value in {"PORT": "8123", "DATA_DIR": str(tmp_path / "d"), "TOKEN": "secret",
                         "THREADS_PER_WORKER": "3", "WORKERS": "2"}.items():
         monkeypatch.setenv(f"PIPEBED_{name}", value)
