@@ -18,20 +18,12 @@ from pathlib import Path
 
 import pytest
 import xarray as xr
+from test_server import tiny_scene
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(900, func_only=True)
-SCENE = {
-    "name": "appending",
-    "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-    "domain": {"kind": "periodic", "size": [1.25e-3, 1.25e-3, 1.25e-3]},
-    "flow": {"bulk_velocity": 0.01},
-    "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-    "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-                  {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
-    "numerics": {"dx": 1.25e-4, "cfl": 0.5, "particle_substeps": 5},
-    "run": {"steps": 5000, "output_interval": 1e-9, "checkpoint_interval": 0.5},
-}
+SCENE = tiny_scene(steps=5000, name="appending")
+SCENE["run"].update(output_interval=1e-9, checkpoint_interval=0.5)  # a frame every step
 
 
 def start_writer(store: Path) -> subprocess.Popen[bytes]:
