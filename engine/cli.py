@@ -15,6 +15,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from . import __version__
 from .scene import Scene, format_errors
 
 
@@ -178,6 +179,7 @@ def view_command(args: argparse.Namespace) -> int:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pipebed", description=__doc__)
+    p.add_argument("--version", action="version", version=f"pipebed {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     def with_scene(sp: argparse.ArgumentParser) -> None:

@@ -215,3 +215,13 @@ def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_pa
     assert settings.token.get_secret_value() == "secret"
     assert main(["serve", "--port", "9000", "--data-dir", str(tmp_path / "e")]) == 0
     assert (seen["port"], seen["s"].data_dir) == (9000, tmp_path / "e")
+
+
+def test_version(capsys):
+    from engine import __version__
+    from engine.cli import main
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out.strip() == f"pipebed {__version__}"
