@@ -23,8 +23,7 @@ import time
 
 import numba
 import numpy as np
-
-from engine.contacts import (
+from pipebed.engine.contacts import (
     ContactState,
     _threads_for,
     advance,
@@ -33,7 +32,7 @@ from engine.contacts import (
     kernel_parameters,
     lubrication_reach,
 )
-from engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 D = 1e-3
 FRACTION = 0.735

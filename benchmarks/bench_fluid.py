@@ -17,11 +17,10 @@ import time
 
 import numpy as np
 from numba import get_num_threads
-
-from engine.grid import Grid
-from engine.pressure import PoissonSolver
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine.grid import Grid
+from pipebed.engine.pressure import PoissonSolver
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 
 def scene_for(ny: int, nx: int, pipe: bool) -> Scene:

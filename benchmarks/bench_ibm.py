@@ -23,12 +23,11 @@ from pathlib import Path
 
 import numba
 import numpy as np
-
-from engine import ibm, rk3
-from engine.placement import random_positions
-from engine.rigid import Geometry, Particles
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine import ibm, rk3
+from pipebed.engine.placement import random_positions
+from pipebed.engine.rigid import Geometry, Particles
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "case3.toml"
 

@@ -15,9 +15,8 @@ import time
 from pathlib import Path
 
 from numba import get_num_threads
-
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 

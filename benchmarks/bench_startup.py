@@ -39,8 +39,8 @@ SCENE = REPO / "scenes" / "first.toml"
 
 FIRST_STEP = """
 import json, sys, time
-from engine import Cancelled, Scene, run
-from engine.run import STEPPING
+from pipebed.engine import Cancelled, Scene, run
+from pipebed.engine.run import STEPPING
 first = []
 def progress(p):
     if p.phase == STEPPING and not first:
@@ -78,8 +78,8 @@ def first_step(cache: Path, scratch: Path, threads: int) -> tuple[float, float]:
 
 def compile_once(cache: Path, threads: int) -> tuple[float, float]:
     start, cpu = time.time(), child_cpu()
-    subprocess.run([sys.executable, "-m", "engine.cli", "compile"], env=env_for(cache, threads),
-                   cwd=REPO, check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "compile"],
+                   env=env_for(cache, threads), cwd=REPO, check=True, capture_output=True)
     return time.time() - start, child_cpu() - cpu
 
 
@@ -89,8 +89,9 @@ def server_job(cache: Path, scratch: Path, threads: int) -> tuple[float, list[st
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "engine.cli", "serve", "--port", str(port),
-                             "--data-dir", str(scratch / "data")], env=env_for(cache, threads),
+    proc = subprocess.Popen([sys.executable, "-m", "pipebed.engine.cli", "serve",
+                             "--port", str(port), "--data-dir", str(scratch / "data")],
+                            env=env_for(cache, threads),
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         for _ in range(600):
@@ -101,7 +102,7 @@ def server_job(cache: Path, scratch: Path, threads: int) -> tuple[float, list[st
                 time.sleep(0.1)
         else:
             raise SystemExit("the server did not start")
-        from engine import Scene
+        from pipebed.engine import Scene
 
         body = json.loads(Scene.from_file(SCENE).to_json())
         start = time.time()

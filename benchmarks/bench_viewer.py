@@ -38,9 +38,8 @@ import viser._messages
 import websockets.sync.client
 import zarr
 import zstandard
-
-from engine.store import FRAME_CHUNK
-from server.viewer import StoreReader, StoreViewer
+from pipebed.engine.store import FRAME_CHUNK
+from pipebed.server.viewer import StoreReader, StoreViewer
 
 D = 5.0e-3
 LENGTH = 4 * D

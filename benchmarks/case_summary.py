@@ -16,7 +16,7 @@ import argparse
 import json
 import time
 
-from engine import Scene, run
+from pipebed.engine import Scene, run
 
 DEFAULTS = ["numerics.cells_per_diameter=8", "numerics.particle_substeps=20",
             "run.t_star_end=5", "run.average_from_t_star=2"]

@@ -19,9 +19,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 import zarr
-
-from engine import Scene, run
-from engine.plots import plot_store
+from pipebed.engine import Scene, run
+from pipebed.engine.plots import plot_store
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"

@@ -13,9 +13,8 @@ import argparse
 import time
 from pathlib import Path
 
+from pipebed.server.viewer import start_viewer
 from playwright.sync_api import sync_playwright
-
-from server.viewer import start_viewer
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",

@@ -18,9 +18,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-
-from engine.scene import Scene, apply_overrides
-from engine.simulation import Simulation
+from pipebed.engine.scene import Scene, apply_overrides
+from pipebed.engine.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT.parent / "shared" / "scenes" / "stokes_array.toml"

@@ -48,12 +48,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import validate_bounce  # noqa: E402
 import validate_settling  # noqa: E402
-
-from engine import extremes  # noqa: E402
-from engine.reference import ZICK_HOMSY_K, poiseuille_pipe, stokes_array_drag  # noqa: E402
-from engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402
-from engine.simulation import Simulation  # noqa: E402
-from engine.stats import ParticleStatistics  # noqa: E402
+from pipebed.engine import extremes  # noqa: E402
+from pipebed.engine.reference import ZICK_HOMSY_K, poiseuille_pipe, stokes_array_drag  # noqa: E402
+from pipebed.engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402
+from pipebed.engine.simulation import Simulation  # noqa: E402
+from pipebed.engine.stats import ParticleStatistics  # noqa: E402
 
 SCENES = ROOT / "scenes"
 K_REF = ZICK_HOMSY_K[0.064]

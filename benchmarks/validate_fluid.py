@@ -17,14 +17,13 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-
-from engine.reference import (  # noqa: E402
+from pipebed.engine.reference import (  # noqa: E402
     fitted_order,
     plane_channel,
     poiseuille_pipe,
     taylor_green,
 )
-from engine.scene import Scene  # noqa: E402
+from pipebed.engine.scene import Scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

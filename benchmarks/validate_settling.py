@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 D, RHO_P = 15e-3, 1120.0
 BOX = (0.1, 0.1, 0.16)

@@ -44,10 +44,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-
-from engine.contacts import lubrication_factor  # noqa: E402
-from engine.reference import Squeeze, squeeze_approach  # noqa: E402
-from engine.rigid import ContactParams  # noqa: E402
+from pipebed.engine.contacts import lubrication_factor  # noqa: E402
+from pipebed.engine.reference import Squeeze, squeeze_approach  # noqa: E402
+from pipebed.engine.rigid import ContactParams  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DIAMETER = 1.0e-3

@@ -1,6 +1,6 @@
 """Python client of the pipebed job service.
 
-from client import Client
+from pipebed.client import Client
 c = Client("http://127.0.0.1:8000", token=None)
 job = c.submit("scenes/case1.toml", set={"numerics.cells_per_diameter": 8})
 job.wait()                      # tqdm progress bar
@@ -10,7 +10,7 @@ points = c.sweep(base, {"flow.bulk_velocity": [0.1, 0.2], "run.seed": [1, 2]})
 points.to_dataframe()           # one row per point: parameters, job, summary
 """
 
-from client.errors import (
+from pipebed.client.errors import (
     InvalidRequest,
     JobFailed,
     NotFound,
@@ -20,7 +20,7 @@ from client.errors import (
     ServerUnavailable,
     Unauthorized,
 )
-from client.jobs import Client, Job, Sweep, SweepPoint, sweep
+from pipebed.client.jobs import Client, Job, Sweep, SweepPoint, sweep
 
 __all__ = [
     "Client",

@@ -8,7 +8,8 @@ COPY pyproject.toml README.md ./
 COPY engine engine
 COPY server server
 COPY client client
-RUN pip install --no-cache-dir --prefix=/install .
+COPY pipebed pipebed
+RUN pip install --no-cache-dir --prefix=/install ".[server,viewer,plot,dask]"
 
 FROM python:3.11-slim-bookworm
 ENV PYTHONDONTWRITEBYTECODE=1 \

@@ -1,6 +1,6 @@
 """pipebed engine: particle-resolved pipe flows with beds of spheres of two sizes."""
 
-__version__ = "0.1.0"
+from pipebed import __version__  # noqa: E402 (one version, pipebed/__init__.py)
 
 # The kernel cache is chosen before any kernel is defined (engine/cache.py).
 from .cache import configure_cache  # noqa: E402

@@ -162,7 +162,7 @@ def plot_command(args: argparse.Namespace) -> int:
 
 
 def serve_command(args: argparse.Namespace) -> int:
-    from server.app import serve
+    from pipebed.server.app import serve
 
     data_dir = args.data_dir or os.environ.get("PIPEBED_DATA_DIR") or "data"
     serve(host=args.host, port=args.port, data_dir=data_dir, workers=args.workers,
@@ -171,7 +171,7 @@ def serve_command(args: argparse.Namespace) -> int:
 
 
 def view_command(args: argparse.Namespace) -> int:
-    from server.viewer import serve_store
+    from pipebed.server.viewer import serve_store
 
     serve_store(args.store, host=args.host, port=args.port, token=args.token)
     return 0

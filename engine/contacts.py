@@ -56,8 +56,7 @@ from contextlib import contextmanager
 import numba
 import numpy as np
 from numba import njit, prange
-
-from engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 _SEVEN_HALVES = 3.5  # 1 + 1/K^2 with K^2 = 2/5 (solid sphere), eq. (24)
 # Below this many particles per thread a parallel region costs more than it saves (each sub-step

@@ -38,9 +38,8 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
-
-from engine.grid import Grid
-from engine.markers import (
+from pipebed.engine.grid import Grid
+from pipebed.engine.markers import (
     DEFAULT_RETRACTION,
     marker_count,
     marker_volume,
@@ -859,7 +858,7 @@ class ParticleModel:
         without, (34)-(36) with the fluid increments only (one trapezoidal step)."""
         p = self.particles
         if self.contacts is not None:
-            from engine.contacts import advance
+            from pipebed.engine.contacts import advance
 
             c = self.contacts
             advance(p, c.state, c.geometry, c.params, dv, dw, zeta_dt, c.n_sub)

@@ -12,9 +12,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
-
-from engine.contacts import ContactState, advance, max_overlaps
-from engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.contacts import ContactState, advance, max_overlaps
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 
 @njit(cache=True)

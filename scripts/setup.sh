@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set-up shared by scripts/serve.sh and scripts/test.sh: a virtual environment with pipebed
-# installed (editable), the test extras when asked, and Debian's chromium for the browser tests.
+# installed (editable) with the server, viewer, plot and Dask extras (`.[all]`), the test extras
+# when asked, and Debian's chromium for the browser tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -19,5 +20,5 @@ if [ "${1:-}" = "test" ]; then
     fi
   fi
 else
-  .venv/bin/python -m pip install --quiet -e .
+  .venv/bin/python -m pip install --quiet -e ".[all]"
 fi

@@ -11,14 +11,13 @@ from typing import Any
 import uvicorn
 from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
+from pipebed.server.config import Settings
+from pipebed.server.deps import require_token
+from pipebed.server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
+from pipebed.server.jobs import DataDirLock, JobStore
+from pipebed.server.routes import health, jobs, processes, root, view
+from pipebed.server.views import Viewers
 from starlette.middleware.trustedhost import TrustedHostMiddleware
-
-from server.config import Settings
-from server.deps import require_token
-from server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
-from server.jobs import DataDirLock, JobStore
-from server.routes import health, jobs, processes, root, view
-from server.views import Viewers
 
 log = logging.getLogger("pipebed.server")
 

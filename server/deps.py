@@ -7,9 +7,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-
-from server.config import Settings
-from server.jobs import JobRecord, JobStore
+from pipebed.server.config import Settings
+from pipebed.server.jobs import JobRecord, JobStore
 
 
 async def get_settings(request: Request) -> Settings:

@@ -18,7 +18,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
-from server.jobs import (
+from pipebed.server.jobs import (
     DiskReserve,
     JobFiles,
     JobRecord,
@@ -27,7 +27,7 @@ from server.jobs import (
     disk_full,
     exclusive,
 )
-from server.worker import WorkerTask, run_job
+from pipebed.server.worker import WorkerTask, run_job
 
 log = logging.getLogger("pipebed.server")
 

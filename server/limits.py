@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from engine.scene import (
+from pipebed.engine.scene import (
     BYTES_PER_CELL,
     BYTES_PER_MARKER,
     NS_PER_CELL_STEP,
@@ -21,8 +21,8 @@ from engine.scene import (
     Derived,
     Scene,
 )
-from server.config import Settings
-from server.jobs import DiskReserve
+from pipebed.server.config import Settings
+from pipebed.server.jobs import DiskReserve
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ class Viewers:
     link."""
 
     def __init__(self, limit: int = 4, idle_s: float = 600.0) -> None:
-        self.available = importlib.util.find_spec("server.viewer") is not None
+        self.available = importlib.util.find_spec("pipebed.server.viewer") is not None
         self.limit, self.idle_s = limit, idle_s
         self._open: OrderedDict[str, OpenView] = OrderedDict()
         self._lock = threading.Lock()
@@ -50,7 +50,7 @@ class Viewers:
         with self._lock:
             view = self._open.get(job_id)
             if view is None:
-                viewer = importlib.import_module("server.viewer").StoreViewer(
+                viewer = importlib.import_module("pipebed.server.viewer").StoreViewer(
                     str(store), host="127.0.0.1", port=0
                 )
                 view = OpenView(viewer, viewer.port)

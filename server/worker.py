@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.jobs import DiskReserve, JobFiles, JobStatus, JobStore, disk_full, exclusive
+from pipebed.server.jobs import DiskReserve, JobFiles, JobStatus, JobStore, disk_full, exclusive
 
 log = logging.getLogger("pipebed.worker")
 
@@ -116,8 +116,7 @@ def _import_engine(task: WorkerTask) -> Any:
         os.environ["NUMBA_NUM_THREADS"] = str(task.threads)
     import numba
 
-    import engine
-
+    from pipebed import engine
     numba.set_num_threads(max(1, min(task.threads, numba.config.NUMBA_NUM_THREADS)))
     return engine
 

@@ -10,10 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from test_server import TOKEN, ServerProcess, free_port, numba_cache, tiny_scene
-
-import engine
-from client import (
+from pipebed.client import (
     Client,
     InvalidRequest,
     Job,
@@ -25,8 +22,11 @@ from client import (
     Unauthorized,
     sweep,
 )
-from client.jobs import _with
-from engine.scene import set_values
+from pipebed.client.jobs import _with
+from pipebed.engine.scene import set_values
+from test_server import TOKEN, ServerProcess, free_port, numba_cache, tiny_scene
+
+from pipebed import engine
 
 pytestmark = [
     pytest.mark.timeout(600, func_only=True),
@@ -144,9 +144,8 @@ def test_misspelt_scene_keys_get_suggestions(client: Client):
 
 def test_scene_model_suggests_keys():
     """The suggestion is in the scene model's own errors (CLI, server and client share it)."""
+    from pipebed.engine.scene import format_errors
     from pydantic import ValidationError
-
-    from engine.scene import format_errors
 
     data = tiny_scene()
     data["nmae"] = "x"

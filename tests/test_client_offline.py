@@ -6,9 +6,8 @@ import json
 
 import httpx
 import pytest
-
-from client import Client
-from client.errors import PipebedError
+from pipebed.client import Client
+from pipebed.client.errors import PipebedError
 
 
 def client_with(handler) -> Client:

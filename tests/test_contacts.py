@@ -7,11 +7,10 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-
-from engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
-from engine.placement import random_positions
-from engine.reference import squeeze_approach
-from engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
+from pipebed.engine.placement import random_positions
+from pipebed.engine.reference import squeeze_approach
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 ALPHA = np.array([32.0, 25.0, 45.0]) / 60.0
 BETA = np.array([0.0, -17.0, -25.0]) / 60.0

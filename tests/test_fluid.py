@@ -6,16 +6,15 @@ import math
 
 import numpy as np
 import pytest
-
-from engine.reference import (
+from pipebed.engine.reference import (
     fitted_order,
     pipe_profile_error,
     plane_channel,
     poiseuille_pipe,
     taylor_green,
 )
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 
 def test_taylor_green_spatial_order_and_divergence():
@@ -79,9 +78,9 @@ def test_line_solver_matches_the_transforms_and_projects_to_round_off(walls):
     """The y-z transforms (DCT-II on walled, FFT on periodic axes) with tridiagonal lines along
     x (cyclic when x is periodic) give the all-axes transform solver's phi to round-off, and
     the projected field is divergence-free."""
-    from engine.boundary import fill_velocity_ghosts
-    from engine.grid import Grid
-    from engine.pressure import PoissonSolver, divergence
+    from pipebed.engine.boundary import fill_velocity_ghosts
+    from pipebed.engine.grid import Grid
+    from pipebed.engine.pressure import PoissonSolver, divergence
 
     grid = Grid((40, 24, 20), 0.1, walls)
     rng = np.random.default_rng(5)

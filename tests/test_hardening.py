@@ -15,13 +15,12 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pipebed.engine import Scene
+from pipebed.engine.scene import MAX_SCENE_ERRORS
+from pipebed.server.app import create_app
+from pipebed.server.config import Settings
+from pipebed.server.jobs import DataDirLock
 from pydantic import ValidationError
-
-from engine import Scene
-from engine.scene import MAX_SCENE_ERRORS
-from server.app import create_app
-from server.config import Settings
-from server.jobs import DataDirLock
 
 HOST = "http://127.0.0.1"
 
@@ -131,7 +130,7 @@ def test_cell_list_finds_the_same_overlaps_as_all_pairs():
     ("flow.bulk_velocity", math.nan),
 ])
 def test_nan_and_infinity_are_refused_everywhere(path: str, value: Any):
-    from engine.scene import set_values
+    from pipebed.engine.scene import set_values
 
     scene = set_values({**small_scene(), "flow": {"bulk_velocity": 0.01}}, {path: value})
     with pytest.raises(ValidationError) as info:
@@ -312,8 +311,7 @@ def test_names_are_bounded():
 def test_client_errors_never_crash_on_odd_bodies(status: int, body: bytes, headers: dict):
     """Whatever an error answer holds, the client raises its own error with a bounded text."""
     import httpx
-
-    from client.errors import PipebedError, raise_for
+    from pipebed.client.errors import PipebedError, raise_for
 
     request = httpx.Request("GET", "http://127.0.0.1:1/jobs")
     response = httpx.Response(status, content=body, headers=headers, request=request)

@@ -8,17 +8,16 @@ import math
 
 import numpy as np
 import pytest
-
-from engine import ibm
-from engine.boundary import fill_velocity_ghosts
-from engine.grid import Grid
-from engine.markers import (
+from pipebed.engine import ibm
+from pipebed.engine.boundary import fill_velocity_ghosts
+from pipebed.engine.grid import Grid
+from pipebed.engine.markers import (
     marker_count,
     marker_volume,
     retracted_radius,
     saff_kuijlaars,
 )
-from engine.rigid import Particles
+from pipebed.engine.rigid import Particles
 
 DX = 0.1
 
@@ -361,7 +360,7 @@ def test_reaction_equals_fluid_momentum_near_pipe_wall() -> None:
     """A sphere pushed into the wall of a pipe (periodic box): the reaction counts only the
     kernel weight on the fluid points, not on those inside the wall (erased by the wall forcing
     of the next stage)."""
-    from engine.walls import PipeWall
+    from pipebed.engine.walls import PipeWall
 
     grid = Grid((16, 24, 24), DX)
     wall = PipeWall(grid, 2.2)
@@ -387,7 +386,7 @@ def test_kept_shares_match_spreading_on_pipe_fluid_points() -> None:
     wall): for each component, sum_l F_lc dV_l kept_lc and the first moments equal the force
     and its moment that ``spread`` puts on the fluid points (the cheap pre-check that skips the
     mask far from the wall misses no stencil)."""
-    from engine.walls import PipeWall
+    from pipebed.engine.walls import PipeWall
 
     grid = Grid((8, 20, 20), DX)
     wall = PipeWall(grid, 1.7)
@@ -424,8 +423,8 @@ def _added_mass(cells: int) -> float:
     released from rest at the centre of a closed cube of side 4 d, in a nearly inviscid liquid
     (the Basset force is below 1 % over the six steps): from the acceleration a over steps
     4-6, (rho_p + C rho_f) V a = (rho_p - rho_f) V g."""
-    from engine.scene import Scene
-    from engine.simulation import Simulation
+    from pipebed.engine.scene import Scene
+    from pipebed.engine.simulation import Simulation
 
     ratio, d, side, dt = 1120.0 / 960.0, 1e-3, 4e-3, 2e-4
     sim = Simulation(Scene.model_validate({

@@ -14,11 +14,10 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from engine.boundary import PRESSURE, fill_ghosts
-from engine.pressure import divergence
-from engine.scene import Scene
-from engine.simulation import Simulation
+from pipebed.engine.boundary import PRESSURE, fill_ghosts
+from pipebed.engine.pressure import divergence
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
 
 U_B = 0.1
 SPHERE = {"name": "sphere", "diameter": 1e-3, "density": 2500.0}

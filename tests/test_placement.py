@@ -7,10 +7,9 @@ import time
 
 import numpy as np
 import pytest
-
-from engine.contacts import ContactState, max_overlaps
-from engine.placement import random_positions, settle
-from engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.contacts import ContactState, max_overlaps
+from pipebed.engine.placement import random_positions, settle
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 D, L, P = 5e-3, 20e-3, 6e-3  # the paper's pipe (method.md section 8)
 D_LARGE, D_SMALL = 1e-3, 0.5e-3

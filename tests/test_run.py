@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 import xarray as xr
 import zarr
-
-from engine import Cancelled, Scene, run
-from engine.stats import ParticleStatistics, bed_height
-from engine.store import ResultStore
+from pipebed.engine import Cancelled, Scene, run
+from pipebed.engine.stats import ParticleStatistics, bed_height
+from pipebed.engine.store import ResultStore
 
 COARSE = ["run.steps=150", "run.output_interval=2e-3", "run.average_from_t_star=0.0"]
 CELLS = {"case1": 6, "case2": 6, "case3": 8}
@@ -173,7 +172,7 @@ def test_a_finished_run_continues_to_a_later_end_bit_for_bit(scenes_dir, tmp_pat
     scene_file = tmp_path / "scene.json"
     scene_file.write_text(continuation_case(scenes_dir, 0.06).to_json())
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
-    subprocess.run([sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet",
+    subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "run", str(scene_file), "--quiet",
                     "--out", str(tmp_path / "split.zarr"), "--resume",
                     "--set", "run.t_star_end=0.12"], check=True, env=env, capture_output=True)
     whole, split = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "split.zarr")
@@ -202,8 +201,8 @@ def test_a_run_that_ended_inside_a_step_continues_to_the_same_end(scenes_dir, tm
 
 SIGNAL_HOOK = """
 import os, signal, sys, time
-import engine.simulation, engine.store
-from engine.cli import main
+import pipebed.engine.simulation, pipebed.engine.store
+from pipebed.engine.cli import main
 
 kind, at = os.environ["PIPEBED_TEST_SIGNAL"].split(":")
 at = int(at)
@@ -242,7 +241,7 @@ def cli_runs(scenes_dir, tmp_path_factory):
     scene_file = base / "scene.json"
     scene_file.write_text(small_case(scenes_dir, steps=60).to_json())
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
-    cmd = [sys.executable, "-m", "engine.cli", "run", str(scene_file), "--quiet"]
+    cmd = [sys.executable, "-m", "pipebed.engine.cli", "run", str(scene_file), "--quiet"]
     subprocess.run(cmd + ["--out", str(base / "whole.zarr")], check=True, env=env,
                    capture_output=True)
     return base, cmd, env
@@ -297,7 +296,7 @@ def test_killed_run_resumes_to_the_same_result(cli_runs):
 
 
 def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
-    from engine import Simulation, SimulationError
+    from pipebed.engine import Simulation, SimulationError
 
     scene = Scene.from_file(scenes_dir / "poiseuille.toml", ["run.steps=5", "domain.length=5e-4"])
     sim = Simulation(scene)

@@ -11,10 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
-
-from server.executors import Executor, Scheduler
-from server.jobs import JobFiles, JobStatus, JobStore
-from server.worker import WorkerTask
+from pipebed.server.executors import Executor, Scheduler
+from pipebed.server.jobs import JobFiles, JobStatus, JobStore
+from pipebed.server.worker import WorkerTask
 
 
 class FakeExecutor(Executor):

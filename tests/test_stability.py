@@ -8,11 +8,10 @@ tests/test_particles_flow.py."""
 from __future__ import annotations
 
 import pytest
+from pipebed.engine.extremes import CASES, run_soundly
+from pipebed.engine.fluid import max_speed
+from pipebed.engine.scene import format_errors
 from pydantic import ValidationError
-
-from engine.extremes import CASES, run_soundly
-from engine.fluid import max_speed
-from engine.scene import format_errors
 
 CELLS, STEPS = 6, 40
 REFUSED = {

@@ -14,21 +14,19 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-
-from engine import Progress, Scene, run
-from engine.run import COMPILING, STEPPING
-from engine.simulation import Simulation
-from engine.warmup import WARMUP_SCENES
-from server.jobs import JobStore
-from server.worker import Monitor, WorkerTask
+from pipebed.engine import Progress, Scene, run
+from pipebed.engine.run import COMPILING, STEPPING
+from pipebed.engine.simulation import Simulation
+from pipebed.engine.warmup import WARMUP_SCENES
+from pipebed.server.jobs import JobStore
+from pipebed.server.worker import Monitor, WorkerTask
 
 REPO = Path(__file__).resolve().parents[1]
 
 SPAWNED = """
 import json, multiprocessing, os, sys
 import numba
-import engine
-
+from pipebed import engine
 def child(queue):
     queue.put(os.environ.get("NUMBA_CACHE_DIR"))
 
@@ -78,9 +76,9 @@ import json, sys, tempfile
 from pathlib import Path
 import numba
 from numba.core.dispatcher import Dispatcher
-import engine
-from engine import Cancelled, Scene, run
-from engine.warmup import compile_kernels
+from pipebed import engine
+from pipebed.engine import Cancelled, Scene, run
+from pipebed.engine.warmup import compile_kernels
 
 def signatures():
     out = {}
@@ -130,7 +128,7 @@ class SlowFirstStep(Simulation):
 
 
 def test_progress_reports_compiling_then_an_eta_without_the_first_step(tmp_path, monkeypatch):
-    monkeypatch.setattr(importlib.import_module("engine.run"), "Simulation", SlowFirstStep)
+    monkeypatch.setattr(importlib.import_module("pipebed.engine.run"), "Simulation", SlowFirstStep)
     scene = Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
                                   "run": {"steps": 60, "output_interval": 1.0}})
     reports: list[Progress] = []
@@ -181,7 +179,7 @@ def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
     scene.write_text(Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
                                            "run": {"steps": 30, "output_interval": 1.0}})
                      .to_json())
-    out = subprocess.run([sys.executable, "-m", "engine.cli", "run", str(scene), "--out",
+    out = subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "run", str(scene), "--out",
                           str(tmp_path / "tiny.zarr")], check=True, capture_output=True,
                          text=True, cwd=REPO)
     bar = out.stderr.replace("\r", "\n")
@@ -191,8 +189,8 @@ def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
 
 def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_path):
     """The README's table: PIPEBED_* variables set what `pipebed serve` is not told."""
-    import server.app as app
-    from engine.cli import main
+    import pipebed.server.app as app
+    from pipebed.engine.cli import main
 
     seen: dict = {}
 
@@ -218,8 +216,8 @@ def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_pa
 
 
 def test_version(capsys):
-    from engine import __version__
-    from engine.cli import main
+    from pipebed.engine import __version__
+    from pipebed.engine.cli import main
 
     with pytest.raises(SystemExit) as done:
         main(["--version"])

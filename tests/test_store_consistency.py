@@ -27,7 +27,7 @@ SCENE["run"].update(output_interval=1e-9, checkpoint_interval=0.5)  # a frame ev
 
 
 def start_writer(store: Path) -> subprocess.Popen[bytes]:
-    code = ("import engine\n"
+    code = ("from pipebed import engine\n"
             f"engine.run(engine.Scene.model_validate({SCENE!r}), {str(store)!r})\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(REPO / ".cache" / "numba"),
            "NUMBA_NUM_THREADS": "1"}

@@ -24,10 +24,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from engine import Scene
-from engine.store import ResultStore
-from server.viewer import (
+from pipebed.engine import Scene
+from pipebed.engine.store import ResultStore
+from pipebed.server.viewer import (
     CAMERA_FOV,
     PALETTE,
     VIEW_ASPECT,
@@ -40,7 +39,7 @@ from server.viewer import (
     species_from_attrs,
     start_viewer,
 )
-from server.views import Viewers
+from pipebed.server.views import Viewers
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -671,7 +670,7 @@ def test_real_run_in_browser(browser: Any, tmp_path: Path) -> None:
     """A real tiny run of paper case 3 (coarse grid, a few steps) is drawn in both colours."""
     import tomllib
 
-    from engine import run
+    from pipebed.engine import run
 
     scenes = ROOT / "scenes"
     data = tomllib.loads((scenes / "case3.toml").read_text())

@@ -1,9 +1,8 @@
 """``GET /health``: liveness for load balancers and the container's HEALTHCHECK (no token)."""
 
 from fastapi import APIRouter, Request
-
-from server.deps import SettingsDep
-from server.models import Health
+from pipebed.server.deps import SettingsDep
+from pipebed.server.models import Health
 
 router = APIRouter(tags=["health"])
 

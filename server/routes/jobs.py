@@ -16,15 +16,14 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pipebed.engine import Scene
+from pipebed.engine.scene import Derived, parse_text
+from pipebed.server import limits
+from pipebed.server.config import Settings
+from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
+from pipebed.server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
+from pipebed.server.models import JobList, JobPublic, Link
 from pydantic import ValidationError
-
-from engine import Scene
-from engine.scene import Derived, parse_text
-from server import limits
-from server.config import Settings
-from server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
-from server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
-from server.models import JobList, JobPublic, Link
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
 

@@ -13,12 +13,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
-
-from engine import Scene
-from engine.scene import parse_text
-from server.deps import SettingsDep, StoreDep, base_url, require_token
-from server.models import PROCESS_ID, JobPublic
-from server.routes.jobs import Submitted, _public, _rejected, admit, validated_scene
+from pipebed.engine import Scene
+from pipebed.engine.scene import parse_text
+from pipebed.server.deps import SettingsDep, StoreDep, base_url, require_token
+from pipebed.server.models import PROCESS_ID, JobPublic
+from pipebed.server.routes.jobs import Submitted, _public, _rejected, admit, validated_scene
 
 CONFORMANCE = [
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core",

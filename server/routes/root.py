@@ -8,9 +8,8 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, JSONResponse
-
-from server.config import Settings
-from server.deps import base_url
+from pipebed.server.config import Settings
+from pipebed.server.deps import base_url
 
 router = APIRouter(tags=["health"])
 

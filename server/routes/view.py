@@ -18,11 +18,10 @@ from typing import TYPE_CHECKING, Annotated
 import httpx
 from fastapi import APIRouter, FastAPI, HTTPException, Query, Request, Response, WebSocket, status
 from fastapi.responses import RedirectResponse
-
-from server.config import Settings
-from server.deps import StoreDep, get_job
-from server.jobs import JobFiles, JobRecord, JobStatus
-from server.views import Viewers
+from pipebed.server.config import Settings
+from pipebed.server.deps import StoreDep, get_job
+from pipebed.server.jobs import JobFiles, JobRecord, JobStatus
+from pipebed.server.views import Viewers
 
 if TYPE_CHECKING:
     from websockets.asyncio.client import ClientConnection

@@ -1,0 +1,62 @@
+"""Constant flow rate by a uniform streamwise pressure gradient (method.md section 3).
+
+After each stage the uniform body force G_x is corrected so that the flow rate through the
+fluid cross-section equals the target Q = U_b A (A = pi R^2 for the pipe, the box cross-section
+otherwise):
+
+    Q = sum_{j,k in fluid} u dy dz  (mean over x),     u += (Q_target - Q) / A_d,
+    G_x <- G_x + (Q_target - Q) / (A_d zeta_k dt),
+
+with A_d the discrete fluid area. A correction uniform on each grid line along x is
+divergence-free, so the projection is not undone; the ghost layers of u are refilled after it.
+-dp/dx = rho_f G_x is the friction loss.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .boundary import fill_ghosts
+
+
+@njit(parallel=True, cache=True)
+def flow_rate(u: np.ndarray, fj: np.ndarray, fk: np.ndarray, dx: float) -> float:
+    """Q = mean over i of sum_{(j,k) fluid} u[i, j, k] dx^2."""
+    nx = u.shape[0] - 2
+    total = 0.0
+    for i in prange(1, nx + 1):
+        s = 0.0
+        for m in range(fj.size):
+            s += u[i, fj[m], fk[m]]
+        total += s
+    return total * dx * dx / nx
+
+
+@njit(parallel=True, cache=True)
+def add_uniform(u: np.ndarray, fj: np.ndarray, fk: np.ndarray, delta: float) -> None:
+    nx = u.shape[0] - 2
+    for i in prange(1, nx + 1):
+        for m in range(fj.size):
+            u[i, fj[m], fk[m]] += delta
+
+
+class FlowRateControl:
+    """Holds the flow rate at ``bulk_velocity * area`` and records the pressure gradient."""
+
+    def __init__(self, fluid_j: np.ndarray, fluid_k: np.ndarray, dx: float, area: float,
+                 bulk_velocity: float, walled: np.ndarray) -> None:
+        self.fj, self.fk, self.dx = fluid_j, fluid_k, dx
+        self.walled = walled
+        self.discrete_area = fluid_j.size * dx * dx
+        self.target = bulk_velocity * area
+        self.gx = 0.0
+
+    def correct(self, u: np.ndarray, zeta_dt: float) -> None:
+        delta = (self.target - flow_rate(u, self.fj, self.fk, self.dx)) / self.discrete_area
+        add_uniform(u, self.fj, self.fk, delta)
+        fill_ghosts(u, 0, self.walled)
+        self.gx += delta / zeta_dt
+
+    def flow_rate(self, u: np.ndarray) -> float:
+        return flow_rate(u, self.fj, self.fk, self.dx)

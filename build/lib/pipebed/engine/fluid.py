@@ -1,0 +1,121 @@
+"""Advection-diffusion and the RK3 predictor, eqs (5)-(6) of method.md.
+
+rhs = -div(u u) + nu lap u                                                        (6)
+u*  = u^{k-1} + dt (alpha_k rhs^{k-1} + beta_k rhs^{k-2} - zeta_k grad p^{k-1}) + zeta_k dt G_x (5)
+
+Second-order central differences in divergence form on the staggered grid (as CaNS ``momxad``),
+p kinematic (p / rho_f), G_x the uniform body force of the flow-rate control (x only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(parallel=True, cache=True)
+def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
+              us: np.ndarray, vs: np.ndarray, ws: np.ndarray,
+              ru: np.ndarray, rv: np.ndarray, rw: np.ndarray,
+              nu: float, dx: float, dt: float, alpha: float, beta: float, zeta: float,
+              gx: float) -> None:
+    """Write u* of (5) into (us, vs, ws) and replace the stored rhs^{k-2} (ru, rv, rw) by rhs^{k-1}.
+
+    Reads u, v, w, p with filled ghosts; writes the interior 1..n of every output.
+    """
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    idx = 1.0 / dx
+    idx2 = nu / (dx * dx)
+    for i in prange(1, nx + 1):
+        for j in range(1, ny + 1):
+            for k in range(1, nz + 1):
+                uc = u[i, j, k]
+                vc = v[i, j, k]
+                wc = w[i, j, k]
+                # x-momentum at the u face (i, j, k)
+                ue = 0.5 * (uc + u[i + 1, j, k])
+                uw = 0.5 * (u[i - 1, j, k] + uc)
+                un = 0.5 * (uc + u[i, j + 1, k])
+                usn = 0.5 * (u[i, j - 1, k] + uc)
+                ut = 0.5 * (uc + u[i, j, k + 1])
+                ub = 0.5 * (u[i, j, k - 1] + uc)
+                vn = 0.5 * (vc + v[i + 1, j, k])
+                vsn = 0.5 * (v[i, j - 1, k] + v[i + 1, j - 1, k])
+                wt = 0.5 * (wc + w[i + 1, j, k])
+                wb = 0.5 * (w[i, j, k - 1] + w[i + 1, j, k - 1])
+                adv = (ue * ue - uw * uw + vn * un - vsn * usn + wt * ut - wb * ub) * idx
+                lap = (u[i + 1, j, k] + u[i - 1, j, k] + u[i, j + 1, k] + u[i, j - 1, k]
+                       + u[i, j, k + 1] + u[i, j, k - 1] - 6.0 * uc) * idx2
+                r = lap - adv
+                us[i, j, k] = uc + dt * (alpha * r + beta * ru[i, j, k]
+                                         - zeta * (p[i + 1, j, k] - p[i, j, k]) * idx + zeta * gx)
+                ru[i, j, k] = r
+                # y-momentum at the v face (i, j, k)
+                ve = 0.5 * (vc + v[i + 1, j, k])
+                vw = 0.5 * (v[i - 1, j, k] + vc)
+                vnn = 0.5 * (vc + v[i, j + 1, k])
+                vss = 0.5 * (v[i, j - 1, k] + vc)
+                vt = 0.5 * (vc + v[i, j, k + 1])
+                vb = 0.5 * (v[i, j, k - 1] + vc)
+                ue2 = 0.5 * (uc + u[i, j + 1, k])
+                uw2 = 0.5 * (u[i - 1, j, k] + u[i - 1, j + 1, k])
+                wt2 = 0.5 * (wc + w[i, j + 1, k])
+                wb2 = 0.5 * (w[i, j, k - 1] + w[i, j + 1, k - 1])
+                adv = (ue2 * ve - uw2 * vw + vnn * vnn - vss * vss + wt2 * vt - wb2 * vb) * idx
+                lap = (v[i + 1, j, k] + v[i - 1, j, k] + v[i, j + 1, k] + v[i, j - 1, k]
+                       + v[i, j, k + 1] + v[i, j, k - 1] - 6.0 * vc) * idx2
+                r = lap - adv
+                vs[i, j, k] = vc + dt * (alpha * r + beta * rv[i, j, k]
+                                         - zeta * (p[i, j + 1, k] - p[i, j, k]) * idx)
+                rv[i, j, k] = r
+                # z-momentum at the w face (i, j, k)
+                we = 0.5 * (wc + w[i + 1, j, k])
+                ww = 0.5 * (w[i - 1, j, k] + wc)
+                wn = 0.5 * (wc + w[i, j + 1, k])
+                wsn = 0.5 * (w[i, j - 1, k] + wc)
+                wtt = 0.5 * (wc + w[i, j, k + 1])
+                wbb = 0.5 * (w[i, j, k - 1] + wc)
+                ue3 = 0.5 * (uc + u[i, j, k + 1])
+                uw3 = 0.5 * (u[i - 1, j, k] + u[i - 1, j, k + 1])
+                vn3 = 0.5 * (vc + v[i, j, k + 1])
+                vs3 = 0.5 * (v[i, j - 1, k] + v[i, j - 1, k + 1])
+                adv = (ue3 * we - uw3 * ww + vn3 * wn - vs3 * wsn + wtt * wtt - wbb * wbb) * idx
+                lap = (w[i + 1, j, k] + w[i - 1, j, k] + w[i, j + 1, k] + w[i, j - 1, k]
+                       + w[i, j, k + 1] + w[i, j, k - 1] - 6.0 * wc) * idx2
+                r = lap - adv
+                ws[i, j, k] = wc + dt * (alpha * r + beta * rw[i, j, k]
+                                         - zeta * (p[i, j, k + 1] - p[i, j, k]) * idx)
+                rw[i, j, k] = r
+
+
+@njit(parallel=True, cache=True)
+def kinetic_energy(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> float:
+    """Mean of (u^2 + v^2 + w^2) / 2 over the cells, each face value averaged to the centre."""
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    total = 0.0
+    for i in prange(1, nx + 1):
+        for j in range(1, ny + 1):
+            for k in range(1, nz + 1):
+                uc = 0.5 * (u[i, j, k] + u[i - 1, j, k])
+                vc = 0.5 * (v[i, j, k] + v[i, j - 1, k])
+                wc = 0.5 * (w[i, j, k] + w[i, j, k - 1])
+                total += 0.5 * (uc * uc + vc * vc + wc * wc)
+    return total / (nx * ny * nz)
+
+
+@njit(parallel=True, cache=True)
+def max_speed(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> float:
+    """max(|u|/dx + |v|/dx + |w|/dx) * dx over the interior, NaN if any value is not finite."""
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    worst = np.zeros(nx)
+    for i in prange(1, nx + 1):
+        m = 0.0
+        for j in range(1, ny + 1):
+            for k in range(1, nz + 1):
+                s = abs(u[i, j, k]) + abs(v[i, j, k]) + abs(w[i, j, k])
+                if not s <= 1e300:
+                    m = np.nan
+                elif s > m:
+                    m = s
+        worst[i - 1] = m
+    return worst.max() if not np.isnan(worst).any() else np.nan

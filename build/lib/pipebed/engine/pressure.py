@@ -1,0 +1,247 @@
+"""Pressure Poisson equation and projection, eqs (9)-(11) of method.md.
+
+lap phi = div u*** / (zeta_k dt)                                                   (9)
+u^k = u*** - zeta_k dt grad phi                                                    (10)
+p^k = p^{k-1} + phi                                                                (11)
+
+(kinematic pressure: rho_f is folded into p). The 7-point Laplacian is diagonalised exactly by a
+discrete Fourier transform along periodic axes and a DCT-II along walled axes (homogeneous
+Neumann), with eigenvalues (2 cos theta - 2) / dx^2, theta = 2 pi m / n or pi m / n (the modified
+wavenumbers), so the divergence after (10) is at round-off.
+
+By default only y and z are transformed; along x each pair of wavenumbers (m_y, m_z) leaves the
+tridiagonal system (the CaNS way)
+
+    phi_{i-1} - (2 + mu) phi_i + phi_{i+1} = dx^2 rhs_i,   mu = -dx^2 (lambda_y + lambda_z) >= 0,
+
+cyclic when x is periodic (Sherman-Morrison), with phi_0 = phi_1 and phi_{n+1} = phi_n when x is
+walled, solved directly (Thomas) with the elimination factors computed once. The pair (0, 0),
+singular, is solved by a transform along x with its mean set to zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft as sfft
+from numba import get_num_threads, njit, prange
+
+from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .grid import Grid
+
+
+@njit(parallel=True, cache=True)
+def divergence(u: np.ndarray, v: np.ndarray, w: np.ndarray, dx: float, scale: float,
+               out: np.ndarray) -> None:
+    """out[c] = scale * ((u_i - u_{i-1}) + (v_j - v_{j-1}) + (w_k - w_{k-1})) / dx at cell c."""
+    nx, ny, nz = out.shape
+    f = scale / dx
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                out[i, j, k] = f * (u[i + 1, j + 1, k + 1] - u[i, j + 1, k + 1]
+                                    + v[i + 1, j + 1, k + 1] - v[i + 1, j, k + 1]
+                                    + w[i + 1, j + 1, k + 1] - w[i + 1, j + 1, k])
+
+
+@njit(parallel=True, cache=True)
+def correct(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray, phi: np.ndarray,
+            dx: float, zeta_dt: float) -> None:
+    """(10) and (11) on the interior; phi is padded with filled ghosts."""
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    f = zeta_dt / dx
+    for i in prange(1, nx + 1):
+        for j in range(1, ny + 1):
+            for k in range(1, nz + 1):
+                c = phi[i, j, k]
+                u[i, j, k] -= f * (phi[i + 1, j, k] - c)
+                v[i, j, k] -= f * (phi[i, j + 1, k] - c)
+                w[i, j, k] -= f * (phi[i, j, k + 1] - c)
+                p[i, j, k] += c
+
+
+@njit(parallel=True, cache=True)
+def _divide(hat: np.ndarray, eig: np.ndarray) -> None:
+    for i in prange(hat.shape[0]):
+        for j in range(hat.shape[1]):
+            for k in range(hat.shape[2]):
+                e = eig[i, j, k]
+                hat[i, j, k] = hat[i, j, k] / e if e != 0.0 else 0.0
+
+
+@njit(parallel=True, cache=True)
+def _to_padded(src: np.ndarray, dst: np.ndarray) -> None:
+    for i in prange(src.shape[0]):
+        for j in range(src.shape[1]):
+            for k in range(src.shape[2]):
+                dst[i + 1, j + 1, k + 1] = src[i, j, k]
+
+
+@njit(parallel=True, cache=True)
+def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarray,
+                 fact: np.ndarray, h2: float, cyclic: bool, s: np.ndarray) -> None:
+    """In place along axis 0, for every (j, k) but (0, 0): Thomas elimination of
+    phi_{i-1} + b_i phi_i + phi_{i+1} = h2 d_i with the factors inv_i = 1 / (b_i - inv_{i-1})
+
+        d'_i = (h2 d_i - d'_{i-1}) inv_i,   phi_{n-1} = d'_{n-1},   phi_i = d'_i - inv_i phi_{i+1},
+
+    then, when cyclic, phi -= (phi_0 + phi_{n-1} / gamma) fact z (Sherman-Morrison, z the
+    solution for the corner vector (gamma, 0, ..., 0, 1)); ``s`` (ny, nz) is scratch."""
+    n, ny, nz = d.shape
+    for j in prange(ny):
+        k0 = 1 if j == 0 else 0
+        for k in range(k0, nz):
+            d[0, j, k] = h2 * d[0, j, k] * inv[0, j, k]
+        for i in range(1, n):
+            for k in range(k0, nz):
+                d[i, j, k] = (h2 * d[i, j, k] - d[i - 1, j, k]) * inv[i, j, k]
+        for i in range(n - 2, -1, -1):
+            for k in range(k0, nz):
+                d[i, j, k] -= inv[i, j, k] * d[i + 1, j, k]
+        if cyclic:
+            for k in range(k0, nz):
+                s[j, k] = (d[0, j, k] + d[n - 1, j, k] / gamma[j, k]) * fact[j, k]
+            for i in range(n):
+                for k in range(k0, nz):
+                    d[i, j, k] -= s[j, k] * z[i, j, k]
+
+
+class PoissonSolver:
+    """Exact solver of the discrete Poisson equation on the grid: transforms along y and z and
+    tridiagonal lines along x, or (``lines=False``) transforms along every axis."""
+
+    def __init__(self, grid: Grid, lines: bool | None = None) -> None:
+        self.grid = grid
+        self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+        self.periodic_axes = tuple(a for a in range(3) if grid.periodic[a])
+        self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
+        self.rhs = np.zeros(grid.shape)
+        self.phi = grid.zeros()
+        self.lines = grid.shape[0] > 2 and (lines is None or lines)
+        if self.lines:
+            self._factor_lines()
+        else:
+            self._eigenvalues()
+
+    def _eigenvalues(self) -> None:
+        """The modified wavenumbers summed over the three axes, on the spectral grid."""
+        grid = self.grid
+        eig = np.zeros(self._spectral_shape())
+        for a in range(3):
+            n = grid.shape[a]
+            m = np.arange(eig.shape[a])
+            theta = (2.0 * np.pi * m / n) if grid.periodic[a] else (np.pi * m / n)
+            lam = (2.0 * np.cos(theta) - 2.0) / grid.dx**2
+            shape = [1, 1, 1]
+            shape[a] = -1
+            eig = eig + lam.reshape(shape)
+        self.eig = eig
+
+    def _factor_lines(self) -> None:
+        """Thomas factors (and the Sherman-Morrison vector z when x is periodic) per pair of
+        y-z wavenumbers, on the spectral grid of the y-z transforms."""
+        grid = self.grid
+        n = grid.shape[0]
+        dx2 = grid.dx**2
+        self.cyclic = bool(grid.periodic[0])
+        self.cross_walled = tuple(a for a in (1, 2) if not grid.periodic[a])
+        self.cross_periodic = tuple(a for a in (1, 2) if grid.periodic[a])
+        shape = list(grid.shape)
+        if self.cross_periodic:
+            shape[self.cross_periodic[-1]] = shape[self.cross_periodic[-1]] // 2 + 1
+        lam = []
+        for a in (1, 2):
+            m = np.arange(shape[a])
+            theta = (2.0 * np.pi if grid.periodic[a] else np.pi) * m / grid.shape[a]
+            lam.append((2.0 * np.cos(theta) - 2.0) / dx2)
+        mu = -dx2 * (lam[0][:, None] + lam[1][None, :])
+        mu[0, 0] = 1.0  # the singular pair is solved apart; any regular value keeps this finite
+        b = np.broadcast_to(-2.0 - mu, (n, *mu.shape)).copy()
+        self.gamma = 2.0 + mu
+        if self.cyclic:  # A' = A - u v^T with u = (gamma, 0, ..., 1), v = (1, 0, ..., 1 / gamma)
+            b[0] -= self.gamma
+            b[-1] -= 1.0 / self.gamma
+        else:  # Neumann: phi_0 = phi_1, phi_{n+1} = phi_n
+            b[0] += 1.0
+            b[-1] += 1.0
+        inv = np.empty_like(b)
+        inv[0] = 1.0 / b[0]
+        for i in range(1, n):
+            inv[i] = 1.0 / (b[i] - inv[i - 1])
+        self.inv = inv
+        self.z = np.zeros_like(b)
+        self.fact = np.ones_like(mu)
+        if self.cyclic:
+            self.z[0] = self.gamma
+            self.z[-1] = 1.0
+            _solve_lines(self.z, inv, self.z, self.gamma, self.fact, 1.0, False,
+                         np.zeros_like(mu))
+            self.fact = 1.0 / (1.0 + self.z[0] + self.z[-1] / self.gamma)
+        self._s = np.zeros(mu.shape, dtype=complex if self.cross_periodic else float)
+        theta = (2.0 * np.pi if self.cyclic else np.pi) * np.arange(n) / n
+        self.eig_x = (2.0 * np.cos(theta) - 2.0) / dx2
+
+    def _x_line(self, line: np.ndarray) -> np.ndarray:
+        """The pair (0, 0): lap_x phi = line along x (periodic or Neumann), mean zero."""
+        if not self.cyclic and np.iscomplexobj(line):
+            return self._x_line(line.real) + 1j * self._x_line(line.imag)
+        hat = np.fft.fft(line) if self.cyclic else sfft.dct(line, type=2)
+        hat[1:] /= self.eig_x[1:]
+        hat[0] = 0.0
+        out = np.fft.ifft(hat) if self.cyclic else sfft.idct(hat, type=2)
+        return out if np.iscomplexobj(line) else out.real
+
+    def _spectral_shape(self) -> tuple[int, int, int]:
+        shape = list(self.grid.shape)
+        if self.periodic_axes:
+            last = self.periodic_axes[-1]
+            shape[last] = shape[last] // 2 + 1
+        return tuple(shape)  # type: ignore[return-value]
+
+    def _forward(self, hat: np.ndarray, walled: tuple[int, ...], periodic: tuple[int, ...],
+                 workers: int, overwrite: bool) -> np.ndarray:
+        """DCT-II along the walled axes, then a real FFT along the periodic ones."""
+        if walled:
+            hat = sfft.dctn(hat, type=2, axes=walled, workers=workers, overwrite_x=overwrite)
+        if periodic:
+            hat = sfft.rfftn(hat, axes=periodic, workers=workers)
+        return hat
+
+    def _inverse(self, hat: np.ndarray, walled: tuple[int, ...], periodic: tuple[int, ...],
+                 workers: int) -> np.ndarray:
+        """The inverse of ``_forward``, in place where the transforms allow."""
+        if periodic:
+            hat = sfft.irfftn(hat, s=[self.grid.shape[a] for a in periodic], axes=periodic,
+                              workers=workers)
+        if walled:
+            hat = sfft.idctn(hat, type=2, axes=walled, workers=workers, overwrite_x=True)
+        return hat
+
+    def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
+        """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero. With
+        ``overwrite`` the transforms may work in rhs's memory (rhs is lost, phi may share it):
+        no arrays of grid size are allocated along the way."""
+        workers = get_num_threads()
+        if self.lines:
+            walled, periodic = self.cross_walled, self.cross_periodic
+            hat = self._forward(rhs, walled, periodic, workers, overwrite)
+            line = self._x_line(hat[:, 0, 0])
+            _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2,
+                         self.cyclic, self._s)
+            hat[:, 0, 0] = line
+        else:
+            walled, periodic = self.wall_axes, self.periodic_axes
+            hat = np.ascontiguousarray(self._forward(rhs, walled, periodic, workers, overwrite))
+            _divide(hat, self.eig)
+        return self._inverse(hat, walled, periodic, workers)
+
+    def project(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
+                zeta_dt: float) -> None:
+        """Make (u, v, w) discretely divergence-free, (9)-(11). The ghosts of u, v, w must be
+        filled on entry (the divergence reads them); those of u, v, w and p are on exit."""
+        divergence(u, v, w, self.grid.dx, 1.0 / zeta_dt, self.rhs)
+        phi = self.solve(self.rhs, overwrite=True)
+        _to_padded(np.ascontiguousarray(phi), self.phi)
+        fill_ghosts(self.phi, PRESSURE, self.walled)
+        correct(u, v, w, p, self.phi, self.grid.dx, zeta_dt)
+        fill_velocity_ghosts(u, v, w, self.walled)
+        fill_ghosts(p, PRESSURE, self.walled)

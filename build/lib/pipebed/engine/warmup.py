@@ -1,0 +1,96 @@
+"""Compile every kernel ahead of the first job (``pipebed compile``).
+
+Numba compiles a kernel on its first call and keeps it in the cache folder of ``engine.cache``;
+the first run on a new machine, or after the code changed, spends minutes there. This module runs
+a few tiny scenes, a few steps each, that between them take every code path of the engine: the
+pipe with two species, contacts, lubrication and a settled start; the particle-free pipe; the
+closed box of a wall impact; the periodic box with a fixed sphere. Afterwards a job loads its
+kernels from the cache in seconds. ``tests/test_startup.py`` checks that running the scenes of
+``scenes/`` after this adds no kernel signature.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from .cache import configure_cache
+from .run import run
+from .scene import Scene
+
+_SPHERES = [{"name": "large", "diameter": 1.0e-3, "density": 2500.0, "count": 2},
+            {"name": "small", "diameter": 0.5e-3, "density": 2500.0, "count": 3}]
+_RUN = {"steps": 3, "output_interval": 1e-4, "field_interval": 1e-4, "seed": 1}
+
+WARMUP_SCENES: dict[str, dict[str, Any]] = {
+    "pipe_settled_bed": {
+        "name": "warmup_pipe", "gravity": [0.0, 0.0, -9.81],
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
+        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 2.5e-3, "box_width": 3.5e-3},
+        "flow": {"bulk_velocity": 0.05}, "species": _SPHERES,
+        "collisions": {"lubrication": True},
+        "numerics": {"cells_per_diameter": 8, "dt": 5e-5, "particle_substeps": 4},
+        "run": {**_RUN, "initial": "settled"},
+    },
+    "pipe_random_cfl": {
+        "name": "warmup_pipe_random", "gravity": [0.0, 0.0, -9.81],
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
+        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 2.5e-3, "box_width": 3.5e-3},
+        "flow": {"bulk_velocity": 0.05}, "species": _SPHERES,
+        "numerics": {"cells_per_diameter": 8, "cfl": 0.5, "particle_substeps": 4},
+        "run": _RUN,
+    },
+    "pipe_without_particles": {
+        "name": "warmup_poiseuille",
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-5},
+        "domain": {"kind": "pipe", "diameter": 2e-3, "length": 5e-4, "box_width": 2.5e-3},
+        "flow": {"bulk_velocity": 0.1},
+        "numerics": {"dx": 1.25e-4, "cfl": 0.5},
+        "run": _RUN,
+    },
+    "closed_box_impact": {
+        "name": "warmup_bounce", "gravity": [0.0, 0.0, -9.81],
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-4},
+        "domain": {"kind": "box", "size": [3e-3, 3e-3, 4e-3],
+                   "walls": ["x-", "x+", "y-", "y+", "z-", "z+"]},
+        "species": [{"name": "ball", "diameter": 1e-3, "density": 8000.0}],
+        "particles": [{"species": "ball", "position": [1.5e-3, 1.5e-3, 6.2e-4],
+                       "velocity": [0.0, 0.0, -0.5]}],
+        "numerics": {"cells_per_diameter": 8, "cfl": 0.3, "particle_substeps": 4},
+        "run": _RUN,
+    },
+    "periodic_fixed_sphere": {
+        "name": "warmup_stokes_array", "gravity": [0.0, 0.0, 0.0],
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-3},
+        "domain": {"kind": "periodic", "size": [2.5e-3, 2.5e-3, 2.5e-3]},
+        "flow": {"bulk_velocity": 1e-3},
+        "species": [{"name": "sphere", "diameter": 1e-3, "density": 2500.0}],
+        "particles": [{"species": "sphere", "position": [1.25e-3, 1.25e-3, 1.25e-3],
+                       "fixed": True}],
+        "numerics": {"cells_per_diameter": 8, "cfl": 0.5},
+        "run": _RUN,
+    },
+}
+
+
+def compile_kernels(report: Callable[[str, float], None] | None = None) -> dict[str, float]:
+    """Run each warm-up scene into a scratch store; returns the wall seconds of each.
+
+    The first call on a machine compiles (minutes); later calls load the cache (seconds).
+    """
+    configure_cache()
+    seconds: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="pipebed-compile-") as scratch:
+        for name, data in WARMUP_SCENES.items():
+            start = time.perf_counter()
+            run(Scene.model_validate(data), Path(scratch) / f"{name}.zarr")
+            seconds[name] = time.perf_counter() - start
+            if report is not None:
+                report(name, seconds[name])
+    return seconds
+
+
+__all__ = ["WARMUP_SCENES", "compile_kernels"]

@@ -1,0 +1,1 @@
+"""pipebed job service: a FastAPI app over a SQLite job queue and worker processes."""

@@ -1,0 +1,91 @@
+"""The server's one settings object (pydantic-settings; environment ``PIPEBED_<NAME>``)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every knob of the server; environment variables ``PIPEBED_<NAME>`` set them too."""
+
+    model_config = SettingsConfigDict(env_prefix="PIPEBED_")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Path("pipebed-data")
+    database: Path | None = Field(None, description="SQLite file; default DATA_DIR/jobs.sqlite")
+    workers: int = Field(1, ge=1, description="jobs that run at once")
+    threads_per_worker: int | None = Field(
+        None, ge=1, description="Numba threads of each worker; default cores / workers"
+    )
+    dask: str | None = Field(None, description="address of a Dask scheduler to run jobs on")
+    token: SecretStr | None = Field(None, description="bearer token required by every endpoint")
+    token_file: Path | None = Field(
+        None, description="file holding the token (kept out of the process list)"
+    )
+    public_url: str | None = Field(
+        None,
+        description="base URL of the links the server writes (default: from the Host header, "
+        "which allowed_hosts restricts)",
+    )
+    allowed_hosts: list[str] = Field(
+        ["127.0.0.1", "localhost", "::1"],
+        description="Host header names answered (DNS-rebinding guard); the host served on is added",
+    )
+    max_cells: int = Field(20_000_000, ge=1, description="grid cells allowed per job")
+    max_steps: int = Field(10_000_000, ge=1, description="time steps allowed per job")
+    max_particles: int = Field(100_000, ge=0, description="particles allowed per job")
+    max_memory_bytes: int = Field(16 * 2**30, ge=1, description="estimated memory per job")
+    max_wall_s: float = Field(30 * 86400.0, gt=0, description="estimated run time per job")
+    max_output_bytes: int = Field(100 * 2**30, ge=1, description="estimated store size per job")
+    disk_reserve_bytes: int = Field(
+        256 * 2**20, ge=0, description="free space kept in the data directory; below it, 507"
+    )
+    max_queued: int = Field(1000, ge=1, description="accepted jobs waiting at once")
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="largest request body")
+    checkpoint_interval: float | None = Field(
+        None, gt=0, description="wall-clock s between checkpoints; default the scene's"
+    )
+    max_restarts: int = Field(3, ge=0, description="resumes after worker deaths before failing")
+    retention_s: float | None = Field(
+        None, gt=0, description="finished jobs older than this are deleted, files and record"
+    )
+    max_history: int = Field(
+        10_000, ge=1, description="finished job records kept; the oldest beyond are deleted"
+    )
+    heartbeat_timeout_s: float = Field(
+        60.0, gt=0, description="a running job silent this long is resumed elsewhere or failed"
+    )
+    poll_s: float = Field(0.5, gt=0, description="scheduler and event-stream period")
+    shutdown_s: float = Field(30.0, ge=0, description="wait for workers to checkpoint on stop")
+    max_viewers: int = Field(4, ge=1, description="3D views open at once (least recent closes)")
+    viewer_idle_s: float = Field(
+        600.0, gt=0, description="a 3D view without a browser this long is closed"
+    )
+
+    @model_validator(mode="after")
+    def _token_from_file(self) -> Settings:
+        if self.token is None and self.token_file is not None:
+            token = self.token_file.read_text().strip()
+            if not token:
+                raise ValueError(f"token_file {self.token_file} is empty")
+            self.token = SecretStr(token)
+        return self
+
+    @property
+    def hosts(self) -> list[str]:
+        """The names the Host header may carry: allowed_hosts and the host served on."""
+        wildcard = self.host in ("0.0.0.0", "::", "")
+        return [*self.allowed_hosts, *([] if wildcard else [self.host])]
+
+    @property
+    def database_path(self) -> Path:
+        return self.database or self.data_dir / "jobs.sqlite"
+
+    @property
+    def threads(self) -> int:
+        return self.threads_per_worker or max(1, (os.cpu_count() or 1) // self.workers)

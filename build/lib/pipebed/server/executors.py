@@ -1,0 +1,295 @@
+"""Where jobs run: local spawned worker processes (default) or a Dask distributed cluster.
+
+An executor only starts attempts and reports which have ended; the ``Scheduler`` thread owns the
+job semantics (claiming from the queue, re-queueing a dead worker's job, purging dismissed jobs),
+so both executors behave the same.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import threading
+import time
+from abc import ABC, abstractmethod
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+from pipebed.server.jobs import (
+    DiskReserve,
+    JobFiles,
+    JobRecord,
+    JobStatus,
+    JobStore,
+    disk_full,
+    exclusive,
+)
+from pipebed.server.worker import WorkerTask, run_job
+
+log = logging.getLogger("pipebed.server")
+
+
+class Executor(ABC):
+    """Runs worker attempts; at most ``slots`` at a time."""
+
+    name: str
+
+    def __init__(self, slots: int) -> None:
+        self.slots = slots
+
+    @abstractmethod
+    def start(self) -> None: ...
+
+    @abstractmethod
+    def launch(self, task: WorkerTask) -> None: ...
+
+    @abstractmethod
+    def reap(self) -> list[WorkerTask]:
+        """The attempts whose worker has ended (for whatever reason) since the last call."""
+
+    @abstractmethod
+    def active(self) -> list[WorkerTask]: ...
+
+    @abstractmethod
+    def close(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s for the workers to leave (they were told to), then end them."""
+
+    @property
+    def local_parent(self) -> int | None:
+        """The pid workers watch to stop when the server dies (local processes only)."""
+        return None
+
+
+class LocalExecutor(Executor):
+    """Worker processes from the multiprocessing *spawn* context (no fork of a threaded server)."""
+
+    name = "local"
+
+    def __init__(self, slots: int) -> None:
+        super().__init__(slots)
+        self._ctx = multiprocessing.get_context("spawn")
+        self._procs: dict[str, tuple[WorkerTask, BaseProcess]] = {}
+
+    def start(self) -> None:
+        pass
+
+    @property
+    def local_parent(self) -> int | None:
+        return os.getpid()
+
+    def launch(self, task: WorkerTask) -> None:
+        proc = self._ctx.Process(
+            target=run_job, args=(task,), name=f"pipebed-job-{task.job_id}", daemon=True
+        )
+        proc.start()
+        self._procs[task.job_id] = (task, proc)
+        log.info("job %s attempt %d: worker pid %s", task.job_id, task.attempt, proc.pid)
+
+    def reap(self) -> list[WorkerTask]:
+        ended = [job_id for job_id, (_, proc) in self._procs.items() if not proc.is_alive()]
+        tasks = []
+        for job_id in ended:
+            task, proc = self._procs.pop(job_id)
+            proc.join()
+            log.info("job %s attempt %d: worker exit code %s", job_id, task.attempt, proc.exitcode)
+            tasks.append(task)
+        return tasks
+
+    def active(self) -> list[WorkerTask]:
+        return [task for task, _ in self._procs.values()]
+
+    def close(self, timeout: float) -> None:
+        procs = [proc for _, proc in self._procs.values()]
+        for proc in procs:
+            proc.join(timeout / max(1, len(procs)))
+        for proc in procs:
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        self._procs.clear()
+
+
+class DaskExecutor(Executor):
+    """Each attempt is one Dask task on a distributed cluster sharing the data directory."""
+
+    name = "dask"
+
+    def __init__(self, slots: int, address: str) -> None:
+        super().__init__(slots)
+        self.address = address
+        self._client: Any = None
+        self._futures: dict[str, tuple[WorkerTask, Any]] = {}  # distributed.Future
+
+    def start(self) -> None:
+        from distributed import Client
+
+        self._client = Client(self.address, timeout=30, set_as_default=False)
+        log.info("dask scheduler %s", self.address)
+
+    def launch(self, task: WorkerTask) -> None:
+        key = f"pipebed-{task.job_id}-{task.attempt}"
+        future = self._client.submit(run_job, task, key=key, pure=False)
+        self._futures[task.job_id] = (task, future)
+
+    def reap(self) -> list[WorkerTask]:
+        ended = [job_id for job_id, (_, fut) in self._futures.items() if fut.done()]
+        tasks = []
+        for job_id in ended:
+            task, future = self._futures.pop(job_id)
+            if future.status == "error":
+                log.warning(
+                    "job %s attempt %d: dask task failed: %r",
+                    job_id,
+                    task.attempt,
+                    future.exception(),
+                )
+            tasks.append(task)
+        return tasks
+
+    def active(self) -> list[WorkerTask]:
+        return [task for task, _ in self._futures.values()]
+
+    def close(self, timeout: float) -> None:
+        from distributed import wait
+
+        futures = [future for _, future in self._futures.values()]
+        if futures:
+            wait(futures, timeout=timeout)
+        self._futures.clear()
+        self._client.close()
+
+
+class Scheduler:
+    """The server's one background thread: queue to executor, dead workers back to the queue."""
+
+    def __init__(
+        self,
+        store: JobStore,
+        executor: Executor,
+        data_dir: Path,
+        *,
+        threads: int,
+        checkpoint_interval: float | None,
+        max_restarts: int,
+        poll_s: float,
+        shutdown_s: float,
+        heartbeat_timeout_s: float = 60.0,
+        retention_s: float | None = None,
+        max_history: int = 10_000,
+    ) -> None:
+        self.store, self.executor, self.data_dir = store, executor, Path(data_dir)
+        self.threads, self.checkpoint_interval = threads, checkpoint_interval
+        self.max_restarts, self.poll_s, self.shutdown_s = max_restarts, poll_s, shutdown_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.retention_s, self.max_history = retention_s, max_history
+        self.reserve = DiskReserve(self.data_dir)
+        self._unsettled: list[WorkerTask] = []
+        """Ended attempts whose job could not be updated yet (a full disk): retried each tick."""
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="pipebed-scheduler", daemon=True)
+
+    def start(self) -> None:
+        recovered = self.store.requeue_all_running()
+        if recovered:
+            log.info("re-queued %d job(s) left running by an earlier server", recovered)
+        self.executor.start()
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop claiming, hand running jobs back to the queue (they checkpoint), wait for them."""
+        self._halt.set()
+        self._thread.join()
+        for task in self.executor.active():
+            self.store.requeue(task.job_id, task.attempt, crashed=False)
+        self.executor.close(self.shutdown_s)
+
+    def _loop(self) -> None:
+        while not self._halt.is_set():
+            try:
+                self.tick()
+            except Exception:
+                log.exception("scheduler tick failed")
+            self._halt.wait(self.poll_s)
+
+    def tick(self) -> None:
+        ended, self._unsettled = self._unsettled + self.executor.reap(), []
+        for task in ended:
+            try:
+                self._ended(task)
+            except Exception as exc:
+                self._unsettled.append(task)
+                if disk_full(exc):
+                    self.reserve.release()
+                raise
+        self._stale()
+        self._purge()
+        self.reserve.ensure()
+        while len(self.executor.active()) < self.executor.slots and not self._halt.is_set():
+            job = self.store.claim_next()
+            if job is None:
+                break
+            self._launch(job)
+
+    def _task(self, job: JobRecord) -> WorkerTask:
+        return WorkerTask(
+            job_id=job.id,
+            attempt=job.attempt,
+            db_path=str(self.store.path),
+            job_dir=str(JobFiles.of(self.data_dir, job.id).root),
+            threads=self.threads,
+            checkpoint_interval=self.checkpoint_interval,
+            parent_pid=self.executor.local_parent,
+        )
+
+    def _launch(self, job: JobRecord) -> None:
+        task = self._task(job)
+        try:
+            self.executor.launch(task)
+        except Exception as exc:
+            log.exception("job %s: could not start a worker", job.id)
+            self.store.fail(job.id, f"could not start a worker: {exc}", job.attempt)
+
+    def _ended(self, task: WorkerTask) -> None:
+        """A worker left. If it did not finish the job, the job resumes from its checkpoint."""
+        job = self.store.get(task.job_id)
+        if job is None or job.status != JobStatus.running or job.attempt != task.attempt:
+            return
+        if job.restarts >= self.max_restarts:
+            self.store.fail(
+                job.id, f"the worker died {job.restarts + 1} times; giving up", task.attempt
+            )
+        elif self.store.requeue(job.id, task.attempt, crashed=True):
+            log.warning("job %s: worker died; resuming from its last checkpoint", job.id)
+
+    def _stale(self) -> None:
+        """Running jobs without a heartbeat for ``heartbeat_timeout_s``: a worker that died
+        unseen (a lost host, a dropped task) or hangs. The job resumes from its checkpoint, or
+        fails after ``max_restarts``; a hanging worker sees that the job is no longer its own."""
+        for job in self.store.stale(time.time() - self.heartbeat_timeout_s):
+            log.warning("job %s: no heartbeat for %.0f s", job.id, self.heartbeat_timeout_s)
+            self._ended(self._task(job))
+
+    def _purge(self) -> None:
+        """Free the files of dismissed jobs once no worker holds them, and forget finished jobs
+        past the retention time or beyond the history kept (files and record)."""
+        busy = {task.job_id for task in self.executor.active()}
+        for job_id in self.store.to_purge():
+            if job_id not in busy and self._remove_files(job_id):
+                self.store.mark_purged(job_id)
+        before = None if self.retention_s is None else time.time() - self.retention_s
+        for job_id in self.store.expired(before, self.max_history):
+            if job_id not in busy and self._remove_files(job_id):
+                self.store.delete(job_id)
+
+    def _remove_files(self, job_id: str) -> bool:
+        """Delete a job's folder under its lock; False while a worker still holds it."""
+        files = JobFiles.of(self.data_dir, job_id)
+        if files.root.exists():
+            with exclusive(files.lock) as locked:
+                if not locked:
+                    return False
+                shutil.rmtree(files.root)
+        return True

@@ -1,0 +1,347 @@
+"""The job routes of the contract (``shared/interface.md`` section 4)."""
+
+from __future__ import annotations
+
+import asyncio
+import html
+import json
+import math
+import sqlite3
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pipebed.engine import Scene
+from pipebed.engine.scene import Derived, parse_text
+from pipebed.server import limits
+from pipebed.server.config import Settings
+from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
+from pipebed.server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
+from pipebed.server.models import JobList, JobPublic, Link
+from pydantic import ValidationError
+
+router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
+
+TOML_TYPES = ("application/toml", "text/toml")
+
+
+def scene_schemas() -> dict[str, Any]:
+    """The scene's JSON schema as OpenAPI components (``Scene`` and its parts)."""
+    schema = Scene.model_json_schema(ref_template="#/components/schemas/{model}")
+    parts = schema.pop("$defs", {})
+    return {**parts, "Scene": schema}
+
+
+SCENE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "a scene document (shared/interface.md section 1), as JSON or TOML",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/Scene"}},
+            "application/toml": {"schema": {"type": "string"}},
+        },
+    }
+}
+
+
+@dataclass(frozen=True)
+class Submitted:
+    data: dict[str, Any]
+    scene: Scene
+    derived: Derived
+
+    @property
+    def n_cells(self) -> int:
+        return self.derived.n_cells
+
+    @property
+    def n_steps(self) -> int:
+        return int(math.ceil(self.derived.n_steps))
+
+
+def _error(
+    loc: tuple[Any, ...], msg: str, kind: str, within: tuple[Any, ...] = ()
+) -> dict[str, Any]:
+    """One 422 entry: ``loc`` in the request body (the scene sits at ``within``), ``path`` the
+    scene's own key path."""
+    return {
+        "type": kind,
+        "loc": ["body", *within, *loc],
+        "path": ".".join(str(part) for part in loc),
+        "msg": msg,
+    }
+
+
+def _rejected(
+    loc: tuple[Any, ...], msg: str, kind: str = "scene", within: tuple[Any, ...] = ()
+) -> RequestValidationError:
+    return RequestValidationError([_error(loc, msg, kind, within)])
+
+
+DOMAIN_TAGS = ("pipe", "box", "periodic")
+
+
+def _validation_errors(
+    exc: ValidationError, within: tuple[Any, ...] = ()
+) -> list[dict[str, Any]]:
+    """pydantic's errors with scene key paths (the domain's union tag left out)."""
+    return [
+        _error(
+            tuple(p for p in err["loc"] if p not in DOMAIN_TAGS), err["msg"], err["type"], within
+        )
+        for err in exc.errors(include_url=False)
+    ]
+
+
+def _parse(raw: bytes, content_type: str) -> Any:
+    """The body as scene data. The media type must be given: a body without one (which any web
+    page may send across sites without a preflight) is refused, not read as JSON."""
+    media = content_type.split(";")[0].strip().lower()
+    if media in TOML_TYPES:
+        fmt = "toml"
+    elif media == "application/json" or media.endswith("+json"):
+        fmt = "json"
+    else:
+        raise HTTPException(
+            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
+            f"send the scene as application/json or application/toml, not {media or 'untyped'!r}",
+        )
+    try:
+        return parse_text(raw.decode("utf-8"), fmt)
+    except (UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError, JSONDecodeError
+        raise _rejected((), f"unreadable scene: {exc}", "parse") from exc
+
+
+def _validated(raw: bytes, content_type: str) -> Submitted:
+    return validated_scene(_parse(raw, content_type))
+
+
+def validated_scene(data: Any, within: tuple[Any, ...] = ()) -> Submitted:
+    """Scene data as a validated scene with its derived numbers, or 422 naming the key paths
+    (the scene sits at ``within`` in the request body)."""
+    if not isinstance(data, dict):
+        raise _rejected((), "a scene is a JSON object or a TOML document", within=within)
+    try:
+        scene = Scene.model_validate(data)
+        derived = scene.derived()
+    except ValidationError as exc:
+        raise RequestValidationError(_validation_errors(exc, within)) from exc
+    except (ValueError, ArithmeticError, RecursionError) as exc:
+        raise _rejected((), f"the scene's numbers do not work out: {exc}", within=within) from exc
+    return Submitted(data, scene, derived)
+
+
+async def submitted_scene(request: Request) -> Submitted:
+    """The request body as a validated scene, or 422 naming the key paths that are wrong.
+    Validation runs in the thread pool, so a large scene does not hold up other requests."""
+    raw = await request.body()
+    return await run_in_threadpool(_validated, raw, request.headers.get("content-type", ""))
+
+
+SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
+
+
+def _public(request: Request, job: JobRecord) -> JobPublic:
+    return JobPublic.from_record(job, base_url(request), viewer=request.app.state.viewers.available)
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    openapi_extra=SCENE_BODY,
+    responses={
+        413: {"description": "request body too large"},
+        415: {"description": "neither JSON nor TOML"},
+        429: {"description": "the queue is full"},
+    },
+)
+def create_job(
+    submitted: SubmittedDep,
+    request: Request,
+    response: Response,
+    settings: SettingsDep,
+    store: StoreDep,
+) -> JobPublic:
+    """Queue a scene. Answers 201 with the job and its ``Location``."""
+    job = admit(submitted, settings, store)
+    response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
+    return _public(request, job)
+
+
+def admit(submitted: Submitted, settings: Settings, store: JobStore) -> JobRecord:
+    """Queue a validated scene within the server's limits (422, 429, 507 otherwise)."""
+    for excess in limits.exceeded(submitted.scene, submitted.derived, settings):
+        raise _rejected(excess.loc, excess.message, "limit")
+    shortfall = limits.disk_shortfall(submitted.derived, settings)
+    if shortfall:
+        raise HTTPException(status.HTTP_507_INSUFFICIENT_STORAGE, shortfall)
+    try:
+        job = store.create(
+            submitted.scene.name,
+            json.dumps(submitted.data),
+            submitted.n_cells,
+            submitted.n_steps,
+            max_queued=settings.max_queued,
+        )
+    except sqlite3.OperationalError as exc:
+        if not disk_full(exc):
+            raise
+        raise HTTPException(
+            status.HTTP_507_INSUFFICIENT_STORAGE, f"the data directory is full: {exc}"
+        ) from exc
+    if job is None:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            f"{settings.max_queued} jobs are already waiting; try again later",
+            headers={"Retry-After": "60"},
+        )
+    return job
+
+
+@router.get("")
+def list_jobs(
+    request: Request,
+    store: StoreDep,
+    job_status: Annotated[list[JobStatus] | None, Query(alias="status")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=1_000_000_000)] = 0,
+) -> JobList:
+    """The jobs, newest first; ``?status=running&status=accepted`` filters."""
+    jobs = [_public(request, job) for job in store.list(job_status, limit, offset)]
+    href = f"{base_url(request)}jobs"
+    return JobList(jobs=jobs, count=len(jobs),
+                   links=[Link(href=href, rel="self", type="application/json", title="the jobs")])
+
+
+async def _follow(
+    request: Request, store: JobStore, job_ids: list[str]
+) -> AsyncIterator[ServerSentEvent]:
+    """Each job (as ``GET /jobs/{id}``) each time it changes, until all have ended; the event
+    name is the status. One database read per period for all of them."""
+    poll_s = request.app.state.settings.poll_s
+    last: dict[str, float] = {}
+    while True:
+        jobs = await run_in_threadpool(store.get_many, job_ids)
+        for job in jobs:
+            if last.get(job.id) != job.updated:
+                last[job.id] = job.updated
+                yield ServerSentEvent(
+                    data=_public(request, job).model_dump(mode="json"),
+                    event=str(job.status),
+                    id=f"{job.id}:{job.updated:.6f}",
+                )
+        if all(job.status in FINISHED for job in jobs) or await request.is_disconnected():
+            return
+        await asyncio.sleep(poll_s)
+
+
+async def _known_jobs(
+    store: StoreDep,
+    job_ids: Annotated[list[str], Query(alias="id", min_length=1, max_length=1000)],
+) -> list[str]:
+    """The ``?id=`` jobs, each once; 404 naming the first that does not exist."""
+    wanted = list(dict.fromkeys(job_ids))
+    known = {job.id for job in await run_in_threadpool(store.get_many, wanted)}
+    missing = [job_id for job_id in wanted if job_id not in known]
+    if missing:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {missing[0]!r}")
+    return wanted
+
+
+@router.get(
+    "/events",
+    response_class=EventSourceResponse,
+    responses={404: {"description": "no such job"}},
+)
+async def jobs_events(
+    request: Request, store: StoreDep, job_ids: Annotated[list[str], Depends(_known_jobs)]
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events for several jobs at once (``?id=A&id=B``): each job each time it
+    changes, until all have ended (a sweep follows its points on one connection)."""
+    async for event in _follow(request, store, job_ids):
+        yield event
+
+
+@router.get("/{job_id}", responses={404: {"description": "no such job"}})
+async def read_job(job: JobDep, request: Request) -> JobPublic:
+    """Status, progress (0-100), step, simulated time, t*, wall time, ETA and links."""
+    return _public(request, job)
+
+
+@router.delete("/{job_id}", responses={404: {"description": "no such job"}})
+def dismiss_job(job: JobDep, request: Request, store: StoreDep) -> JobPublic:
+    """Cancel a queued or running job (it stops within seconds), or dismiss a finished one.
+    Either way the job's files are deleted; its record stays, ``dismissed``."""
+    dismissed = store.dismiss(job.id)
+    assert dismissed is not None
+    request.app.state.viewers.close_job(job.id)
+    return _public(request, dismissed)
+
+
+@router.get("/{job_id}/results", responses={404: {"description": "not (yet) successful"}})
+async def read_results(job: JobDep) -> dict[str, Any]:
+    """The run's summary statistics, once the job is ``successful``."""
+    if job.status != JobStatus.successful or job.summary is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"job {job.id} is {job.status}; results come when successful"
+        )
+    return json.loads(job.summary)
+
+
+def _listing(url_path: str, names: list[str]) -> HTMLResponse:
+    """A folder as links, the way fsspec's HTTP file system lists a directory."""
+    base = url_path.rstrip("/")
+    items = "".join(
+        f'<li><a href="{html.escape(f"{base}/{name}")}">{html.escape(name)}</a></li>'
+        for name in names
+    )
+    return HTMLResponse(f"<!doctype html><ul>{items}</ul>")
+
+
+@router.api_route(
+    "/{job_id}/store/{key:path}",
+    methods=["GET", "HEAD"],
+    responses={403: {"description": "path leaves the store"}, 404: {"description": "no such key"}},
+)
+def read_store(job: JobDep, request: Request, settings: SettingsDep, key: str) -> Response:
+    """The job's zarr store, read-only: ``xarray.open_zarr(".../jobs/ID/store")``.
+
+    A missing key answers 404 (zarr reads that as absent); a folder answers a list of links.
+    """
+    root = JobFiles.of(settings.data_dir, job.id).store
+    if job.status == JobStatus.dismissed or not root.is_dir():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job.id} has no store")
+    root = root.resolve()
+    try:
+        target = (root / key).resolve()
+        is_file, is_dir = target.is_file(), target.is_dir()
+    except (OSError, ValueError) as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no such key") from exc
+    if not target.is_relative_to(root):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "the path leaves the store")
+    if is_file:
+        media = "application/json" if target.suffix == ".json" else "application/octet-stream"
+        return FileResponse(target, media_type=media)
+    if is_dir:
+        return _listing(request.url.path, sorted(p.name for p in target.iterdir()))
+    raise HTTPException(status.HTTP_404_NOT_FOUND, f"no key {key!r} in the store")
+
+
+@router.api_route("/{job_id}/store", methods=["GET", "HEAD"], include_in_schema=False)
+def read_store_root(job: JobDep, request: Request, settings: SettingsDep) -> Response:
+    return read_store(job, request, settings, "")
+
+
+@router.get("/{job_id}/events", response_class=EventSourceResponse)
+async def job_events(
+    job: JobDep, request: Request, store: StoreDep
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-sent events: the job (as ``GET /jobs/{id}``) each time it changes, until it ends.
+    The event name is the status."""
+    async for event in _follow(request, store, [job.id]):
+        yield event

@@ -1,0 +1,205 @@
+"""Runs one attempt of one job: the engine into the job's store, progress into the database.
+
+The same function runs in a spawned local process and as a Dask task. It needs only the database
+and the job's folder; the engine is imported here, after the Numba thread count is set.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipebed.server.jobs import DiskReserve, JobFiles, JobStatus, JobStore, disk_full, exclusive
+
+log = logging.getLogger("pipebed.worker")
+
+PROGRESS_FIELDS = ("step", "n_steps", "t", "t_star", "wall_s", "eta_s", "fraction")
+PHASE_MESSAGES = {
+    "compiling": "compiling: building the simulation and compiling (or loading) the kernels",
+    "stepping": "running",
+}
+"""The job's status message for each phase of the engine's progress (``engine.run``)."""
+
+
+@dataclass(frozen=True)
+class WorkerTask:
+    """What a worker needs to run one attempt (picklable for spawn and Dask)."""
+
+    job_id: str
+    attempt: int
+    db_path: str
+    job_dir: str
+    threads: int
+    checkpoint_interval: float | None = None
+    # Local workers stop (with a checkpoint) when the server that spawned them is gone.
+    parent_pid: int | None = None
+    beat_s: float = 0.5
+    # A worker process told to stop leaves by itself at the next step boundary; if a long step
+    # (or compilation) keeps it longer, it exits: at once when its job was cancelled (its files
+    # go), after ``stop_grace_s`` otherwise (the job resumes from its last checkpoint).
+    cancel_grace_s: float = 0.5
+    stop_grace_s: float = 10.0
+
+
+class Monitor(threading.Thread):
+    """Heartbeat thread: writes the latest progress and decides when the engine must stop.
+
+    It stops the run when the job is no longer this attempt's (cancelled, dismissed, re-queued by
+    a server shutdown or restart) and when the parent server died.
+    """
+
+    def __init__(self, store: JobStore, task: WorkerTask, stop: threading.Event) -> None:
+        super().__init__(name=f"pipebed-monitor-{task.job_id}", daemon=True)
+        self.store, self.task, self.stop = store, task, stop
+        self._latest: dict[str, Any] | None = None
+        self._done = threading.Event()
+        self._deadline: float | None = None
+
+    def report(self, progress: Any) -> None:
+        """The engine's progress callback: keep the latest, the thread writes it."""
+        self._latest = {name: getattr(progress, name) for name in PROGRESS_FIELDS}
+        self._latest["message"] = PHASE_MESSAGES.get(progress.phase)
+
+    def beat(self) -> None:
+        latest, self._latest = self._latest, None
+        try:
+            ours = self.store.heartbeat(self.task.job_id, self.task.attempt, latest)
+        except Exception as exc:  # noqa: BLE001 - a full disk or a locked database: try again
+            log.warning("job %s: heartbeat not recorded: %s", self.task.job_id, exc)
+            return
+        if not ours:
+            job = self.store.get(self.task.job_id)
+            cancelled = job is None or job.status == JobStatus.dismissed
+            self._stop_within(self.task.cancel_grace_s if cancelled else self.task.stop_grace_s)
+        if self.task.parent_pid is not None and os.getppid() != self.task.parent_pid:
+            self._stop_within(self.task.stop_grace_s)
+
+    def _stop_within(self, grace_s: float) -> None:
+        self.stop.set()
+        deadline = time.monotonic() + grace_s
+        self._deadline = deadline if self._deadline is None else min(self._deadline, deadline)
+
+    def run(self) -> None:
+        while not self._done.wait(min(self.task.beat_s, 0.1) if self._deadline else
+                                  self.task.beat_s):
+            if self._deadline is not None and time.monotonic() > self._deadline:
+                if _own_process(self.task, main=False):
+                    log.warning("job %s: the run did not stop in time; leaving now",
+                                self.task.job_id)
+                    os._exit(3)
+            self.beat()
+
+    def close(self) -> None:
+        self._done.set()
+        self.join()
+        self.beat()
+
+
+def _own_process(task: WorkerTask, main: bool = True) -> bool:
+    """Whether this attempt runs in a worker process of its own (a local worker), and, with
+    ``main``, on that process's main thread."""
+    if task.parent_pid is None:
+        return False
+    return not main or threading.current_thread() is threading.main_thread()
+
+
+def _import_engine(task: WorkerTask) -> Any:
+    if _own_process(task):
+        os.environ["NUMBA_NUM_THREADS"] = str(task.threads)
+    import numba
+
+    from pipebed import engine
+    numba.set_num_threads(max(1, min(task.threads, numba.config.NUMBA_NUM_THREADS)))
+    return engine
+
+
+def has_checkpoint(store: Path) -> bool:
+    """Whether the store holds a complete checkpoint (the checkpoint group's ``current``
+    attribute names it, docs/conventions.md); without one a run starts over."""
+    try:
+        meta = json.loads((store / "checkpoint" / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("attributes", {}).get("current") is not None
+
+
+def run_job(task: WorkerTask) -> str:
+    """Run one attempt; returns ``successful``, ``failed`` or ``stopped`` (to be resumed)."""
+    stop = threading.Event()
+    if _own_process(task):
+        # The server coordinates shutdown; SIGTERM here means "checkpoint and leave".
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    store = JobStore(Path(task.db_path))
+    files = JobFiles(Path(task.job_dir))
+
+    def still_ours() -> bool:
+        # An older attempt may still be writing its checkpoint: wait while the job is ours.
+        return store.heartbeat(task.job_id, task.attempt, None) and not stop.is_set()
+
+    with exclusive(files.lock, keep_trying=still_ours, pause=task.beat_s) as locked:
+        if not locked:
+            return "stopped"
+        return _run_locked(task, store, files, stop)
+
+
+def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: threading.Event) -> str:
+    job = store.start_attempt(task.job_id, task.attempt, os.getpid())
+    if job is None:
+        return "stopped"
+    monitor = Monitor(store, task, stop)
+    monitor.start()
+    engine = None
+    try:
+        engine = _import_engine(task)
+        scene = engine.Scene.model_validate_json(job.scene)
+        resume = has_checkpoint(files.store)
+        options = {}
+        if task.checkpoint_interval is not None:
+            options["checkpoint_interval"] = task.checkpoint_interval
+        summary = engine.run(
+            scene,
+            files.store,
+            resume=resume,
+            overwrite=not resume,
+            progress=monitor.report,
+            should_stop=stop.is_set,
+            **options,
+        )
+    except Exception as exc:
+        monitor.close()
+        if engine is not None and isinstance(exc, engine.Cancelled):
+            return "stopped"
+        _record_failure(task, store, files, exc)
+        return "failed"
+    monitor.close()
+    store.succeed(task.job_id, task.attempt, summary)
+    return "successful"
+
+
+def _record_failure(task: WorkerTask, store: JobStore, files: JobFiles, exc: Exception) -> None:
+    """The job's final status first, then its traceback (which a full disk may refuse). On a
+    full disk the data directory's reserve is freed so that the status can be written."""
+    message = f"{type(exc).__name__}: {exc}"
+    if disk_full(exc):
+        message = f"the data directory is full ({exc}); free space and resubmit"
+        DiskReserve(files.data_dir).release()
+    try:
+        store.fail(task.job_id, message, task.attempt)
+    except Exception as db_exc:  # noqa: BLE001 - the scheduler's heartbeat check takes over
+        if not disk_full(db_exc):
+            raise
+        DiskReserve(files.data_dir).release()
+        store.fail(task.job_id, message, task.attempt)
+    try:
+        files.log.write_text(traceback.format_exc())
+    except OSError:
+        log.warning("job %s failed and its log could not be written: %s", task.job_id, message)

@@ -1,0 +1,80 @@
+"""One import name (issue 12, item 7): the source folders engine/, server/ and client/ install as
+``pipebed.engine``, ``pipebed.server`` and ``pipebed.client``; the client needs none of the engine's
+dependencies."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("numba", "numpy", "scipy", "viser", "dask", "distributed", "matplotlib", "zarr",
+         "xarray", "fastapi", "uvicorn")
+
+
+def test_no_module_imports_the_bare_folder_names() -> None:
+    """Every import of the project's own code goes through ``pipebed.``; a bare ``engine`` would
+    load a second copy of the module (two kernel caches, two class identities)."""
+    bare = []
+    for path in ROOT.rglob("*.py"):
+        if any(part.startswith(".") for part in path.relative_to(ROOT).parts):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
+                     else [])
+            bare += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
+                     if n.split(".")[0] in {"engine", "server", "client"}]
+    assert not bare, bare
+
+
+def test_the_core_install_is_the_client_only() -> None:
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    core = {d.split(">")[0].split("[")[0].split("<")[0].strip().lower()
+            for d in meta["dependencies"]}
+    assert not core & set(HEAVY), core & set(HEAVY)
+    assert {"server", "viewer", "dask", "plot", "test"} <= set(meta["optional-dependencies"])
+    assert meta["scripts"]["pipebed"] == "pipebed:main"
+
+
+def test_client_imports_without_the_engine_dependencies() -> None:
+    """``from pipebed import Client`` and ``pipebed --version`` with every heavy package made
+    unimportable; any other command names the extra to install."""
+    code = f"""
+import importlib.abc, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in {HEAVY!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+sys.meta_path.insert(0, Block())
+import pipebed
+from pipebed import Client
+c = Client("http://127.0.0.1:9")
+assert pipebed.main(["--version"]) == 0
+try:
+    pipebed.main(["check", "scenes/first.toml"])
+except SystemExit as exc:
+    print(exc)
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "pipebed 0.1.0" in out.stdout
+    assert "pip install 'pipebed[server]'" in out.stdout
+
+
+def test_the_wheel_holds_one_top_level_package(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
+                          str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    (wheel,) = tmp_path.glob("pipebed-*.whl")
+    tops = {name.split("/")[0] for name in zipfile.ZipFile(wheel).namelist()}
+    assert tops == {"pipebed", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for module in ("pipebed/engine/simulation.py", "pipebed/server/app.py",
+                   "pipebed/server/routes/jobs.py", "pipebed/client/jobs.py"):
+        assert module in names
