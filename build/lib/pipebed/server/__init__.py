@@ -1,1 +1,0 @@
-"""pipebed job service: a FastAPI app over a SQLite job queue and worker processes."""

@@ -1,1 +1,0 @@
-"""The job server's routers, one per resource."""
