@@ -78,7 +78,7 @@ def first_step(cache: Path, scratch: Path, threads: int) -> tuple[float, float]:
 
 def compile_once(cache: Path, threads: int) -> tuple[float, float]:
     start, cpu = time.time(), child_cpu()
-    subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "compile"],
+    subprocess.run([sys.executable, "-m", "pipebed.cli", "compile"],
                    env=env_for(cache, threads), cwd=REPO, check=True, capture_output=True)
     return time.time() - start, child_cpu() - cpu
 
@@ -89,7 +89,7 @@ def server_job(cache: Path, scratch: Path, threads: int) -> tuple[float, list[st
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "pipebed.engine.cli", "serve",
+    proc = subprocess.Popen([sys.executable, "-m", "pipebed.cli", "serve",
                              "--port", str(port), "--data-dir", str(scratch / "data")],
                             env=env_for(cache, threads),
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from pipebed import __version__
+
 from .scene import Scene
 from .simulation import Simulation, SimulationError
 from .stats import ParticleStatistics

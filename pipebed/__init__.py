@@ -33,18 +33,18 @@ def __getattr__(name: str) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The ``pipebed`` command (``pipebed.engine.cli``); on a client-only install it says which
-    extra to install instead of a traceback."""
+    """The ``pipebed`` command (``pipebed.cli``); on a client-only install it says which extra
+    to install instead of a traceback."""
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["--version"]:
         print(f"pipebed {__version__}")
         return 0
     try:
-        from pipebed.engine.cli import main as engine_main
+        from pipebed.cli import main as cli_main
     except ModuleNotFoundError as exc:
         raise SystemExit(f"pipebed: this command needs the engine, and {exc.name!r} is not "
                          "installed: pip install 'pipebed[server]' (or '[all]')") from None
-    return engine_main(args)
+    return cli_main(args)
 
 
 __all__ = sorted(_CLIENT_NAMES | {"__version__", "main"})

@@ -84,3 +84,45 @@ def test_the_wheel_holds_one_top_level_package(tmp_path: Path) -> None:
     for module in ("pipebed/engine/simulation.py", "pipebed/server/app.py",
                    "pipebed/server/routes/jobs.py", "pipebed/client/jobs.py"):
         assert module in names
+
+
+def _modules() -> list[str]:
+    names = []
+    for part, package in (("pipebed", "pipebed"), ("engine", "pipebed.engine"),
+                          ("server", "pipebed.server"), ("client", "pipebed.client")):
+        for path in sorted((ROOT / part).rglob("*.py")):
+            rel = path.relative_to(ROOT / part).with_suffix("")
+            dotted = ".".join((package, *rel.parts))
+            names.append(dotted.removesuffix(".__init__"))
+    return names
+
+
+def test_each_module_imports_alone() -> None:
+    """No import cycles: every module imports first in a fresh set of pipebed modules (a cycle
+    fails with 'partially initialized module' only when it is entered from the wrong end)."""
+    code = f"""
+import importlib, sys
+failed = []
+for name in {_modules()!r}:
+    for loaded in [m for m in sys.modules if m == "pipebed" or m.startswith("pipebed.")]:
+        del sys.modules[loaded]
+    try:
+        importlib.import_module(name)
+    except Exception as exc:
+        failed.append(f"{{name}}: {{type(exc).__name__}}: {{exc}}")
+print("\\n".join(failed))
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "", out.stdout
+
+
+def test_the_engine_imports_neither_server_nor_client() -> None:
+    offending = []
+    for path in sorted((ROOT / "engine").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                if node.module.startswith(("pipebed.server", "pipebed.client", "pipebed.cli")):
+                    offending.append(f"{path.name}:{node.lineno} {node.module}")
+    assert not offending, offending

@@ -172,7 +172,7 @@ def test_a_finished_run_continues_to_a_later_end_bit_for_bit(scenes_dir, tmp_pat
     scene_file = tmp_path / "scene.json"
     scene_file.write_text(continuation_case(scenes_dir, 0.06).to_json())
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
-    subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "run", str(scene_file), "--quiet",
+    subprocess.run([sys.executable, "-m", "pipebed.cli", "run", str(scene_file), "--quiet",
                     "--out", str(tmp_path / "split.zarr"), "--resume",
                     "--set", "run.t_star_end=0.12"], check=True, env=env, capture_output=True)
     whole, split = read_all(tmp_path / "whole.zarr"), read_all(tmp_path / "split.zarr")
@@ -202,7 +202,7 @@ def test_a_run_that_ended_inside_a_step_continues_to_the_same_end(scenes_dir, tm
 SIGNAL_HOOK = """
 import os, signal, sys, time
 import pipebed.engine.simulation, pipebed.engine.store
-from pipebed.engine.cli import main
+from pipebed.cli import main
 
 kind, at = os.environ["PIPEBED_TEST_SIGNAL"].split(":")
 at = int(at)
@@ -241,7 +241,7 @@ def cli_runs(scenes_dir, tmp_path_factory):
     scene_file = base / "scene.json"
     scene_file.write_text(small_case(scenes_dir, steps=60).to_json())
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "2")}
-    cmd = [sys.executable, "-m", "pipebed.engine.cli", "run", str(scene_file), "--quiet"]
+    cmd = [sys.executable, "-m", "pipebed.cli", "run", str(scene_file), "--quiet"]
     subprocess.run(cmd + ["--out", str(base / "whole.zarr")], check=True, env=env,
                    capture_output=True)
     return base, cmd, env

@@ -9,9 +9,10 @@ import subprocess
 import sys
 
 import pytest
-from pipebed.engine.cli import main
 from pipebed.engine.scene import PRESETS, Scene, apply_overrides, format_errors, set_values
 from pydantic import ValidationError
+
+from pipebed.cli import main
 
 PIPE = {
     "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
@@ -203,12 +204,12 @@ def test_overrides_parse_toml_values():
 
 
 def test_check_command(scenes_dir, tmp_path):
-    ok = subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "check",
+    ok = subprocess.run([sys.executable, "-m", "pipebed.cli", "check",
                          str(scenes_dir / "case1.toml"), "--set", "numerics.cells_per_diameter=8"],
                         capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     assert "Shields (large)" in ok.stdout and "160 x 48 x 48" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "check",
+    bad = subprocess.run([sys.executable, "-m", "pipebed.cli", "check",
                           str(scenes_dir / "case1.toml"), "--set", "numerics.dt=1e-2"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "numerics.dt:" in bad.stderr

@@ -179,7 +179,7 @@ def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
     scene.write_text(Scene.model_validate({**WARMUP_SCENES["pipe_without_particles"],
                                            "run": {"steps": 30, "output_interval": 1.0}})
                      .to_json())
-    out = subprocess.run([sys.executable, "-m", "pipebed.engine.cli", "run", str(scene), "--out",
+    out = subprocess.run([sys.executable, "-m", "pipebed.cli", "run", str(scene), "--out",
                           str(tmp_path / "tiny.zarr")], check=True, capture_output=True,
                          text=True, cwd=REPO)
     bar = out.stderr.replace("\r", "\n")
@@ -190,7 +190,8 @@ def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
 def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_path):
     """The README's table: PIPEBED_* variables set what `pipebed serve` is not told."""
     import pipebed.server.app as app
-    from pipebed.engine.cli import main
+
+    from pipebed.cli import main
 
     seen: dict = {}
 
@@ -217,7 +218,8 @@ def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_pa
 
 def test_version(capsys):
     from pipebed.engine import __version__
-    from pipebed.engine.cli import main
+
+    from pipebed.cli import main
 
     with pytest.raises(SystemExit) as done:
         main(["--version"])

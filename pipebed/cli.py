@@ -1,5 +1,8 @@
 """The command line: ``pipebed check | run | compile | plot | serve | view``.
 
+It sits above the three parts (the engine, the server, the viewer) and imports each only when its
+command runs, so that the engine never imports the server.
+
 The contract of ``check``, ``run``, ``plot``, ``serve`` and ``view`` is the project's interface
 statement (section 3); ``compile`` fills the kernel cache ahead of the first run.
 """
@@ -15,8 +18,8 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from . import __version__
-from .scene import Scene, format_errors
+from pipebed import __version__
+from pipebed.engine.scene import Scene, format_errors
 
 
 def _load(path: str, sets: list[str]) -> Scene:
@@ -94,9 +97,9 @@ def _clock(seconds: float) -> str:
 def run_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .run import COMPILING, Progress, run
-    from .simulation import SimulationError
-    from .store import StoreExists
+    from pipebed.engine.run import COMPILING, Progress, run
+    from pipebed.engine.simulation import SimulationError
+    from pipebed.engine.store import StoreExists
 
     scene = _load(args.scene, args.set)
     d = scene.derived()
@@ -139,8 +142,8 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def compile_command(args: argparse.Namespace) -> int:
-    from . import CACHE_DIR
-    from .warmup import WARMUP_SCENES, compile_kernels
+    from pipebed.engine import CACHE_DIR
+    from pipebed.engine.warmup import WARMUP_SCENES, compile_kernels
 
     print(f"compiling the engine's kernels into {CACHE_DIR} ({len(WARMUP_SCENES)} tiny scenes; "
           "minutes the first time, seconds once cached)", flush=True)
@@ -154,7 +157,7 @@ def compile_command(args: argparse.Namespace) -> int:
 
 
 def plot_command(args: argparse.Namespace) -> int:
-    from .plots import plot_store
+    from pipebed.engine.plots import plot_store
 
     for path in plot_store(Path(args.store), Path(args.out) if args.out else None):
         print(path)
