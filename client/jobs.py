@@ -291,7 +291,8 @@ class Client:
                     source.response.read()
                     raise_for(source.response)
                 for sse in source.iter_sse():
-                    yield json.loads(sse.data)
+                    if sse.data:  # a keep-alive comment after an event with an id
+                        yield json.loads(sse.data)
                 return
 
     @staticmethod

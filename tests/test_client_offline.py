@@ -37,6 +37,22 @@ def test_events_with_multi_line_data_and_comments():
     assert [e["status"] for e in events] == ["successful"]
 
 
+def test_keep_alive_after_an_event_with_an_id_is_no_event():
+    """The server's keep-alive comment while a job runs: after an event with an ``id:`` the SSE
+    decoder dispatches it as an event with empty data (the sweep failed with a JSONDecodeError
+    under load, where the jobs run long enough for a keep-alive)."""
+    running, done = status("a", "running", 3), status("a", "successful", 10)
+    body = (f"event: running\nid: a:1.0\ndata: {json.dumps(running)}\n\n"
+            ": ping\n\n"
+            f"event: successful\nid: a:2.0\ndata: {json.dumps(done)}\n\n")
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, text=body, headers={"content-type": "text/event-stream"})
+
+    events = list(client_with(handler).events(["a"]))
+    assert [e["status"] for e in events] == ["running", "successful"]
+
+
 def test_busy_answers_are_retried_then_reported():
     calls = []
 
