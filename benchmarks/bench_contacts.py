@@ -23,6 +23,7 @@ import time
 
 import numba
 import numpy as np
+
 from pipebed.engine.contacts import (
     ContactState,
     _threads_for,

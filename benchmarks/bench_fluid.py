@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 from numba import get_num_threads
+
 from pipebed.engine.grid import Grid
 from pipebed.engine.pressure import PoissonSolver
 from pipebed.engine.scene import Scene

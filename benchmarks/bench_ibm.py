@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+
 from pipebed.engine import ibm, rk3
 from pipebed.engine.placement import random_positions
 from pipebed.engine.rigid import Geometry, Particles

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from numba import get_num_threads
+
 from pipebed.engine.scene import Scene
 from pipebed.engine.simulation import Simulation
 

@@ -2,7 +2,7 @@
 
 For each size a synthetic pipe store is written (docs/conventions.md layout, frames chunked by
 ``engine.store.FRAME_CHUNK`` as the engine writes them), a
-:class:`server.viewer.StoreViewer` is opened on it and one websocket client is connected that
+:class:`pipebed.viewer.StoreViewer` is opened on it and one websocket client is connected that
 reads and discards everything the viewer sends (so that the messages are really serialised and
 sent). Then, per size and for one copy of the particles and for three (the periodic images):
 
@@ -38,8 +38,9 @@ import viser._messages
 import websockets.sync.client
 import zarr
 import zstandard
+
 from pipebed.engine.store import FRAME_CHUNK
-from pipebed.server.viewer import StoreReader, StoreViewer
+from pipebed.viewer import StoreReader, StoreViewer
 
 D = 5.0e-3
 LENGTH = 4 * D

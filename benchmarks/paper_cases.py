@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 import zarr
+
 from pipebed.engine import Scene, run
 from pipebed.engine.plots import plot_store
 

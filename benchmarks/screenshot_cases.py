@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/screenshot_cases.py runs/case1.zarr runs/case2.zarr ...
 
-Opens each store in `server.viewer.start_viewer`, loads the page in headless Chromium (Debian's
+Opens each store in `pipebed.viewer.start_viewer`, loads the page in headless Chromium (Debian's
 package, software WebGL), waits for the scene to settle on the last frame and saves
 docs/img/view_<store name>.png.
 """
@@ -13,8 +13,9 @@ import argparse
 import time
 from pathlib import Path
 
-from pipebed.server.viewer import start_viewer
 from playwright.sync_api import sync_playwright
+
+from pipebed.viewer import start_viewer
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",

@@ -18,6 +18,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+
 from pipebed.engine.scene import Scene, apply_overrides
 from pipebed.engine.simulation import Simulation
 

@@ -48,6 +48,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import validate_bounce  # noqa: E402
 import validate_settling  # noqa: E402
+
 from pipebed.engine import extremes  # noqa: E402
 from pipebed.engine.reference import ZICK_HOMSY_K, poiseuille_pipe, stokes_array_drag  # noqa: E402
 from pipebed.engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402

@@ -67,6 +67,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from pipebed.engine import Scene, Simulation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

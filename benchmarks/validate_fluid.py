@@ -17,6 +17,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
 from pipebed.engine.reference import (  # noqa: E402
     fitted_order,
     plane_channel,

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from pipebed.engine.scene import Scene
 from pipebed.engine.simulation import Simulation
 

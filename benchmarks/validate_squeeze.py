@@ -44,6 +44,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from pipebed.engine.contacts import lubrication_factor  # noqa: E402
 from pipebed.engine.reference import Squeeze, squeeze_approach  # noqa: E402
 from pipebed.engine.rigid import ContactParams  # noqa: E402

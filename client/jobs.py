@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import stamina
 from httpx_sse import connect_sse
-from pipebed.client.errors import JobFailed, NotFound, ServerUnavailable, raise_for
 from tqdm.auto import tqdm
+
+from pipebed.client.errors import JobFailed, NotFound, ServerUnavailable, raise_for
 
 if TYPE_CHECKING:
     import pandas

@@ -8,6 +8,7 @@ COPY pyproject.toml README.md ./
 COPY engine engine
 COPY server server
 COPY client client
+COPY viewer viewer
 COPY pipebed pipebed
 RUN pip install --no-cache-dir --prefix=/install ".[server,viewer,plot,dask]"
 

@@ -56,6 +56,7 @@ from contextlib import contextmanager
 import numba
 import numpy as np
 from numba import njit, prange
+
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 _SEVEN_HALVES = 3.5  # 1 + 1/K^2 with K^2 = 2/5 (solid sphere), eq. (24)

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
+
 from pipebed.engine.grid import Grid
 from pipebed.engine.markers import (
     DEFAULT_RETRACTION,

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
+
 from pipebed.engine.contacts import ContactState, advance, max_overlaps
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 

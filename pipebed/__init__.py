@@ -1,9 +1,10 @@
 """pipebed: particle-resolved pipe flows with beds of spheres of two sizes, as a service.
 
-One import name for the three parts of the source tree: ``pipebed.engine`` (the solver and the
-``pipebed`` command), ``pipebed.server`` (the job service and its viewer) and ``pipebed.client``
-(the Python client, ``from pipebed import Client``). The client needs none of the engine's
-dependencies: ``pip install pipebed`` is the client, ``pipebed[server,viewer,plot,dask]`` the rest.
+One import name for the parts of the source tree: ``pipebed.engine`` (the solver),
+``pipebed.server`` (the job service), ``pipebed.viewer`` (the 3D viewer), ``pipebed.client`` (the
+Python client, ``from pipebed import Client``) and ``pipebed.cli`` (the ``pipebed`` command). The
+client needs none of the engine's dependencies: ``pip install pipebed`` is the client,
+``pipebed[server,viewer,plot,dask]`` the rest.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Any
 
 __version__ = "0.1.0"
 
-# In a source checkout the parts are the top-level folders engine/, server/ and client/ beside
+# In a source checkout the parts are the top-level folders engine/, server/, client/, viewer/ beside
 # this one (an installed wheel holds them inside it): let the package find them there too.
 _here = Path(__file__).resolve().parent
 if not (_here / "engine").is_dir() and (_here.parent / "engine" / "__init__.py").is_file():

@@ -174,7 +174,7 @@ def serve_command(args: argparse.Namespace) -> int:
 
 
 def view_command(args: argparse.Namespace) -> int:
-    from pipebed.server.viewer import serve_store
+    from pipebed.viewer import serve_store
 
     serve_store(args.store, host=args.host, port=args.port, token=args.token)
     return 0

@@ -11,13 +11,14 @@ from typing import Any
 import uvicorn
 from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+
 from pipebed.server.config import Settings
 from pipebed.server.deps import require_token
 from pipebed.server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
 from pipebed.server.jobs import DataDirLock, JobStore
 from pipebed.server.routes import health, jobs, processes, root, view
 from pipebed.server.views import Viewers
-from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 log = logging.getLogger("pipebed.server")
 

@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
 from pipebed.server.config import Settings
 from pipebed.server.jobs import JobRecord, JobStore
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from pipebed.server.jobs import JobRecord, JobStatus
 from pydantic import BaseModel, Field
+
+from pipebed.server.jobs import JobRecord, JobStatus
 
 
 class Link(BaseModel):

@@ -1,6 +1,6 @@
 """The jobs' 3D views, served through the API's own port (``/jobs/{id}/view/``).
 
-Each view is a ``server.viewer.StoreViewer``: a viser server bound to 127.0.0.1 on a free port,
+Each view is a ``pipebed.viewer.StoreViewer``: a viser server bound to 127.0.0.1 on a free port,
 never reachable from outside. The API proxies its page and its websocket behind the API's token
 (``server.routes.view``). At most ``limit`` views are open at once (opening one more closes the
 least recently used), a view without a browser for ``idle_s`` seconds is closed, and deleting a
@@ -33,11 +33,11 @@ class OpenView:
 
 
 class Viewers:
-    """The viewer is optional: without ``server/viewer.py`` (viser) the jobs carry no ``view``
+    """The viewer is optional: without viser (the ``viewer`` extra) the jobs carry no ``view``
     link."""
 
     def __init__(self, limit: int = 4, idle_s: float = 600.0) -> None:
-        self.available = importlib.util.find_spec("pipebed.server.viewer") is not None
+        self.available = importlib.util.find_spec("viser") is not None
         self.limit, self.idle_s = limit, idle_s
         self._open: OrderedDict[str, OpenView] = OrderedDict()
         self._lock = threading.Lock()
@@ -50,7 +50,7 @@ class Viewers:
         with self._lock:
             view = self._open.get(job_id)
             if view is None:
-                viewer = importlib.import_module("pipebed.server.viewer").StoreViewer(
+                viewer = importlib.import_module("pipebed.viewer").StoreViewer(
                     str(store), host="127.0.0.1", port=0
                 )
                 view = OpenView(viewer, viewer.port)

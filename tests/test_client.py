@@ -10,6 +10,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from test_server import TOKEN, ServerProcess, free_port, numba_cache, tiny_scene
+
+from pipebed import engine
 from pipebed.client import (
     Client,
     InvalidRequest,
@@ -24,9 +27,6 @@ from pipebed.client import (
 )
 from pipebed.client.jobs import _with
 from pipebed.engine.scene import set_values
-from test_server import TOKEN, ServerProcess, free_port, numba_cache, tiny_scene
-
-from pipebed import engine
 
 pytestmark = [
     pytest.mark.timeout(600, func_only=True),
@@ -144,8 +144,9 @@ def test_misspelt_scene_keys_get_suggestions(client: Client):
 
 def test_scene_model_suggests_keys():
     """The suggestion is in the scene model's own errors (CLI, server and client share it)."""
-    from pipebed.engine.scene import format_errors
     from pydantic import ValidationError
+
+    from pipebed.engine.scene import format_errors
 
     data = tiny_scene()
     data["nmae"] = "x"

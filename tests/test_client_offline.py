@@ -6,6 +6,7 @@ import json
 
 import httpx
 import pytest
+
 from pipebed.client import Client
 from pipebed.client.errors import PipebedError
 

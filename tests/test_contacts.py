@@ -7,6 +7,7 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+
 from pipebed.engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
 from pipebed.engine.placement import random_positions
 from pipebed.engine.reference import squeeze_approach

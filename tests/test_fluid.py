@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from pipebed.engine.reference import (
     fitted_order,
     pipe_profile_error,

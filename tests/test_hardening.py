@@ -15,12 +15,13 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
 from pipebed.engine import Scene
 from pipebed.engine.scene import MAX_SCENE_ERRORS
 from pipebed.server.app import create_app
 from pipebed.server.config import Settings
 from pipebed.server.jobs import DataDirLock
-from pydantic import ValidationError
 
 HOST = "http://127.0.0.1"
 
@@ -311,6 +312,7 @@ def test_names_are_bounded():
 def test_client_errors_never_crash_on_odd_bodies(status: int, body: bytes, headers: dict):
     """Whatever an error answer holds, the client raises its own error with a bounded text."""
     import httpx
+
     from pipebed.client.errors import PipebedError, raise_for
 
     request = httpx.Request("GET", "http://127.0.0.1:1/jobs")

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+
 from pipebed.engine import ibm
 from pipebed.engine.boundary import fill_velocity_ghosts
 from pipebed.engine.grid import Grid

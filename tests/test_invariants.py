@@ -14,6 +14,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from pipebed.engine.boundary import PRESSURE, fill_ghosts
 from pipebed.engine.pressure import divergence
 from pipebed.engine.scene import Scene

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from test_hardening import small_scene
+from test_server import TOKEN, ServerProcess, numba_cache, tiny_scene
+
 from pipebed.server.app import create_app
 from pipebed.server.config import Settings
 from pipebed.server.models import PROCESS_ID
-from test_hardening import small_scene
-from test_server import TOKEN, ServerProcess, numba_cache, tiny_scene
 
 __all__ = ["numba_cache"]  # the shared compile-once fixture of test_server.py
 CORE = "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core"

@@ -29,7 +29,7 @@ def test_no_module_imports_the_bare_folder_names() -> None:
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
                      else [])
             bare += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
-                     if n.split(".")[0] in {"engine", "server", "client"}]
+                     if n.split(".")[0] in {"engine", "server", "client", "viewer"}]
     assert not bare, bare
 
 
@@ -70,7 +70,7 @@ except SystemExit as exc:
 
 def test_the_wheel_holds_one_top_level_package(tmp_path: Path) -> None:
     src = tmp_path / "src"  # a copy: building in the checkout would leave build/ in it
-    for part in ("pipebed", "engine", "server", "client"):
+    for part in ("pipebed", "engine", "server", "client", "viewer"):
         shutil.copytree(ROOT / part, src / part, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
@@ -82,14 +82,16 @@ def test_the_wheel_holds_one_top_level_package(tmp_path: Path) -> None:
     assert tops == {"pipebed", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}
     names = set(zipfile.ZipFile(wheel).namelist())
     for module in ("pipebed/engine/simulation.py", "pipebed/server/app.py",
-                   "pipebed/server/routes/jobs.py", "pipebed/client/jobs.py"):
+                   "pipebed/server/routes/jobs.py", "pipebed/client/jobs.py",
+                   "pipebed/viewer/app.py"):
         assert module in names
 
 
 def _modules() -> list[str]:
     names = []
     for part, package in (("pipebed", "pipebed"), ("engine", "pipebed.engine"),
-                          ("server", "pipebed.server"), ("client", "pipebed.client")):
+                          ("server", "pipebed.server"), ("client", "pipebed.client"),
+                          ("viewer", "pipebed.viewer")):
         for path in sorted((ROOT / part).rglob("*.py")):
             rel = path.relative_to(ROOT / part).with_suffix("")
             dotted = ".".join((package, *rel.parts))
@@ -123,6 +125,7 @@ def test_the_engine_imports_neither_server_nor_client() -> None:
     for path in sorted((ROOT / "engine").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.ImportFrom) and node.module:
-                if node.module.startswith(("pipebed.server", "pipebed.client", "pipebed.cli")):
+                if node.module.startswith(("pipebed.server", "pipebed.client", "pipebed.viewer",
+                                           "pipebed.cli")):
                     offending.append(f"{path.name}:{node.lineno} {node.module}")
     assert not offending, offending

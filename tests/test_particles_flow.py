@@ -15,10 +15,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy.signal import savgol_filter
+
 from pipebed.engine.extremes import sphere_in_box
 from pipebed.engine.scene import Scene, apply_overrides
 from pipebed.engine.simulation import Simulation
-from scipy.signal import savgol_filter
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 K_ZICK_HOMSY = 2.810  # phi = 0.064

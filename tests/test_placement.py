@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+
 from pipebed.engine.contacts import ContactState, max_overlaps
 from pipebed.engine.placement import random_positions, settle
 from pipebed.engine.rigid import ContactParams, Geometry, Particles

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from pipebed.engine import plots
 from test_viewer import SERIES, U_B, D, SyntheticStore
+
+from pipebed.engine import plots
 
 AVERAGE_FROM = 0.2
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import xarray as xr
 import zarr
+
 from pipebed.engine import Cancelled, Scene, run
 from pipebed.engine.stats import ParticleStatistics, bed_height
 from pipebed.engine.store import ResultStore

@@ -9,10 +9,10 @@ import subprocess
 import sys
 
 import pytest
-from pipebed.engine.scene import PRESETS, Scene, apply_overrides, format_errors, set_values
 from pydantic import ValidationError
 
 from pipebed.cli import main
+from pipebed.engine.scene import PRESETS, Scene, apply_overrides, format_errors, set_values
 
 PIPE = {
     "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+
 from pipebed.server.executors import Executor, Scheduler
 from pipebed.server.jobs import JobFiles, JobStatus, JobStore
 from pipebed.server.worker import WorkerTask

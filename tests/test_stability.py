@@ -8,10 +8,11 @@ tests/test_particles_flow.py."""
 from __future__ import annotations
 
 import pytest
+from pydantic import ValidationError
+
 from pipebed.engine.extremes import CASES, run_soundly
 from pipebed.engine.fluid import max_speed
 from pipebed.engine.scene import format_errors
-from pydantic import ValidationError
 
 CELLS, STEPS = 6, 40
 REFUSED = {

@@ -14,6 +14,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+
 from pipebed.engine import Progress, Scene, run
 from pipebed.engine.run import COMPILING, STEPPING
 from pipebed.engine.simulation import Simulation
@@ -190,7 +191,6 @@ def test_the_cli_bar_shows_the_compiling_phase_and_the_engines_eta(tmp_path):
 def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_path):
     """The README's table: PIPEBED_* variables set what `pipebed serve` is not told."""
     import pipebed.server.app as app
-
     from pipebed.cli import main
 
     seen: dict = {}
@@ -217,9 +217,8 @@ def test_serve_takes_the_knobs_left_out_from_the_environment(monkeypatch, tmp_pa
 
 
 def test_version(capsys):
-    from pipebed.engine import __version__
-
     from pipebed.cli import main
+    from pipebed.engine import __version__
 
     with pytest.raises(SystemExit) as done:
         main(["--version"])

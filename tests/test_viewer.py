@@ -1,4 +1,4 @@
-"""The 3D monitor (server/viewer.py), checked in real headless Chromium.
+"""The 3D monitor (viewer/), checked in real headless Chromium.
 
 The default stores are synthetic (made-up frames, no simulation) but written through the
 engine's own writer: a pipe with a bed of resting particles of two species and a layer of moving
@@ -24,12 +24,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+
 from pipebed.engine import Scene
 from pipebed.engine.store import ResultStore
-from pipebed.server.viewer import (
-    CAMERA_FOV,
-    PALETTE,
-    VIEW_ASPECT,
+from pipebed.server.views import Viewers
+from pipebed.viewer import (
     StoreReader,
     StoreViewer,
     bed_mask,
@@ -39,7 +38,7 @@ from pipebed.server.viewer import (
     species_from_attrs,
     start_viewer,
 )
-from pipebed.server.views import Viewers
+from pipebed.viewer.geometry import CAMERA_FOV, PALETTE, VIEW_ASPECT
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [

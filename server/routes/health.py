@@ -1,6 +1,7 @@
 """``GET /health``: liveness for load balancers and the container's HEALTHCHECK (no token)."""
 
 from fastapi import APIRouter, Request
+
 from pipebed.server.deps import SettingsDep
 from pipebed.server.models import Health
 

@@ -16,6 +16,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pydantic import ValidationError
+
 from pipebed.engine import Scene
 from pipebed.engine.scene import Derived, parse_text
 from pipebed.server import limits
@@ -23,7 +25,6 @@ from pipebed.server.config import Settings
 from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
 from pipebed.server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
 from pipebed.server.models import JobList, JobPublic, Link
-from pydantic import ValidationError
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
 

@@ -13,6 +13,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
+
 from pipebed.engine import Scene
 from pipebed.engine.scene import parse_text
 from pipebed.server.deps import SettingsDep, StoreDep, base_url, require_token

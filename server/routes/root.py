@@ -8,6 +8,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, JSONResponse
+
 from pipebed.server.config import Settings
 from pipebed.server.deps import base_url
 

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Annotated
 import httpx
 from fastapi import APIRouter, FastAPI, HTTPException, Query, Request, Response, WebSocket, status
 from fastapi.responses import RedirectResponse
+
 from pipebed.server.config import Settings
 from pipebed.server.deps import StoreDep, get_job
 from pipebed.server.jobs import JobFiles, JobRecord, JobStatus

@@ -14,13 +14,15 @@ that is drawn, periodic images included.
 
 Everything is drawn in units of the reference length D (the pipe diameter, or the largest
 species' diameter where there is no pipe), so that the camera's clipping planes suit any scene.
+
+The module is longer than the others of the viewer: ``StoreViewer`` is one viser scene and its
+panel, whose handlers share the state of one open store.
 """
 
 from __future__ import annotations
 
 import html
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -31,717 +33,56 @@ import numpy as np
 import numpy.typing as npt
 import viser
 import viser.uplot
-import zarr
-import zarr.errors
-import zarr.storage
 
-FloatArray = npt.NDArray[np.float64]
+from pipebed.viewer.bed import (
+    BED_SPEED_FRACTION,
+    BedSurface,
+    all_at_rest,
+    bed_mask,
+    bed_surface,
+    concentration_image,
+    surface_mesh,
+)
+from pipebed.viewer.geometry import (
+    BED_SURFACE_COLOUR,
+    CAMERA_FOV,
+    PIPE_COLOUR,
+    VIRIDIS,
+    bed_colour,
+    box_edges,
+    box_wall_meshes,
+    colormap,
+    fit_distance,
+    pipe_mesh,
+    species_colour,
+    sphere_mesh,
+)
+from pipebed.viewer.reader import (
+    FloatArray,
+    StoreReader,
+    bulk_velocity,
+    domain_from_attrs,
+    reference_length,
+    reference_velocity,
+    shields_numbers,
+    species_from_attrs,
+)
+
 log = logging.getLogger("pipebed.viewer")
 
-#: Fixed species palette (RGB), in the order of the scene's species list.
-PALETTE: tuple[tuple[int, int, int], ...] = (
-    (235, 120, 20),
-    (40, 110, 210),
-    (40, 165, 60),
-    (205, 40, 40),
-    (150, 90, 195),
-    (140, 86, 75),
-    (225, 110, 185),
-    (125, 125, 125),
-    (190, 190, 35),
-    (25, 190, 205),
-)
 
-#: Anchors of the viridis colour map at 0, 1/8, ..., 1.
-_VIRIDIS = np.array(
-    [
-        (68, 1, 84),
-        (71, 45, 123),
-        (59, 82, 139),
-        (44, 114, 142),
-        (33, 145, 140),
-        (40, 174, 128),
-        (94, 201, 98),
-        (173, 220, 48),
-        (253, 231, 37),
-    ],
-    dtype=np.float64,
-)
-
-#: Bed particles: streamwise speed below this fraction of the reference velocity.
-BED_SPEED_FRACTION = 0.1
-#: Solid volume fraction above which a cell counts as part of the bed (bed surface).
-BED_CONCENTRATION = 0.2
-#: Most columns along x, across y and slabs along z of the bed-surface grid.
-SURFACE_BINS = (64, 32, 96)
 #: Upper end of the speed colour map, in units of the reference velocity.
 SPEED_RANGE = 1.5
 
-#: Most bytes of frames (positions and velocities) the reader keeps from its last chunk.
-BLOCK_CACHE_BYTES = 256 * 2**20
-
-#: Vertical field of view of the camera (radians).
-CAMERA_FOV = math.radians(50.0)
-#: Width over height of the part of the page the scene is framed in: a wide browser window
-#: less the floating control panel on the right.
-VIEW_ASPECT = 1.2
-
-PIPE_COLOUR = (150, 175, 200)
-BED_SURFACE_COLOUR = (200, 165, 95)
-_BED_GREY = np.array([55.0, 55.0, 55.0])
-
-# Arrays that name a missing node or an unreadable key: treated as "not there yet".
-_MISSING = (KeyError, FileNotFoundError, zarr.errors.BaseZarrError)
-
-
-def colormap(values: npt.ArrayLike, vmin: float = 0.0, vmax: float = 1.0) -> np.ndarray:
-    """Map values to viridis colours (uint8 RGB), clipping to [vmin, vmax]."""
-    v = np.asarray(values, dtype=np.float64)
-    span = vmax - vmin if vmax > vmin else 1.0
-    s = np.clip((v - vmin) / span, 0.0, 1.0) * (len(_VIRIDIS) - 1)
-    s = np.nan_to_num(s)
-    i = np.minimum(s.astype(np.int64), len(_VIRIDIS) - 2)
-    f = (s - i)[..., None]
-    rgb = _VIRIDIS[i] * (1.0 - f) + _VIRIDIS[i + 1] * f
-    return np.round(rgb).astype(np.uint8)
-
-
-def species_colour(index: int) -> tuple[int, int, int]:
-    """The palette colour of species ``index``."""
-    return PALETTE[index % len(PALETTE)]
-
-
-def bed_colour(colour: npt.ArrayLike) -> np.ndarray:
-    """Darker, desaturated version of a colour, for bed particles."""
-    return np.round(0.45 * np.asarray(colour, dtype=np.float64) + 0.55 * _BED_GREY)
-
-
-@dataclass
-class Domain:
-    """Geometry of the flow domain, in metres."""
-
-    kind: str
-    lengths: FloatArray
-    pipe_diameter: float | None = None
-    centre: FloatArray | None = None
-    walls: tuple[str, ...] = ()
-
-    @property
-    def periodic_x(self) -> bool:
-        """Whether the domain is periodic along x (the streamwise direction)."""
-        return self.kind != "box" or not ({"x-", "x+"} & set(self.walls))
-
-    @property
-    def axis(self) -> FloatArray:
-        """(y, z) of the pipe axis, or of the box centre."""
-        if self.centre is not None:
-            return self.centre
-        return 0.5 * self.lengths[1:]
-
-    def floor(self, y: FloatArray) -> FloatArray:
-        """Height of the bottom wall at the given y (the pipe's lowest point across y)."""
-        if self.kind == "pipe" and self.pipe_diameter is not None:
-            r = 0.5 * self.pipe_diameter
-            yc, zc = self.axis
-            return zc - np.sqrt(np.clip(r * r - (y - yc) ** 2, 0.0, None))
-        return np.zeros_like(y)
-
-
-def _first(mapping: dict[str, Any], *keys: str) -> Any:
-    for key in keys:
-        if mapping.get(key) is not None:
-            return mapping[key]
-    return None
-
-
-def domain_from_attrs(attrs: dict[str, Any]) -> Domain:
-    """The domain from the store's root attributes (``domain``, falling back to the scene)."""
-    dom = attrs.get("domain") or {}
-    scene_dom = (attrs.get("scene") or {}).get("domain") or {}
-    kind = str(_first(dom, "kind") or _first(scene_dom, "kind") or "periodic")
-    diameter = _first(dom, "pipe_diameter", "diameter") or _first(scene_dom, "diameter")
-    lengths = _first(dom, "lengths", "size", "box_size", "extent")
-    if lengths is None and kind == "pipe":
-        width = _first(scene_dom, "box_width") or 1.2 * float(diameter)
-        lengths = [_first(dom, "length") or scene_dom["length"], width, width]
-    if lengths is None:
-        lengths = _first(scene_dom, "size") or [1.0, 1.0, 1.0]
-    centre = _first(dom, "centre", "center", "pipe_centre", "pipe_center", "axis")
-    if centre is not None:
-        centre = np.asarray(centre, dtype=np.float64)[-2:]
-    walls = _first(dom, "walls") or _first(scene_dom, "walls") or ()
-    return Domain(
-        kind=kind,
-        lengths=np.asarray(lengths, dtype=np.float64),
-        pipe_diameter=float(diameter) if kind == "pipe" and diameter else None,
-        centre=centre,
-        walls=tuple(walls),
-    )
-
-
-@dataclass
-class SpeciesInfo:
-    """One particle species as the viewer needs it."""
-
-    index: int
-    name: str
-    diameter: float
-    density: float
-    colour: tuple[int, int, int]
-
-
-def species_from_attrs(attrs: dict[str, Any]) -> list[SpeciesInfo]:
-    """Species from the scene (names also from the ``species`` root attribute)."""
-    scene_species = (attrs.get("scene") or {}).get("species") or []
-    names = attrs.get("species") or [
-        s.get("name", f"species {i}") for i, s in enumerate(scene_species)
-    ]
-    by_name = {s.get("name"): s for s in scene_species}
-    out = []
-    for i, name in enumerate(names):
-        name = name if isinstance(name, str) else str(name.get("name", i))
-        spec = by_name.get(name, scene_species[i] if i < len(scene_species) else {})
-        out.append(
-            SpeciesInfo(
-                index=i,
-                name=name,
-                diameter=float(spec.get("diameter", 0.0)),
-                density=float(spec.get("density", 0.0)),
-                colour=species_colour(i),
-            )
-        )
-    return out
-
-
-def bulk_velocity(attrs: dict[str, Any]) -> float:
-    """The scene's ``flow.bulk_velocity`` (0 for fluid at rest)."""
-    flow = (attrs.get("scene") or {}).get("flow") or {}
-    return float(flow.get("bulk_velocity") or 0.0)
-
-
-def reference_length(domain: Domain, species: list[SpeciesInfo]) -> float:
-    """D: the pipe diameter, or the largest species' diameter where there is no pipe."""
-    if domain.pipe_diameter:
-        return domain.pipe_diameter
-    diameters = [s.diameter for s in species if s.diameter > 0]
-    return max(diameters) if diameters else float(np.max(domain.lengths))
-
-
-def reference_velocity(attrs: dict[str, Any], species: list[SpeciesInfo]) -> float:
-    """Velocity scale of the bed threshold: U_b, or the gravitational scale without a flow.
-
-    Without a flow the scale is sqrt((rho_p / rho_f - 1) |g| d) of the largest species.
-    """
-    ub = bulk_velocity(attrs)
-    if ub > 0:
-        return ub
-    scene = attrs.get("scene") or {}
-    g = float(np.linalg.norm(scene.get("gravity", (0.0, 0.0, -9.81))))
-    rho_f = float((scene.get("fluid") or {}).get("density", 1000.0))
-    big = max(species, key=lambda s: s.diameter, default=None)
-    if big is None or g == 0 or big.density <= rho_f:
-        return 1.0
-    return math.sqrt((big.density / rho_f - 1.0) * g * big.diameter)
-
-
-def shields_numbers(
-    attrs: dict[str, Any], species: list[SpeciesInfo], length: float
-) -> dict[str, float]:
-    """Shields number per species: from the root attribute ``derived``, else computed.
-
-    theta = 8 mu U_b / D / ((rho_p - rho_f) |g| d), the laminar wall shear stress over the
-    particles' apparent weight per area.
-    """
-    derived = attrs.get("derived") or {}
-    given = (
-        _first(derived, "shields", "shields_numbers", "shields_number")
-        if isinstance(derived, dict)
-        else None
-    )
-    if isinstance(given, list | tuple) and len(given) == len(species):
-        given = {s.name: v for s, v in zip(species, given, strict=True)}
-    if isinstance(given, dict):
-        return {
-            s.name: float(given[s.name])
-            for s in species
-            if isinstance(given.get(s.name), int | float)
-        }
-    scene = attrs.get("scene") or {}
-    fluid = scene.get("fluid") or {}
-    rho_f = float(fluid.get("density", 1000.0))
-    mu = rho_f * float(fluid.get("kinematic_viscosity", 1.0e-6))
-    g = float(np.linalg.norm(scene.get("gravity", (0.0, 0.0, -9.81))))
-    ub = bulk_velocity(attrs)
-    out = {}
-    for s in species:
-        weight = (s.density - rho_f) * g * s.diameter
-        if ub > 0 and weight > 0:
-            out[s.name] = 8.0 * mu * ub / length / weight
-    return out
-
-
-def _sphere_mesh(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Unit icosphere: vertices (V, 3) and faces (F, 3)."""
-    t = (1.0 + math.sqrt(5.0)) / 2.0
-    verts = [
-        (-1, t, 0),
-        (1, t, 0),
-        (-1, -t, 0),
-        (1, -t, 0),
-        (0, -1, t),
-        (0, 1, t),
-        (0, -1, -t),
-        (0, 1, -t),
-        (t, 0, -1),
-        (t, 0, 1),
-        (-t, 0, -1),
-        (-t, 0, 1),
-    ]
-    faces = [
-        (0, 11, 5),
-        (0, 5, 1),
-        (0, 1, 7),
-        (0, 7, 10),
-        (0, 10, 11),
-        (1, 5, 9),
-        (5, 11, 4),
-        (11, 10, 2),
-        (10, 7, 6),
-        (7, 1, 8),
-        (3, 9, 4),
-        (3, 4, 2),
-        (3, 2, 6),
-        (3, 6, 8),
-        (3, 8, 9),
-        (4, 9, 5),
-        (2, 4, 11),
-        (6, 2, 10),
-        (8, 6, 7),
-        (9, 8, 1),
-    ]
-    v = [np.asarray(p, dtype=np.float64) / np.linalg.norm(p) for p in verts]
-    for _ in range(subdivisions):
-        cache: dict[tuple[int, int], int] = {}
-        new_faces = []
-        for a, b, c in faces:
-            mids = []
-            for e0, e1 in ((a, b), (b, c), (c, a)):
-                key = (min(e0, e1), max(e0, e1))
-                if key not in cache:
-                    m = v[e0] + v[e1]
-                    v.append(m / np.linalg.norm(m))
-                    cache[key] = len(v) - 1
-                mids.append(cache[key])
-            ab, bc, ca = mids
-            new_faces += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        faces = new_faces
-    return np.array(v, dtype=np.float32), np.array(faces, dtype=np.uint32)
-
-
-def pipe_mesh(
-    length: float, radius: float, centre: npt.ArrayLike, segments: int = 64
-) -> tuple[np.ndarray, np.ndarray]:
-    """Open cylinder along x from 0 to ``length`` around (y, z) = ``centre``."""
-    yc, zc = np.asarray(centre, dtype=np.float64)
-    phi = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
-    ring = np.stack([yc + radius * np.cos(phi), zc + radius * np.sin(phi)], axis=1)
-    verts = np.concatenate(
-        [
-            np.column_stack([np.zeros(segments), ring]),
-            np.column_stack([np.full(segments, length), ring]),
-        ]
-    )
-    i = np.arange(segments)
-    j = (i + 1) % segments
-    faces = np.concatenate(
-        [np.stack([i, j, i + segments], 1), np.stack([j, j + segments, i + segments], 1)]
-    )
-    return verts.astype(np.float32), faces.astype(np.uint32)
-
-
-def box_wall_meshes(
-    lengths: npt.ArrayLike, walls: tuple[str, ...]
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """One quad (vertices, faces) per no-slip wall face of the box [0, L]."""
-    lx, ly, lz = np.asarray(lengths, dtype=np.float64)
-    corners = np.array(
-        [[x, y, z] for x in (0.0, lx) for y in (0.0, ly) for z in (0.0, lz)], dtype=np.float32
-    )
-    axis = {"x": 0, "y": 1, "z": 2}
-    out = []
-    for wall in walls:
-        a, side = axis[wall[0]], wall[1]
-        value = 0.0 if side == "-" else float(np.asarray(lengths)[a])
-        idx = [k for k in range(8) if corners[k, a] == value]
-        quad = corners[idx]
-        # Order the four corners around the face.
-        others = [b for b in range(3) if b != a]
-        centre = quad.mean(axis=0)
-        ang = np.arctan2(
-            quad[:, others[1]] - centre[others[1]], quad[:, others[0]] - centre[others[0]]
-        )
-        quad = quad[np.argsort(ang)]
-        out.append((quad, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)))
-    return out
-
-
-def box_edges(lengths: npt.ArrayLike) -> np.ndarray:
-    """The twelve edges of the box [0, L] as line segments (12, 2, 3)."""
-    lx, ly, lz = np.asarray(lengths, dtype=np.float64)
-    c = np.array([[x, y, z] for x in (0.0, lx) for y in (0.0, ly) for z in (0.0, lz)])
-    segs = [
-        (c[a], c[b])
-        for a in range(8)
-        for b in range(a + 1, 8)
-        if np.count_nonzero(c[a] != c[b]) == 1
-    ]
-    return np.array(segs, dtype=np.float32)
-
-
-def fit_distance(
-    corners: FloatArray,
-    look_at: FloatArray,
-    direction: FloatArray,
-    fov: float = CAMERA_FOV,
-    aspect: float = VIEW_ASPECT,
-    margin: float = 1.08,
-) -> float:
-    """Distance from ``look_at`` along ``direction`` (unit, towards the camera) at which every
-    corner lies inside the view: vertical field of view ``fov``, width ``aspect`` x height.
-
-    A point q (relative to ``look_at``) is at depth dist - q.d; it fits while its sideways and
-    upward offsets over that depth stay within the tangents of the half-angles.
-    """
-    d = np.asarray(direction, dtype=np.float64)
-    up = np.array([0.0, 0.0, 1.0])
-    right = np.cross(-d, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.array([1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    upward = np.cross(right, -d)
-    q = np.asarray(corners, dtype=np.float64) - np.asarray(look_at, dtype=np.float64)
-    tan_v = math.tan(0.5 * fov)
-    tan_h = aspect * tan_v
-    need = q @ d + np.maximum(np.abs(q @ right) / tan_h, np.abs(q @ upward) / tan_v)
-    return margin * float(np.max(need))
-
-
-def bed_mask(u_x: npt.ArrayLike, u_ref: float, fraction: float = BED_SPEED_FRACTION) -> np.ndarray:
-    """Bed particles: streamwise speed |u_x| below ``fraction`` of the reference velocity."""
-    return np.abs(np.asarray(u_x, dtype=np.float64)) < fraction * u_ref
-
-
-def all_at_rest(velocity: npt.ArrayLike) -> bool:
-    """Every particle exactly at rest: the initial state of a run (t = 0), where slowness says
-    nothing about a bed, so that no particle is marked."""
-    return not np.any(np.asarray(velocity))
-
-
-def _cap_volume(h: FloatArray, r: FloatArray) -> FloatArray:
-    """Volume of the part of a sphere of radius r below a plane at height h above its bottom."""
-    h = np.clip(h, 0.0, 2.0 * r)
-    return np.pi * h * h * (3.0 * r - h) / 3.0
-
-
-@dataclass
-class BedSurface:
-    """Height of the top of the bed on a grid of (x, y) columns, in metres."""
-
-    x: FloatArray
-    y: FloatArray
-    height: FloatArray
-    has_bed: npt.NDArray[np.bool_]
-
-
-def bed_surface(
-    positions: FloatArray,
-    radii: FloatArray,
-    domain: Domain,
-    d_ref: float,
-    threshold: float = BED_CONCENTRATION,
-) -> BedSurface:
-    """Height of the top of the bed per (x, y) column, from the local solid concentration.
-
-    Columns are ``2 d`` along x and ``d`` across y (d the largest particle diameter), cut in
-    slabs of ``d / 4`` along z, but at most ``SURFACE_BINS`` (64, 32, 96) of them so that the
-    cost stays bounded for many small particles. Each particle's volume goes to the slabs it
-    spans (sphere caps); the concentration is the solid volume over the fluid volume of the
-    cell (inside the pipe), smoothed over four slabs along z. The bed is the run of cells,
-    starting within one diameter of the bottom wall, where the concentration is at least
-    ``threshold``; its top is the bed height. A column without such a run keeps the wall
-    height and ``has_bed`` False.
-    """
-    lx = float(domain.lengths[0])
-    if domain.kind == "pipe" and domain.pipe_diameter is not None:
-        r_pipe = 0.5 * domain.pipe_diameter
-        yc, zc = domain.axis
-        y_lo, y_hi, z_lo, z_hi = yc - r_pipe, yc + r_pipe, zc - r_pipe, zc + r_pipe
-    else:
-        y_lo, y_hi, z_lo, z_hi = 0.0, float(domain.lengths[1]), 0.0, float(domain.lengths[2])
-    bx, by, bz = SURFACE_BINS
-    nx = max(1, min(bx, int(round(lx / (2.0 * d_ref)))))
-    ny = max(1, min(by, int(round((y_hi - y_lo) / d_ref))))
-    dz = max(0.25 * d_ref, (z_hi - z_lo) / bz)
-    nz = max(1, int(math.ceil((z_hi - z_lo) / dz)))
-    hx, hy = lx / nx, (y_hi - y_lo) / ny
-    yb = y_lo + (np.arange(ny) + 0.5) * hy
-    zb = z_lo + (np.arange(nz) + 0.5) * dz
-
-    # Fraction of each (y, z) cell inside the fluid, by sub-sampling.
-    sub = (np.arange(6) + 0.5) / 6.0
-    ys = y_lo + (np.arange(ny)[:, None] + sub[None, :]) * hy
-    zs = z_lo + (np.arange(nz)[:, None] + sub[None, :]) * dz
-    if domain.kind == "pipe" and domain.pipe_diameter is not None:
-        inside = (ys[:, None, :, None] - yc) ** 2 + (zs[None, :, None, :] - zc) ** 2 <= r_pipe**2
-        fluid_frac = inside.mean(axis=(2, 3))
-    else:
-        fluid_frac = np.ones((ny, nz))
-    fluid_vol = fluid_frac * hx * hy * dz
-
-    solid = np.zeros(nx * ny * nz)
-    if len(positions):
-        ix = np.floor(np.mod(positions[:, 0], lx) / hx).astype(np.int64) % nx
-        iy = np.clip(np.floor((positions[:, 1] - y_lo) / hy).astype(np.int64), 0, ny - 1)
-        bottom = positions[:, 2] - radii
-        k0 = np.floor((bottom - z_lo) / dz).astype(np.int64)
-        span = int(math.ceil(2.0 * float(np.max(radii)) / dz)) + 1
-        for k in range(span):
-            kk = k0 + k
-            lo = z_lo + kk * dz - bottom
-            vol = _cap_volume(lo + dz, radii) - _cap_volume(lo, radii)
-            ok = (kk >= 0) & (kk < nz) & (vol > 0)
-            cell = (ix[ok] * ny + iy[ok]) * nz + kk[ok]
-            solid += np.bincount(cell, weights=vol[ok], minlength=solid.size)
-    solid = solid.reshape(nx, ny, nz)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        conc = np.where(fluid_vol > 0.05 * hx * hy * dz, solid / fluid_vol, 0.0)
-    # Moving average over four slabs (k - 2 ... k + 1).
-    padded = np.pad(conc, ((0, 0), (0, 0), (2, 2)))
-    csum = np.concatenate([np.zeros((nx, ny, 1)), np.cumsum(padded, axis=2)], axis=2)
-    dense = (csum[:, :, 4:] - csum[:, :, :-4])[:, :, :nz] / 4.0 >= threshold
-
-    # top[..., k]: the highest slab of the dense run through slab k (k itself if not dense).
-    top = np.broadcast_to(np.arange(nz), dense.shape).copy()
-    for k in range(nz - 2, -1, -1):
-        run = dense[:, :, k] & dense[:, :, k + 1]
-        top[:, :, k] = np.where(run, top[:, :, k + 1], k)
-    floor = domain.floor(yb)
-    start = np.searchsorted(zb, floor)
-    reach = np.searchsorted(zb, floor + d_ref)
-    k_idx = np.arange(nz)
-    window = (k_idx[None, :] >= start[:, None]) & (k_idx[None, :] <= reach[:, None])
-    hits = dense & window[None, :, :]
-    has_bed = hits.any(axis=2)
-    first = np.argmax(hits, axis=2)
-    k_top = np.take_along_axis(top, first[:, :, None], axis=2)[:, :, 0]
-    height = np.where(has_bed, zb[k_top] + 0.5 * dz, floor[None, :])
-    xb = (np.arange(nx) + 0.5) * hx
-    return BedSurface(x=xb, y=yb, height=height, has_bed=has_bed)
-
-
-def surface_mesh(surface: BedSurface, period: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Triangle mesh of a bed surface; with a period the first column is repeated at x + period.
-
-    Only the quads with a bed at one of their corners at least are kept.
-    """
-    x, h, has = surface.x, surface.height, surface.has_bed
-    if period is not None:
-        x = np.append(x, x[0] + period)
-        h = np.concatenate([h, h[:1]], axis=0)
-        has = np.concatenate([has, has[:1]], axis=0)
-    nx, ny = h.shape
-    gx, gy = np.meshgrid(x, surface.y, indexing="ij")
-    verts = np.stack([gx, gy, h], axis=-1).reshape(-1, 3)
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    a, b = idx[:-1, :-1], idx[1:, :-1]
-    c, d = idx[1:, 1:], idx[:-1, 1:]
-    keep = (has[:-1, :-1] | has[1:, :-1] | has[1:, 1:] | has[:-1, 1:]).ravel()
-    quads = np.stack([a.ravel(), b.ravel(), c.ravel(), d.ravel()], axis=1)[keep]
-    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    return verts.astype(np.float32), faces.astype(np.uint32)
-
-
-def concentration_image(
-    conc: FloatArray, vmax: float, pixels: int = 180, mask: npt.NDArray[np.bool_] | None = None
-) -> np.ndarray:
-    """RGB image of a cross-section map (y, z): y to the right, z up, viridis, grey outside."""
-    rgb = colormap(conc.T[::-1], 0.0, vmax)
-    if mask is not None:
-        rgb[~mask.T[::-1]] = (235, 235, 235)
-    scale = max(1, pixels // max(conc.shape))
-    return np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
-
 
 def _gradient_html(vmax: float, label: str) -> str:
-    stops = ", ".join(f"rgb{tuple(int(c) for c in rgb)}" for rgb in _VIRIDIS)
+    stops = ", ".join(f"rgb{tuple(int(c) for c in rgb)}" for rgb in VIRIDIS)
     return (
         f"<div style='font-size:0.8em'>{html.escape(label)}"
         f"<div style='height:12px;background:linear-gradient(to right, {stops})'></div>"
         f"<div style='display:flex;justify-content:space-between'><span>0</span>"
         f"<span>{vmax / 2:.2g}</span><span>{vmax:.2g}</span></div></div>"
     )
-
-
-def _open_store(store: str | Path, token: str | None) -> zarr.abc.store.Store:
-    """A read-only zarr store for a local path or an HTTP(S) URL (bearer token as a header)."""
-    text = str(store)
-    if text.startswith(("http://", "https://")):
-        options: dict[str, Any] = {}
-        if token:
-            options["headers"] = {"Authorization": f"Bearer {token}"}
-        return zarr.storage.FsspecStore.from_url(
-            text.rstrip("/"), storage_options=options, read_only=True
-        )
-    return zarr.storage.LocalStore(Path(text), read_only=True)
-
-
-class StoreReader:
-    """Reads a result store as it grows: root attributes, frames, series and maps.
-
-    Array shapes are re-read on :meth:`refresh` (metadata only); the frame count is the least
-    of the lengths of ``time`` and ``particles/position`` so that a frame being written is not
-    shown before its time stamp is.
-    """
-
-    SERIES = ("pressure_gradient", "flow_rate", "kinetic_energy", "bed_height", "particle_flux")
-
-    def __init__(self, store: str | Path, token: str | None = None) -> None:
-        self.location = str(store)
-        if not self.location.startswith(("http://", "https://")) and not Path(store).is_dir():
-            raise FileNotFoundError(f"no result store at {self.location}")
-        self._store = _open_store(store, token)
-        self._lock = threading.RLock()
-        self.attrs: dict[str, Any] = {}
-        self.n_frames = 0
-        self.n_particles = 0
-        self.diameter: FloatArray = np.zeros(0)
-        self.species_id: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
-        self._arrays: dict[str, zarr.Array | None] = {}
-        self._block: tuple[int, int, np.ndarray, np.ndarray] | None = None
-        self.refresh()
-        if not self.attrs and self.location.startswith(("http://", "https://")):
-            raise FileNotFoundError(f"no result store at {self.location} (not there yet?)")
-
-    def _array(self, path: str) -> zarr.Array | None:
-        try:
-            arr = zarr.open_array(self._store, path=path, mode="r", zarr_format=3)
-        except _MISSING:
-            return None
-        return arr if isinstance(arr, zarr.Array) else None
-
-    def refresh(self) -> bool:
-        """Re-read the root attributes and the array shapes; True if the frame count changed."""
-        with self._lock:
-            try:
-                root = zarr.open_group(self._store, mode="r", zarr_format=3, use_consolidated=False)
-                self.attrs = dict(root.attrs)
-            except _MISSING:
-                self.attrs = {}
-            for name in ("time", "step", "particles/position", "particles/velocity"):
-                self._arrays[name] = self._array(name)
-            if len(self.diameter) == 0:
-                diameter = self._array("particles/diameter")
-                species = self._array("particles/species")
-                if diameter is not None and species is not None and diameter.shape[0]:
-                    self.diameter = np.asarray(diameter[:], dtype=np.float64)
-                    self.species_id = np.asarray(species[:], dtype=np.int64)
-                    self.n_particles = len(self.diameter)
-            lengths = [
-                a.shape[0]
-                for k, a in self._arrays.items()
-                if a is not None and k in ("time", "particles/position")
-            ]
-            n = min(lengths) if len(lengths) == 2 and self.n_particles else 0
-            changed = n != self.n_frames
-            if n < self.n_frames:  # truncated (a resumed run): cached frames may be stale
-                self._block = None
-            self.n_frames = n
-            return changed
-
-    @property
-    def status(self) -> str:
-        """The store's ``status`` attribute (``running``, ``finished``, ``failed``) or ''."""
-        return str(self.attrs.get("status", ""))
-
-    def _value(self, name: str, frame: int) -> Any:
-        arr = self._arrays.get(name)
-        if arr is None or frame >= arr.shape[0]:
-            return None
-        return arr[frame]
-
-    def time(self, frame: int) -> float:
-        """Simulated time of a frame (s)."""
-        with self._lock:
-            value = self._value("time", frame)
-        return float(value) if value is not None else float("nan")
-
-    def step(self, frame: int) -> int | None:
-        """Step number of a frame, if the store holds ``step``."""
-        with self._lock:
-            value = self._value("step", frame)
-        return int(value) if value is not None else None
-
-    def frame(self, frame: int) -> tuple[FloatArray, FloatArray]:
-        """Positions and velocities (n_p, 3) of a frame (velocities zero if absent).
-
-        A store chunks several frames together (the engine: 64), and zarr decodes whole chunks,
-        so the frames of the chunk read last are kept, as float32 (up to ``BLOCK_CACHE_BYTES``):
-        playing through a chunk reads it once.
-        """
-        with self._lock:
-            block = self._block
-            if block is None or not block[0] <= frame < block[1]:
-                block = self._read_block(frame)
-            start, _, pos, vel = block
-            return (
-                pos[frame - start].astype(np.float64),
-                vel[frame - start].astype(np.float64),
-            )
-
-    def _read_block(self, frame: int) -> tuple[int, int, np.ndarray, np.ndarray]:
-        pos_arr = self._arrays["particles/position"]
-        vel_arr = self._arrays.get("particles/velocity")
-        assert pos_arr is not None
-        size = pos_arr.chunks[0]
-        start = frame - frame % size
-        stop = min(start + size, self.n_frames)
-        if (stop - start) * 2 * 4 * self.n_particles * 3 > BLOCK_CACHE_BYTES:
-            start, stop = frame, frame + 1
-        pos = np.asarray(pos_arr[start:stop], dtype=np.float32)
-        vel = (
-            np.zeros_like(pos)
-            if vel_arr is None or vel_arr.shape[0] < stop
-            else np.asarray(vel_arr[start:stop], dtype=np.float32)
-        )
-        self._block = (start, stop, pos, vel)
-        return self._block
-
-    def times(self) -> FloatArray:
-        """All frame times (s)."""
-        with self._lock:
-            arr = self._arrays.get("time")
-            return (
-                np.asarray(arr[: self.n_frames], dtype=np.float64)
-                if arr is not None
-                else np.zeros(0)
-            )
-
-    def series(self, name: str) -> FloatArray | None:
-        """``series/<name>`` up to the current frame count, or None if absent."""
-        with self._lock:
-            arr = self._array(f"series/{name}")
-            if arr is None or arr.ndim != 1:
-                return None
-            n = min(arr.shape[0], self.n_frames)
-            return np.asarray(arr[:n], dtype=np.float64)
-
-    def stats(self, name: str) -> FloatArray | None:
-        """``stats/<name>`` (species, y, z) or a coordinate (1-D), or None if absent/empty."""
-        with self._lock:
-            arr = self._array(f"stats/{name}")
-            if arr is None or 0 in arr.shape:
-                return None
-            return np.asarray(arr[...], dtype=np.float64)
 
 
 @dataclass
@@ -799,7 +140,7 @@ class StoreViewer:
             show_share_button=False,
             titlebar_content=None,
         )
-        self._sphere = _sphere_mesh(2)
+        self._sphere = sphere_mesh(2)
         self._build_gui()
         self._draw_walls()
         self._set_initial_camera()
@@ -1410,22 +751,3 @@ def serve_store(
         pass
     finally:
         viewer.close()
-
-
-__all__: list[str] = [
-    "BedSurface",
-    "Domain",
-    "SpeciesInfo",
-    "StoreReader",
-    "StoreViewer",
-    "bed_mask",
-    "bed_surface",
-    "colormap",
-    "domain_from_attrs",
-    "serve_store",
-    "reference_length",
-    "shields_numbers",
-    "species_from_attrs",
-    "start_viewer",
-    "surface_mesh",
-]
