@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pipebed.viewer.geometry import colormap
-from pipebed.viewer.reader import Domain, FloatArray
+from pipebed.viewer.geometry import FloatArray, colormap
+from pipebed.viewer.reader import Domain
 
 #: Bed particles: streamwise speed below this fraction of the reference velocity.
 BED_SPEED_FRACTION = 0.1

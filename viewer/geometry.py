@@ -7,7 +7,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from pipebed.viewer.reader import FloatArray
+FloatArray = npt.NDArray[np.float64]
 
 #: Fixed species palette (RGB), in the order of the scene's species list.
 PALETTE: tuple[tuple[int, int, int], ...] = (

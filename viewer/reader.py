@@ -14,10 +14,7 @@ import zarr
 import zarr.errors
 import zarr.storage
 
-from pipebed.viewer.geometry import species_colour
-
-FloatArray = npt.NDArray[np.float64]
-
+from pipebed.viewer.geometry import FloatArray, species_colour
 
 #: Most bytes of frames (positions and velocities) the reader keeps from its last chunk.
 BLOCK_CACHE_BYTES = 256 * 2**20
