@@ -50,7 +50,7 @@ def start_server(data_dir: Path) -> tuple[subprocess.Popen[bytes], str]:
         "PIPEBED_MAX_QUEUED": "1000",
         "PIPEBED_THREADS_PER_WORKER": "1",
     }
-    code = f"from server.app import serve; serve('127.0.0.1', {port}, {str(data_dir)!r}, 1)"
+    code = f"from pipebed.server.app import serve; serve('127.0.0.1', {port}, {str(data_dir)!r}, 1)"
     proc = subprocess.Popen(
         [sys.executable, "-c", code],
         env=env,

@@ -49,7 +49,7 @@ def main() -> None:
     env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get(
         "NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba"))}
     with tempfile.TemporaryDirectory() as data:
-        code = f"from server.app import serve; serve('127.0.0.1', {port}, {data!r}, 1)"
+        code = f"from pipebed.server.app import serve; serve('127.0.0.1', {port}, {data!r}, 1)"
         proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:

@@ -128,7 +128,7 @@ def banner(settings: Settings, viewer: bool) -> str:
         query = "?token=TOKEN" if protected else ""
         lines.append(f"  3D view        {base}/jobs/<job id>/view{query}  (open it in a browser)")
     token = ", token=TOKEN" if protected else ""
-    lines.append(f"  from Python    from client import Client; Client({base!r}{token})")
+    lines.append(f"  from Python    from pipebed import Client; Client({base!r}{token})")
     lines.append(f"  data           {settings.data_dir.resolve()}")
     return "\n".join(lines)
 

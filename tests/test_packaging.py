@@ -5,6 +5,7 @@ dependencies."""
 from __future__ import annotations
 
 import ast
+import re
 import shutil
 import subprocess
 import sys
@@ -31,6 +32,23 @@ def test_no_module_imports_the_bare_folder_names() -> None:
             bare += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
                      if n.split(".")[0] in {"engine", "server", "client", "viewer"}]
     assert not bare, bare
+
+
+def test_no_code_in_strings_or_docs_imports_the_bare_folder_names() -> None:
+    """The same for code in strings (subprocess scripts, the server's banner and landing page)
+    and in the docs: ``python -c "import engine"`` from the repository root would load a second
+    copy of the engine and compile its kernels again under the other name."""
+    pattern = re.compile(r"(?<!pipebed )\bimport (\w+, )*(engine|server|client|viewer)\b"
+                         r"|\bfrom (engine|server|client|viewer)(\.\w+)* import\b")
+    hits = []
+    for path in ROOT.rglob("*"):
+        rel = path.relative_to(ROOT)
+        if (path.suffix not in {".py", ".md", ".sh", ".toml"} or path.name == "test_packaging.py"
+                or any(part.startswith(".") for part in rel.parts)):
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            hits += [f"{rel}:{n} {m.group(0)}" for m in pattern.finditer(line)]
+    assert not hits, hits
 
 
 def test_the_core_install_is_the_client_only() -> None:

@@ -74,7 +74,7 @@ def numba_cache() -> None:
     A cold cache takes minutes on two cores; the tests' time limits count their bodies only."""
     NUMBA_CACHE.mkdir(parents=True, exist_ok=True)
     code = (
-        "import tempfile, engine\n"
+        "import tempfile\nfrom pipebed import engine\n"
         f"scene = engine.Scene.model_validate({tiny_scene(steps=2)!r})\n"
         "with tempfile.TemporaryDirectory() as tmp:\n"
         "    engine.run(scene, tmp + '/warm.zarr')\n"
@@ -104,7 +104,7 @@ class ServerProcess:
 
     def start(self) -> ServerProcess:
         code = (
-            "from server.app import serve; "
+            "from pipebed.server.app import serve; "
             f"serve('127.0.0.1', {self.port}, {str(self.data_dir)!r}, {self.workers}, "
             f"{self.dask!r}, {self.token!r})"
         )
@@ -328,7 +328,8 @@ def test_landing_page_says_where_things_are(server: ServerProcess):
         assert anonymous.get(links["health"]).status_code == 200
         page = anonymous.get("/", headers={"Accept": "text/html,application/xhtml+xml,*/*;q=0.8"})
         assert page.headers["content-type"].startswith("text/html")
-        assert f'href="{server.url}/jobs"' in page.text and "from client import Client" in page.text
+        assert f'href="{server.url}/jobs"' in page.text
+        assert "from pipebed import Client" in page.text
     log = server.log.read_text()
     assert f"jobs           http://127.0.0.1:{server.port}/jobs" in log
     assert f"http://127.0.0.1:{server.port}/jobs/<job id>/view?token=TOKEN" in log

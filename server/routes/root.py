@@ -113,7 +113,7 @@ def landing(request: Request) -> Any:
         f"<h1>{html.escape(request.app.title)}</h1><p>{html.escape(request.app.summary or '')}</p>"
         f"<ul>{items}</ul>"
         "<h2>From Python</h2>"
-        f"<pre>from client import Client\nc = Client({base!r}{token})\n"
+        f"<pre>from pipebed import Client\nc = Client({base!r}{token})\n"
         "job = c.submit('scenes/first.toml')\njob.wait()\nds = job.open()</pre>"
         "</body></html>"
     )
