@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
+from .domain import Domain as GridDomain
 from .markers import marker_count
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -518,6 +519,8 @@ class Derived:
     dx: float
     grid: tuple[int, int, int]
     lengths: tuple[float, float, float]
+    domain: GridDomain
+    """The domain on this grid (engine/domain.py): what grid, walls, statistics and store read."""
     cells_per_diameter: float | None
     dt: float
     dt_mode: str
@@ -694,6 +697,8 @@ def _derive(scene: Scene) -> Derived:
         dx=dx,
         grid=grid,
         lengths=lengths,
+        domain=GridDomain(scene.domain.kind, lengths, tuple(scene.domain.walls),
+                          getattr(scene.domain, "diameter", None)),
         cells_per_diameter=(d_max / dx) if d_max else None,
         dt=dt,
         dt_mode=dt_mode,

@@ -25,7 +25,7 @@ from .grid import Grid
 from .ibm import ContactSetup, ParticleModel, pipe_solid_masks
 from .placement import random_positions, settle
 from .pressure import PoissonSolver
-from .rigid import ContactParams, Geometry, Particles
+from .rigid import ContactParams, Particles
 from .scene import CFL_LIMIT, Scene
 from .walls import PipeWall
 
@@ -40,13 +40,14 @@ class Simulation:
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         self.derived = d = scene.derived()
-        self.grid = grid = Grid(d.grid, d.dx, tuple(scene.domain.walls))
+        self.domain = d.domain
+        self.grid = grid = Grid(d.grid, d.dx, d.domain.walls)
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
         self.u, self.v, self.w, self.p = (grid.zeros() for _ in range(4))
         self._star = [grid.zeros() for _ in range(3)]
         self._rhs = [grid.zeros() for _ in range(3)]
         self.pressure = PoissonSolver(grid)
-        self.wall = PipeWall(grid, scene.domain.diameter) if scene.domain.kind == "pipe" else None
+        self.wall = PipeWall(grid, d.domain) if d.domain.kind == "pipe" else None
         self.flow = self._flow_control() if scene.flow is not None else None
         self.models = list(d.models)
         self.particles: Particles | None = None
@@ -84,12 +85,7 @@ class Simulation:
     def _build_particles(self) -> None:
         """Particles placed at random (seeded) and by hand, their contacts and their IBM."""
         scene, d, grid = self.scene, self.derived, self.grid
-        if scene.domain.kind == "pipe":
-            geometry = Geometry.pipe(grid.lengths[0], grid.lengths[1], scene.domain.diameter)
-        elif scene.domain.kind == "box":
-            geometry = Geometry.box(list(grid.lengths), list(scene.domain.walls))
-        else:
-            geometry = Geometry.periodic_box(list(grid.lengths))
+        geometry = d.domain.particle_geometry()
         names = [s.name for s in scene.species]
         position, species = random_positions(
             geometry, [s.diameter for s in scene.species],

@@ -80,9 +80,7 @@ class ParticleStatistics:
         scene = sim.scene
         g = np.asarray(scene.gravity)
         vertical = 2 if abs(g[2]) >= abs(g[1]) else 1
-        floor = 0.0
-        if sim.wall is not None:
-            floor = sim.wall.centre[vertical - 1] - sim.wall.radius
+        floor = sim.domain.floor(vertical)
         strip = max(s.diameter for s in scene.species)
         return cls(len(scene.species), sim.grid.shape[1:], sim.grid.dx, sim.grid.lengths[0],
                    vertical, strip, floor)

@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit, prange
 
 from .boundary import fill_velocity_ghosts
+from .domain import Domain
 from .grid import Grid
 
 
@@ -84,12 +85,12 @@ def force_wall(f: np.ndarray, j: np.ndarray, k: np.ndarray, j_nb: np.ndarray, k_
 
 
 class PipeWall:
-    """The seamless virtual boundary of a pipe along x of radius R centred in the box."""
+    """The seamless virtual boundary of the domain's pipe (along x, radius R, axis ``centre``)."""
 
-    def __init__(self, grid: Grid, diameter: float) -> None:
+    def __init__(self, grid: Grid, domain: Domain) -> None:
         self.grid = grid
-        self.radius = diameter / 2.0
-        self.centre = (grid.lengths[1] / 2.0, grid.lengths[2] / 2.0)
+        self.radius = domain.radius
+        self.centre = domain.centre
         self.points = [forcing_points(grid, c, self.radius, self.centre) for c in range(3)]
         self.buffers = [np.zeros((grid.shape[0], p.j.size)) for p in self.points]
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)

@@ -11,6 +11,7 @@ import pytest
 
 from pipebed.engine import ibm
 from pipebed.engine.boundary import fill_velocity_ghosts
+from pipebed.engine.domain import Domain
 from pipebed.engine.grid import Grid
 from pipebed.engine.markers import (
     marker_count,
@@ -364,7 +365,7 @@ def test_reaction_equals_fluid_momentum_near_pipe_wall() -> None:
     from pipebed.engine.walls import PipeWall
 
     grid = Grid((16, 24, 24), DX)
-    wall = PipeWall(grid, 2.2)
+    wall = PipeWall(grid, Domain("pipe", grid.lengths, (), 2.2))
     masks = ibm.pipe_solid_masks(wall)
     centre = np.array([0.7, 1.2 + 1.1 - 0.3, 1.25])
     particles = Particles.create([centre], radius=0.4, density=2500.0, fixed=True)
@@ -390,7 +391,7 @@ def test_kept_shares_match_spreading_on_pipe_fluid_points() -> None:
     from pipebed.engine.walls import PipeWall
 
     grid = Grid((8, 20, 20), DX)
-    wall = PipeWall(grid, 1.7)
+    wall = PipeWall(grid, Domain("pipe", grid.lengths, (), 1.7))
     particles = Particles.create([[0.4, 1.0, 1.0]], radius=0.2, density=2500.0)
     model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
                               solid_masks=ibm.pipe_solid_masks(wall))

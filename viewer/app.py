@@ -48,6 +48,7 @@ from pipebed.viewer.geometry import (
     CAMERA_FOV,
     PIPE_COLOUR,
     VIRIDIS,
+    FloatArray,
     bed_colour,
     box_edges,
     box_wall_meshes,
@@ -58,7 +59,6 @@ from pipebed.viewer.geometry import (
     sphere_mesh,
 )
 from pipebed.viewer.reader import (
-    FloatArray,
     StoreReader,
     bulk_velocity,
     domain_from_attrs,
