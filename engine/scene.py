@@ -3,8 +3,8 @@
 The keys are the public contract of ``shared/interface.md`` section 1 (SI units throughout).
 Unknown keys are rejected with their path; cross-field rules (particles that do not fit, overlap,
 a time step beyond the stability limit, ...) are reported with the path of the offending key.
-``Scene.derived()`` computes once the numbers a user checks before running: grid, dx, dt, Re_b,
-CFL, viscous number, Shields numbers, particle counts, memory and cost.
+``Scene.derived()`` (engine/derived.py) computes once the numbers a user checks before running:
+grid, dx, dt, Re_b, CFL, viscous number, Shields numbers, particle counts, memory and cost.
 """
 
 from __future__ import annotations
@@ -13,19 +13,17 @@ import difflib
 import json
 import math
 import tomllib
-from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
-from .domain import Domain as GridDomain
-from .markers import marker_count
+if TYPE_CHECKING:
+    from .derived import Derived
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegativeFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -54,19 +52,6 @@ LIGHT_MARGIN = 2.5
 the fluid on coarse grids (measured, case 1 at Re_b = 920 with collisions off: rho_p / rho_f =
 1.2 grows without bound at 6 cells per diameter, 1.5 does not; 1.06 grows at 8 cells and not at
 10): a pipe flow needs rho_p / rho_f >= 1 + LIGHT_MARGIN / (d / dx)."""
-NS_PER_CELL_STEP = 300.0
-"""Fluid cost per cell and step for estimates: the 96 x 96 x 320 pipe measured 1302 ns on one
-thread with about a quarter of a core free (docs/performance.md), scaled by that load."""
-NS_PER_MARKER_STEP = 400.0
-"""Measured IBM cost per marker and step (interpolate + spread, three stages), for estimates."""
-NS_PER_PARTICLE_SUBSTEP = 1000.0
-"""Contact cost per particle and sub-step for estimates (docs/performance_contacts.md: 2-4 us
-on a machine loaded about 4x, linear in the number of particles)."""
-BYTES_PER_CELL = 8 * 24
-"""Memory of the fluid per cell: 24 float64 arrays (velocities, pressure, RK3 stores, scratch)."""
-BYTES_PER_MARKER = 470
-"""Memory per IBM marker (positions, weights, stencils; measured by the hardening review)."""
-BYTES_PER_PARTICLE = 8 * 64
 MAX_SCENE_ERRORS = 20
 """A scene's errors are reported up to this many; the rest are counted in one last error."""
 
@@ -508,243 +493,9 @@ class Scene(Model):
         return min(self.size)
 
     def derived(self) -> Derived:
-        return _derive(self)
+        from .derived import derive  # the numbers follow from the model, not the reverse
 
-
-@dataclass(frozen=True)
-class Derived:
-    """Numbers that follow from a scene (computed once, shown by ``pipebed check``)."""
-
-    fidelity: str
-    dx: float
-    grid: tuple[int, int, int]
-    lengths: tuple[float, float, float]
-    domain: GridDomain
-    """The domain on this grid (engine/domain.py): what grid, walls, statistics and store read."""
-    cells_per_diameter: float | None
-    dt: float
-    dt_mode: str
-    dt_advective_limit: float
-    dt_viscous_limit: float
-    dt_contact_limit: float
-    """dt at which impacts overlap CONTACT_OVERLAP of a diameter (inf without collisions)."""
-    velocity_scale: float
-    cfl: float
-    viscous_number: float
-    reynolds_bulk: float | None
-    shields: dict[str, float]
-    counts_random: dict[str, int]
-    counts_placed: dict[str, int]
-    particle_substeps: int
-    forcing_iterations: int
-    marker_retraction: float
-    markers: dict[str, int]
-    n_steps: int
-    """Steps to the end at the largest time step (an estimate when dt adapts to the CFL)."""
-    t_end: float
-    """Simulated time at the end (an estimate when only run.steps is given and dt adapts)."""
-    step_limit: int | None
-    """run.steps as given: the run stops after that many steps."""
-    time_limit: float | None
-    """The earlier of run.t_end and run.t_star_end as given: the run stops at that time."""
-    memory_bytes: int
-    estimated_wall_s: float
-    output_bytes: int
-    """Upper bound of the store's size (uncompressed frames, field snapshots, checkpoints)."""
-    models: list[str] = field(default_factory=list)
-
-    @cached_property
-    def n_cells(self) -> int:
-        return math.prod(self.grid)
-
-    @property
-    def n_particles(self) -> int:
-        return sum(self.counts_random.values()) + sum(self.counts_placed.values())
-
-    def as_dict(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
-        out["n_cells"] = self.n_cells
-        out["n_particles"] = self.n_particles
-        return out
-
-
-def _terminal_velocity(s: Species, fluid: Fluid, g: float) -> float:
-    """Settling speed from Schiller & Naumann drag, by fixed-point iteration (velocity scale)."""
-    if g == 0.0 or s.density == fluid.density:
-        return 0.0
-    nu = fluid.kinematic_viscosity
-    buoyant = abs(s.density / fluid.density - 1.0) * g
-    v = buoyant * s.diameter**2 / (18.0 * nu)
-    for _ in range(50):
-        re = v * s.diameter / nu
-        v = buoyant * s.diameter**2 / (18.0 * nu * (1.0 + 0.15 * re**0.687))
-    return v
-
-
-def _contact_time_step(scene: Scene, g: float) -> float:
-    """Largest dt for which a sphere hitting a wall or another sphere at its impact speed u_i
-    (its terminal velocity, or the speed it is placed with) overlaps less than
-    CONTACT_OVERLAP d: a linear spring of (21) stops it within delta = u_i T_c / pi, T_c = N dt,
-    so dt <= pi CONTACT_OVERLAP d / (N u_i), the smallest over the species (inf without
-    collisions)."""
-    if not scene.collisions.enabled or not scene.species:
-        return math.inf
-    placed_speed: dict[str, float] = {}
-    for p in scene.particles:
-        placed_speed[p.species] = max(placed_speed.get(p.species, 0.0),
-                                      float(np.linalg.norm(p.velocity)))
-    worst = math.inf
-    for s in scene.species:
-        u_i = max(_terminal_velocity(s, scene.fluid, g), placed_speed.get(s.name, 0.0))
-        if u_i > 0.0:
-            worst = min(worst, s.diameter / u_i)
-    return math.pi * CONTACT_OVERLAP * worst / scene.collisions.stretch_steps
-
-
-def _derive(scene: Scene) -> Derived:
-    num = scene.numerics
-    preset = num.preset
-    fidelity = num.fidelity or DEFAULT_FIDELITY
-    d_max = max((s.diameter for s in scene.species), default=None)
-    if num.dx is not None:
-        dx_req = num.dx
-    elif d_max is not None:
-        dx_req = d_max / (num.cells_per_diameter or preset.cells_per_diameter)
-    else:
-        dx_req = scene.reference_length / 32.0
-    size = scene.size
-    # dx is set by the cross-section (y): the pipe box or the box side fits a whole number of
-    # cells; the other directions take the nearest whole number of cells of that dx.
-    ny = max(1, round(size[1] / dx_req))
-    dx = size[1] / ny
-    grid = (max(1, round(size[0] / dx)), ny, max(1, round(size[2] / dx)))
-    lengths = (grid[0] * dx, grid[1] * dx, grid[2] * dx)
-
-    g = float(np.linalg.norm(scene.gravity))
-    nu = scene.fluid.kinematic_viscosity
-    u_b = scene.flow.bulk_velocity if scene.flow else 0.0
-    peak = {"pipe": 2.0, "box": 1.5, "periodic": 1.0}[scene.domain.kind]
-    if scene.domain.kind == "box" and not {"y-", "y+", "z-", "z+"} & set(scene.domain.walls):
-        peak = 1.0
-    u_settle = max((_terminal_velocity(s, scene.fluid, g) for s in scene.species), default=0.0)
-    radius = {s.name: s.diameter / 2.0 for s in scene.species}
-    u_hand = max((float(np.linalg.norm(p.velocity))
-                  + float(np.linalg.norm(p.angular_velocity)) * radius.get(p.species, 0.0)
-                  for p in scene.particles), default=0.0)
-    velocity_scale = max(peak * abs(u_b), u_settle, u_hand, 1e-12)
-    dt_adv = CFL_LIMIT * dx / velocity_scale
-    dt_visc = VISCOUS_LIMIT * dx**2 / nu
-    dt_contact = _contact_time_step(scene, g)
-    if num.dt is not None:
-        dt, dt_mode = num.dt, "fixed"
-    else:
-        cfl = num.cfl if num.cfl is not None else preset.cfl
-        dt = min(cfl * dx / velocity_scale, 0.9 * dt_visc)
-        dt_mode = f"cfl {cfl} (adapted to the velocity every step)"
-        if dt_contact < dt:
-            dt = dt_contact
-            dt_mode += (f", at most {dt:.3e} s so that impacts overlap below "
-                        f"{CONTACT_OVERLAP:g} d (N dt is the contact time)")
-    cfl_value = velocity_scale * dt / dx
-    d_ref = scene.reference_length
-    t_candidates = []
-    if scene.run.t_end is not None:
-        t_candidates.append(scene.run.t_end)
-    if scene.run.t_star_end is not None and u_b != 0.0:
-        t_candidates.append(scene.run.t_star_end * d_ref / abs(u_b))
-    steps_candidates = [math.ceil(t / dt - 1e-9) for t in t_candidates]
-    if scene.run.steps is not None:
-        steps_candidates.append(scene.run.steps)
-    n_steps = min(steps_candidates)
-    t_end = min(t_candidates + [n_steps * dt]) if t_candidates else n_steps * dt
-
-    counts_random = dict(zip([s.name for s in scene.species], scene._random_counts(),
-                             strict=True))
-    placed = Counter(p.species for p in scene.particles)
-    counts_placed = {s.name: placed[s.name] for s in scene.species}
-    retraction = num.marker_retraction if num.marker_retraction is not None \
-        else preset.marker_retraction
-    markers = {s.name: (num.markers or marker_count(s.diameter / dx, retraction))
-               for s in scene.species}
-    n_markers = sum(markers[n] * (counts_random[n] + counts_placed[n]) for n in markers)
-    n_cells = math.prod(grid)
-    shields = {}
-    if scene.domain.kind == "pipe" and u_b != 0.0:
-        tau_w = 8.0 * scene.fluid.dynamic_viscosity * abs(u_b) / scene.domain.diameter
-        for s in scene.species:
-            dens = abs(s.density - scene.fluid.density) * g * s.diameter
-            shields[s.name] = tau_w / dens if dens > 0 else math.inf
-    re_b = abs(u_b) * d_ref / nu if scene.flow else None
-    n_particles = sum(counts_random.values()) + sum(counts_placed.values())
-    substeps = num.particle_substeps or preset.particle_substeps
-    models = ["fluid"]
-    if scene.domain.kind == "pipe":
-        models.append("pipe_wall")
-    if scene.domain.kind == "box" and scene.domain.walls:
-        models.append("box_walls")
-    if scene.flow is not None:
-        models.append("flow_rate_control")
-    if n_particles:
-        models.append("ibm")
-        if scene.collisions.enabled:
-            models.append("wall_contacts")
-            if n_particles > 1:
-                models.append("particle_contacts")
-            if scene.collisions.lubrication:
-                models.append("lubrication")
-    return Derived(
-        fidelity=fidelity,
-        dx=dx,
-        grid=grid,
-        lengths=lengths,
-        domain=GridDomain(scene.domain.kind, lengths, tuple(scene.domain.walls),
-                          getattr(scene.domain, "diameter", None)),
-        cells_per_diameter=(d_max / dx) if d_max else None,
-        dt=dt,
-        dt_mode=dt_mode,
-        dt_advective_limit=dt_adv,
-        dt_viscous_limit=dt_visc,
-        dt_contact_limit=dt_contact,
-        velocity_scale=velocity_scale,
-        cfl=cfl_value,
-        viscous_number=nu * dt / dx**2,
-        reynolds_bulk=re_b,
-        shields=shields,
-        counts_random=counts_random,
-        counts_placed=counts_placed,
-        particle_substeps=substeps,
-        forcing_iterations=num.forcing_iterations or preset.forcing_iterations,
-        marker_retraction=retraction,
-        markers=markers,
-        n_steps=n_steps,
-        t_end=t_end,
-        step_limit=scene.run.steps,
-        time_limit=min(t_candidates) if t_candidates else None,
-        memory_bytes=(n_cells * BYTES_PER_CELL + n_markers * BYTES_PER_MARKER
-                      + n_particles * BYTES_PER_PARTICLE),
-        estimated_wall_s=n_steps * 1e-9 * (
-            n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP
-            + (3 * substeps * n_particles * NS_PER_PARTICLE_SUBSTEP if n_particles > 0 else 0)),
-        output_bytes=_output_bytes(scene.run, t_end, n_cells, n_particles),
-        models=models,
-    )
-
-
-FRAME_FLOATS_PER_PARTICLE = 12
-"""Position, velocity, angular velocity and hydrodynamic force of a particle in each frame."""
-FIELD_FLOATS_PER_CELL = 4
-"""u, v, w, p in each field snapshot and checkpoint."""
-CHECKPOINT_SLOTS = 2
-
-
-def _output_bytes(run: Run, t_end: float, n_cells: int, n_particles: int) -> int:
-    """The store's size bound: frames on run.output_interval (default t_end / 200), field
-    snapshots on run.field_interval, two checkpoint slots (float64, before compression)."""
-    n_frames = math.floor(t_end / (run.output_interval or t_end / 200.0)) + 2
-    n_fields = math.floor(t_end / run.field_interval) + 2 if run.field_interval else 0
-    return 8 * (n_frames * (n_particles * FRAME_FLOATS_PER_PARTICLE + 16)
-                + (n_fields + CHECKPOINT_SLOTS) * n_cells * FIELD_FLOATS_PER_CELL
-                + CHECKPOINT_SLOTS * n_particles * FRAME_FLOATS_PER_PARTICLE)
+        return derive(self)
 
 
 class SceneErrors:

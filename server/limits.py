@@ -1,7 +1,7 @@
 """What a job may ask of this server, checked before it is queued.
 
 Every resource a scene can ask for is bounded here from the estimates that ``pipebed check``
-shows (``engine.scene.Derived``): grid cells, steps, particles, memory, run time and the size of
+shows (``engine.derived.Derived``): grid cells, steps, particles, memory, run time and the size of
 the result store, each against a setting, and the store against the data directory's free space.
 An excess names the scene key that drives it, the estimate and the limit.
 """
@@ -13,14 +13,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from pipebed.engine.scene import (
+from pipebed.engine.derived import (
     BYTES_PER_CELL,
     BYTES_PER_MARKER,
     NS_PER_CELL_STEP,
     NS_PER_PARTICLE_SUBSTEP,
     Derived,
-    Scene,
 )
+from pipebed.engine.scene import Scene
 from pipebed.server.config import Settings
 from pipebed.server.jobs import DiskReserve
 

@@ -19,7 +19,8 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 
 from pipebed.engine import Scene
-from pipebed.engine.scene import Derived, parse_text
+from pipebed.engine.derived import Derived
+from pipebed.engine.scene import parse_text
 from pipebed.server import limits
 from pipebed.server.config import Settings
 from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
