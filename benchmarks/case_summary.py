@@ -5,7 +5,7 @@
     PYTHONPATH=/tmp/old NUMBA_CACHE_DIR=/tmp/old/.cache/numba \\
         .venv/bin/python benchmarks/case_summary.py scenes/case3.toml /tmp/old.zarr
 
-The engine is whichever ``engine`` comes first on the path (PYTHONPATH before the editable
+The engine is whichever ``pipebed`` comes first on the path (PYTHONPATH before the editable
 install). Defaults: 8 cells per large diameter, 20 particle sub-steps, to t* = 5, averages from
 t* = 2 (``--set`` adds overrides).
 """
