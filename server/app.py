@@ -11,11 +11,12 @@ from typing import Any
 import uvicorn
 from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
+from pipebed.server.attempts import AttemptService, load_key
 from pipebed.server.config import Settings
 from pipebed.server.deps import require_token
 from pipebed.server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
 from pipebed.server.jobs import DataDirLock, JobStore
-from pipebed.server.routes import health, jobs, processes, root, view
+from pipebed.server.routes import health, internal, jobs, processes, root, view
 from pipebed.server.views import Viewers
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
@@ -37,6 +38,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.store,
         app.state.executor,
         settings.data_dir,
+        results_dir=settings.results_dir,
+        attempt_key=app.state.attempt_key,
+        server_url=settings.internal_url,
         threads=settings.threads,
         checkpoint_interval=settings.checkpoint_interval,
         max_restarts=settings.max_restarts,
@@ -72,6 +76,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.hosts)
     app.state.settings = settings
     app.state.store = JobStore(settings.database_path)
+    app.state.attempt_key = load_key(settings.data_dir)
+    app.state.attempts = AttemptService(app.state.store, settings.data_dir)
     app.state.executor = make_executor(settings)
     app.state.viewers = Viewers(settings.max_viewers, settings.viewer_idle_s)
     app.include_router(root.router)
@@ -80,6 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(processes.router)
     app.include_router(processes.protected)
     app.include_router(view.router)
+    app.include_router(internal.router)
     _with_scene_schema(app)
     if protected:
 
@@ -129,6 +136,8 @@ def banner(settings: Settings, viewer: bool) -> str:
     token = ", token=TOKEN" if protected else ""
     lines.append(f"  from Python    from client import Client; Client({base!r}{token})")
     lines.append(f"  data           {settings.data_dir.resolve()}")
+    if settings.results_dir != settings.data_dir / "jobs":
+        lines.append(f"  results        {settings.results_dir}")
     return "\n".join(lines)
 
 

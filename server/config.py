@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
+from urllib.parse import urlsplit
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -23,6 +25,16 @@ class Settings(BaseSettings):
         None, ge=1, description="Numba threads of each worker; default cores / workers"
     )
     dask: str | None = Field(None, description="address of a Dask scheduler to run jobs on")
+    results: str | None = Field(
+        None,
+        description="where job stores are written and served from: a directory (or file:// URL) "
+        "that every worker mounts at the same path; default DATA_DIR/jobs",
+    )
+    worker_url: str | None = Field(
+        None,
+        description="base URL at which Dask workers reach this server's internal routes; "
+        "default http://HOST:PORT (the host's name when serving on every interface)",
+    )
     token: SecretStr | None = Field(None, description="bearer token required by every endpoint")
     token_file: Path | None = Field(
         None, description="file holding the token (kept out of the process list)"
@@ -67,6 +79,21 @@ class Settings(BaseSettings):
         600.0, gt=0, description="a 3D view without a browser this long is closed"
     )
 
+    @field_validator("results")
+    @classmethod
+    def _posix_results(cls, value: str | None) -> str | None:
+        """A POSIX path only: the engine writes stores with POSIX file operations (atomic
+        rename of the consolidated metadata, file locks), which object stores lack."""
+        if value is None:
+            return None
+        scheme, sep, rest = value.partition("://")
+        if sep and scheme != "file":
+            raise ValueError(
+                f"results {value!r}: only a directory or a file:// URL is supported; mount "
+                "object storage as a file system or use a shared POSIX file system"
+            )
+        return rest if sep else value
+
     @model_validator(mode="after")
     def _token_from_file(self) -> Settings:
         if self.token is None and self.token_file is not None:
@@ -80,7 +107,21 @@ class Settings(BaseSettings):
     def hosts(self) -> list[str]:
         """The names the Host header may carry: allowed_hosts and the host served on."""
         wildcard = self.host in ("0.0.0.0", "::", "")
-        return [*self.allowed_hosts, *([] if wildcard else [self.host])]
+        internal = urlsplit(self.internal_url).hostname
+        return [*self.allowed_hosts, *([] if wildcard else [self.host]),
+                *([internal] if internal else [])]
+
+    @property
+    def results_dir(self) -> Path:
+        return Path(self.results) if self.results else self.data_dir / "jobs"
+
+    @property
+    def internal_url(self) -> str:
+        if self.worker_url:
+            return self.worker_url.rstrip("/")
+        host = socket.getfqdn() if self.host in ("0.0.0.0", "::", "") else self.host
+        host = f"[{host}]" if ":" in host else host
+        return f"http://{host}:{self.port}"
 
     @property
     def database_path(self) -> Path:

@@ -106,21 +106,18 @@ class JobRecord:
 
 @dataclass(frozen=True)
 class JobFiles:
-    """Where a job keeps its files: ``DATA_DIR/jobs/ID/{store.zarr,lock,worker.log}``."""
+    """Where a job keeps its files: ``RESULTS/ID/{store.zarr,lock,worker.log}``, the results
+    directory being ``DATA_DIR/jobs`` unless configured (``Settings.results``)."""
 
     root: Path
 
     @classmethod
-    def of(cls, data_dir: Path, job_id: str) -> JobFiles:
-        return cls(Path(data_dir) / "jobs" / job_id)
+    def at(cls, results_dir: Path, job_id: str) -> JobFiles:
+        return cls(Path(results_dir) / job_id)
 
     @property
     def store(self) -> Path:
         return self.root / "store.zarr"
-
-    @property
-    def data_dir(self) -> Path:
-        return self.root.parent.parent
 
     @property
     def lock(self) -> Path:
@@ -356,6 +353,21 @@ class JobStore:
             .rowcount
         )
 
+    def running(self) -> list[JobRecord]:
+        """At start-up with an executor whose attempts outlive the server (Dask): the jobs it
+        takes over, their heartbeat clock restarted so that their workers have time to reach
+        the new server."""
+        now = time.time()
+        rows = (
+            self._conn()
+            .execute(
+                "UPDATE jobs SET heartbeat = ? WHERE status = ? RETURNING *",
+                (now, JobStatus.running),
+            )
+            .fetchall()
+        )
+        return [JobRecord.from_row(r) for r in rows]
+
     def stale(self, older_than: float) -> list[JobRecord]:
         """Running jobs whose worker has not beaten since ``older_than`` (a time.time())."""
         rows = (
@@ -401,16 +413,16 @@ class JobStore:
     # -- the worker side (every write is fenced by the attempt) ---------------------------------
 
     def start_attempt(self, job_id: str, attempt: int, pid: int) -> JobRecord | None:
+        """The worker's claim of its attempt: once only, so that a second run of one attempt
+        (a Dask task run again after its worker vanished) leaves it to the scheduler to
+        re-queue the job under a new attempt, instead of two runs sharing one attempt."""
         now = time.time()
-        self._update(
+        claimed = self._update(
             "UPDATE jobs SET worker_pid = ?, heartbeat = ?, updated = ?"
-            " WHERE id = ? AND attempt = ? AND status = ?",
+            " WHERE id = ? AND attempt = ? AND status = ? AND worker_pid IS NULL",
             (pid, now, now, job_id, attempt, JobStatus.running),
         )
-        job = self.get(job_id)
-        if job is None or job.attempt != attempt or job.status != JobStatus.running:
-            return None
-        return job
+        return self.get(job_id) if claimed else None
 
     def heartbeat(self, job_id: str, attempt: int, progress: dict[str, Any] | None) -> bool:
         """Record liveness (and progress, with the message of its phase when it has one);

@@ -1,7 +1,10 @@
-"""Runs one attempt of one job: the engine into the job's store, progress into the database.
+"""Runs one attempt of one job: the engine into the job's store, progress to the server.
 
-The same function runs in a spawned local process and as a Dask task. It needs only the database
-and the job's folder; the engine is imported here, after the Numba thread count is set.
+The same function runs in a spawned local process and as a Dask task on any host. It needs the
+job's folder (under the results directory) and a channel of the attempt protocol
+(``server/attempts.py``): the database for a local worker, the server's internal HTTP routes for
+a Dask worker, which never opens the database. The engine is imported here, after the Numba
+thread count is set.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipebed.server.jobs import DiskReserve, JobFiles, JobStatus, JobStore, disk_full, exclusive
+from pipebed.server.attempts import Channel, DatabaseChannel, HttpChannel
+from pipebed.server.jobs import JobFiles, disk_full, exclusive
 
 log = logging.getLogger("pipebed.worker")
 
@@ -35,10 +39,14 @@ class WorkerTask:
 
     job_id: str
     attempt: int
-    db_path: str
     job_dir: str
     threads: int
     checkpoint_interval: float | None = None
+    # The channel: the database (a local worker) or the server's URL and this attempt's secret.
+    db_path: str | None = None
+    reserve_dir: str | None = None
+    server_url: str | None = None
+    secret: str = ""
     # Local workers stop (with a checkpoint) when the server that spawned them is gone.
     parent_pid: int | None = None
     beat_s: float = 0.5
@@ -47,6 +55,16 @@ class WorkerTask:
     # go), after ``stop_grace_s`` otherwise (the job resumes from its last checkpoint).
     cancel_grace_s: float = 0.5
     stop_grace_s: float = 10.0
+    # How long the final status is tried again while the server cannot be reached.
+    report_s: float = 120.0
+
+    def channel(self) -> Channel:
+        if self.server_url is not None:
+            return HttpChannel(self.job_id, self.attempt, self.server_url, self.secret)
+        if self.db_path is None:
+            raise ValueError("a worker task needs a server URL or a database")
+        reserve = Path(self.reserve_dir or Path(self.db_path).parent)
+        return DatabaseChannel(self.job_id, self.attempt, Path(self.db_path), reserve)
 
 
 class Monitor(threading.Thread):
@@ -56,9 +74,9 @@ class Monitor(threading.Thread):
     a server shutdown or restart) and when the parent server died.
     """
 
-    def __init__(self, store: JobStore, task: WorkerTask, stop: threading.Event) -> None:
+    def __init__(self, channel: Channel, task: WorkerTask, stop: threading.Event) -> None:
         super().__init__(name=f"pipebed-monitor-{task.job_id}", daemon=True)
-        self.store, self.task, self.stop = store, task, stop
+        self.channel, self.task, self.stop = channel, task, stop
         self._latest: dict[str, Any] | None = None
         self._done = threading.Event()
         self._deadline: float | None = None
@@ -71,13 +89,11 @@ class Monitor(threading.Thread):
     def beat(self) -> None:
         latest, self._latest = self._latest, None
         try:
-            ours = self.store.heartbeat(self.task.job_id, self.task.attempt, latest)
-        except Exception as exc:  # noqa: BLE001 - a full disk or a locked database: try again
+            ours, cancelled = self.channel.heartbeat(latest)
+        except Exception as exc:  # noqa: BLE001 - a full disk, a locked database, no server
             log.warning("job %s: heartbeat not recorded: %s", self.task.job_id, exc)
             return
         if not ours:
-            job = self.store.get(self.task.job_id)
-            cancelled = job is None or job.status == JobStatus.dismissed
             self._stop_within(self.task.cancel_grace_s if cancelled else self.task.stop_grace_s)
         if self.task.parent_pid is not None and os.getppid() != self.task.parent_pid:
             self._stop_within(self.task.stop_grace_s)
@@ -138,29 +154,35 @@ def run_job(task: WorkerTask) -> str:
         # The server coordinates shutdown; SIGTERM here means "checkpoint and leave".
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    store = JobStore(Path(task.db_path))
+    channel = task.channel()
     files = JobFiles(Path(task.job_dir))
 
     def still_ours() -> bool:
         # An older attempt may still be writing its checkpoint: wait while the job is ours.
-        return store.heartbeat(task.job_id, task.attempt, None) and not stop.is_set()
+        try:
+            ours, _ = channel.heartbeat(None)
+        except Exception as exc:  # noqa: BLE001 - the server may be restarting: keep waiting
+            log.warning("job %s: heartbeat not recorded: %s", task.job_id, exc)
+            ours = True
+        return ours and not stop.is_set()
 
     with exclusive(files.lock, keep_trying=still_ours, pause=task.beat_s) as locked:
         if not locked:
             return "stopped"
-        return _run_locked(task, store, files, stop)
+        return _run_locked(task, channel, files, stop)
 
 
-def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: threading.Event) -> str:
-    job = store.start_attempt(task.job_id, task.attempt, os.getpid())
-    if job is None:
+def _run_locked(task: WorkerTask, channel: Channel, files: JobFiles, stop: threading.Event
+                ) -> str:
+    scene_json = channel.start()
+    if scene_json is None:
         return "stopped"
-    monitor = Monitor(store, task, stop)
+    monitor = Monitor(channel, task, stop)
     monitor.start()
     engine = None
     try:
         engine = _import_engine(task)
-        scene = engine.Scene.model_validate_json(job.scene)
+        scene = engine.Scene.model_validate_json(scene_json)
         resume = has_checkpoint(files.store)
         options = {}
         if task.checkpoint_interval is not None:
@@ -178,27 +200,21 @@ def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: thread
         monitor.close()
         if engine is not None and isinstance(exc, engine.Cancelled):
             return "stopped"
-        _record_failure(task, store, files, exc)
+        _record_failure(task, channel, files, exc)
         return "failed"
     monitor.close()
-    store.succeed(task.job_id, task.attempt, summary)
+    channel.finish("succeed", {"summary": summary}, task.report_s)
     return "successful"
 
 
-def _record_failure(task: WorkerTask, store: JobStore, files: JobFiles, exc: Exception) -> None:
+def _record_failure(task: WorkerTask, channel: Channel, files: JobFiles, exc: Exception) -> None:
     """The job's final status first, then its traceback (which a full disk may refuse). On a
-    full disk the data directory's reserve is freed so that the status can be written."""
+    full disk the server frees its data directory's reserve so that the status can be written."""
+    full = disk_full(exc)
     message = f"{type(exc).__name__}: {exc}"
-    if disk_full(exc):
-        message = f"the data directory is full ({exc}); free space and resubmit"
-        DiskReserve(files.data_dir).release()
-    try:
-        store.fail(task.job_id, message, task.attempt)
-    except Exception as db_exc:  # noqa: BLE001 - the scheduler's heartbeat check takes over
-        if not disk_full(db_exc):
-            raise
-        DiskReserve(files.data_dir).release()
-        store.fail(task.job_id, message, task.attempt)
+    if full:
+        message = f"the result directory is full ({exc}); free space and resubmit"
+    channel.finish("fail", {"message": message, "disk_full": full}, task.report_s)
     try:
         files.log.write_text(traceback.format_exc())
     except OSError:

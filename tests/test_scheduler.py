@@ -152,16 +152,102 @@ def test_history_and_retention(store: JobStore, tmp_path: Path):
     sched.tick()
     fake: FakeExecutor = sched.executor  # type: ignore[assignment]
     for job_id in ids:
-        JobFiles.of(tmp_path, job_id).root.mkdir(parents=True)
+        JobFiles.at(tmp_path / "jobs", job_id).root.mkdir(parents=True)
         assert store.succeed(job_id, 1, {"mean": {}})
         fake.end(job_id)
         time.sleep(0.01)
     sched.tick()
     kept = {j.id for j in store.list()}
     assert kept == set(ids[2:])
-    assert not JobFiles.of(tmp_path, ids[0]).root.exists()
-    assert JobFiles.of(tmp_path, ids[3]).root.exists()
+    assert not JobFiles.at(tmp_path / "jobs", ids[0]).root.exists()
+    assert JobFiles.at(tmp_path / "jobs", ids[3]).root.exists()
     with sqlite3.connect(store.path) as conn:
         conn.execute("UPDATE jobs SET finished = finished - 7200 WHERE id = ?", (ids[2],))
     sched.tick()
     assert {j.id for j in store.list()} == {ids[3]}
+
+
+def test_an_attempt_is_started_once(store: JobStore):
+    """A second run of one attempt (Dask re-running the task of a vanished worker) is refused,
+    so two runs never share an attempt; the scheduler re-queues the job under a new one."""
+    job_id = new_job(store)
+    store.claim_next()
+    assert store.start_attempt(job_id, 1, 100) is not None
+    assert store.start_attempt(job_id, 1, 200) is None
+    assert store.get(job_id).worker_pid == 100
+
+
+class RemoteExecutor(FakeExecutor):
+    """Attempts that outlive the server and report over HTTP, as Dask's do."""
+
+    name = "remote"
+    outlives_server = True
+    remote = True
+
+    def __init__(self, slots: int) -> None:
+        super().__init__(slots)
+        self.adopted: dict[str, WorkerTask] = {}
+
+    def adopt(self, task: WorkerTask) -> None:
+        self.adopted[task.job_id] = task
+
+    def active(self) -> list[WorkerTask]:
+        return [*self.running.values(), *self.adopted.values()]
+
+    def detached(self) -> list[WorkerTask]:
+        return list(self.adopted.values())
+
+    def forget(self, job_id: str) -> None:
+        self.adopted.pop(job_id, None)
+        self.running.pop(job_id, None)
+
+
+def remote_scheduler(store: JobStore, tmp_path: Path, **options) -> Scheduler:
+    return Scheduler(store, RemoteExecutor(1), tmp_path, attempt_key=b"k" * 32,
+                     server_url="http://10.0.0.1:8000", threads=1, checkpoint_interval=None,
+                     max_restarts=2, poll_s=0.1, shutdown_s=1.0, **options)
+
+
+def test_a_restarted_server_takes_over_remote_attempts(store: JobStore, tmp_path: Path):
+    """Remote attempts run on through a server restart: the new server adopts their jobs
+    (before: re-queued, and the running attempt was thrown away), frees the slot once the job
+    finishes, and a stop leaves them running."""
+    from pipebed.server.attempts import attempt_secret
+
+    running, waiting = new_job(store, "running"), new_job(store, "waiting")
+    store.claim_next()
+    assert store.start_attempt(running, 1, 42) is not None
+    sched = remote_scheduler(store, tmp_path)
+    sched.recover()
+    fake: RemoteExecutor = sched.executor  # type: ignore[assignment]
+    assert store.get(running).status == JobStatus.running and store.get(running).attempt == 1
+    assert set(fake.adopted) == {running}
+    task = fake.adopted[running]
+    assert task.db_path is None and task.server_url == "http://10.0.0.1:8000"
+    assert task.secret == attempt_secret(b"k" * 32, running, 1)
+    sched.tick()
+    assert fake.launched == []  # the slot is the adopted attempt's
+    assert store.succeed(running, 1, {"mean": {}})
+    sched.tick()
+    assert [t.job_id for t in fake.launched] == [waiting]
+    restarted = remote_scheduler(store, tmp_path)
+    restarted.start()
+    restarted.stop()
+    assert store.get(waiting).status == JobStatus.running  # left to run on
+    assert set(restarted.executor.adopted) == {waiting}  # type: ignore[attr-defined]
+
+
+def test_a_queued_remote_attempt_is_not_stale(store: JobStore, tmp_path: Path):
+    """An attempt waiting in the executor's queue for a worker does not time out; once the
+    executor has lost it (or it started and went silent) the heartbeat timeout applies."""
+    sched = remote_scheduler(store, tmp_path, heartbeat_timeout_s=0.2)
+    job_id = new_job(store)
+    sched.tick()
+    time.sleep(0.3)
+    sched.tick()
+    assert store.get(job_id).attempt == 1
+    assert store.start_attempt(job_id, 1, 7) is not None
+    time.sleep(0.3)
+    sched.tick()
+    job = store.get(job_id)
+    assert job.attempt == 2 and job.restarts == 1

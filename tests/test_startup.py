@@ -164,7 +164,7 @@ def test_the_job_message_says_compiling_then_running(tmp_path):
     job = store.claim_next()
     task = WorkerTask(job_id=job.id, attempt=job.attempt, db_path=str(store.path),
                       job_dir=str(tmp_path / "job"), threads=1)
-    monitor = Monitor(store, task, threading.Event())
+    monitor = Monitor(task.channel(), task, threading.Event())
     common = dict(n_steps=10, t=0.0, t_star=0.0, wall_s=1.0, fraction=0.0)
     monitor.report(Progress(step=0, eta_s=None, phase=COMPILING, **common))
     monitor.beat()

@@ -313,7 +313,7 @@ def read_store(job: JobDep, request: Request, settings: SettingsDep, key: str) -
 
     A missing key answers 404 (zarr reads that as absent); a folder answers a list of links.
     """
-    root = JobFiles.of(settings.data_dir, job.id).store
+    root = JobFiles.at(settings.results_dir, job.id).store
     if job.status == JobStatus.dismissed or not root.is_dir():
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job.id} has no store")
     root = root.resolve()

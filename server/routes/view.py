@@ -56,7 +56,7 @@ def _viewable(app: FastAPI, job: JobRecord) -> tuple[Viewers, Path]:
     settings: Settings = app.state.settings
     if not viewers.available:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "this server has no 3D viewer")
-    store = JobFiles.of(settings.data_dir, job.id).store
+    store = JobFiles.at(settings.results_dir, job.id).store
     if job.status == JobStatus.dismissed or not store.is_dir():
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job.id} has no store to view yet")
     return viewers, store

@@ -1,0 +1,94 @@
+"""The attempt protocol over the server's internal routes, in process (Starlette's test client,
+no lifespan, so no scheduler runs): what a Dask worker on another host says instead of opening
+the job database. The hosts themselves are ``test_dask_hosts.py``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from pipebed.server.app import create_app
+from pipebed.server.attempts import attempt_secret
+from pipebed.server.config import Settings
+from pipebed.server.jobs import JobStatus, JobStore
+from pydantic import ValidationError
+
+HOST = "http://127.0.0.1"
+PROGRESS = {"step": 3, "n_steps": 10, "t": 0.1, "t_star": 0.2, "wall_s": 1.0, "eta_s": 2.0,
+            "fraction": 0.3, "message": "running"}
+
+
+def app_and_job(tmp_path: Path, **settings: Any) -> tuple[TestClient, JobStore, str]:
+    app = create_app(Settings(data_dir=tmp_path / "data", **settings))
+    store: JobStore = app.state.store
+    job = store.create("remote", '{"name": "remote"}', 1000, 10)
+    assert job is not None and store.claim_next() is not None
+    return TestClient(app, base_url=HOST), store, job.id
+
+
+def call(http: TestClient, job_id: str, attempt: int, operation: str, body: dict[str, Any],
+         secret: str) -> Any:
+    return http.post(f"/internal/attempts/{job_id}/{attempt}/{operation}", json=body,
+                     headers={"Authorization": f"Bearer {secret}"})
+
+
+def test_an_attempt_speaks_only_with_its_own_secret(tmp_path: Path):
+    http, store, job_id = app_and_job(tmp_path, token="server-token")
+    key = http.app.state.attempt_key  # type: ignore[attr-defined]
+    secret = attempt_secret(key, job_id, 1)
+    for wrong in ("", "server-token", attempt_secret(key, job_id, 2), secret[:-1] + "0"):
+        assert call(http, job_id, 1, "start", {"pid": 1}, wrong).status_code == 401
+    assert store.get(job_id).worker_pid is None
+    started = call(http, job_id, 1, "start", {"pid": 9}, secret).json()
+    assert started == {"ours": True, "scene": '{"name": "remote"}'}
+    assert call(http, job_id, 1, "start", {"pid": 10}, secret).json()["ours"] is False
+    beat = call(http, job_id, 1, "heartbeat", {"progress": PROGRESS}, secret).json()
+    assert beat == {"ours": True, "cancelled": False}
+    job = store.get(job_id)
+    assert (job.step, job.fraction, job.worker_pid) == (3, 0.3, 9)
+    assert call(http, job_id, 1, "succeed", {"summary": {"steps": 10}}, secret).json()["ours"]
+    assert store.get(job_id).status == JobStatus.successful
+    assert call(http, job_id, 1, "nonsense", {}, secret).status_code == 404
+    # The key survives a restart of the server (a new app on the same data directory).
+    again = create_app(Settings(data_dir=tmp_path / "data"))
+    assert again.state.attempt_key == key
+
+
+def test_an_older_attempt_is_told_to_stop_and_a_cancelled_one_to_leave(tmp_path: Path):
+    http, store, job_id = app_and_job(tmp_path)
+    key = http.app.state.attempt_key  # type: ignore[attr-defined]
+    first, second = attempt_secret(key, job_id, 1), attempt_secret(key, job_id, 2)
+    assert call(http, job_id, 1, "start", {"pid": 1}, first).json()["ours"]
+    assert store.requeue(job_id, 1, crashed=True) and store.claim_next() is not None
+    stale = call(http, job_id, 1, "heartbeat", {"progress": None}, first).json()
+    assert stale == {"ours": False, "cancelled": False}
+    assert call(http, job_id, 1, "fail", {"message": "late"}, first).json()["ours"] is False
+    assert call(http, job_id, 2, "start", {"pid": 2}, second).json()["ours"]
+    store.dismiss(job_id)
+    gone = call(http, job_id, 2, "heartbeat", {"progress": None}, second).json()
+    assert gone == {"ours": False, "cancelled": True}
+
+
+def test_results_are_served_from_the_configured_directory(tmp_path: Path):
+    results = tmp_path / "shared" / "results"
+    http, store, job_id = app_and_job(tmp_path, results=f"file://{results}")
+    (results / job_id / "store.zarr").mkdir(parents=True)
+    (results / job_id / "store.zarr" / "zarr.json").write_text('{"zarr_format": 3}')
+    got = http.get(f"/jobs/{job_id}/store/zarr.json")
+    assert got.status_code == 200 and got.json() == {"zarr_format": 3}
+
+
+def test_results_must_be_a_posix_path():
+    assert Settings(data_dir=Path("d")).results_dir == Path("d") / "jobs"
+    assert Settings(results="/mnt/shared/pipebed").results_dir == Path("/mnt/shared/pipebed")
+    with pytest.raises(ValidationError, match="file://"):
+        Settings(results="s3://bucket/pipebed")
+
+
+def test_the_workers_url_is_an_allowed_host():
+    settings = Settings(host="0.0.0.0", port=8000, worker_url="http://head-node:8000/")
+    assert settings.internal_url == "http://head-node:8000"
+    assert "head-node" in settings.hosts
+    assert Settings(host="10.77.0.1", port=9).internal_url == "http://10.77.0.1:9"
