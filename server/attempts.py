@@ -156,4 +156,6 @@ class HttpChannel(Channel):
         except urllib.error.HTTPError as exc:
             if exc.code == 404:  # the job is gone: dismissed and purged
                 return {"ours": False, "cancelled": True, "scene": None}
+            if exc.code == 401:  # the server does not know this attempt (a new key): leave
+                return {"ours": False, "cancelled": False, "scene": None}
             raise ConnectionError(f"{operation}: HTTP {exc.code} {exc.read()[:200]!r}") from exc

@@ -11,6 +11,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from pipebed.engine.scene import (
@@ -84,18 +85,25 @@ def exceeded(scene: Scene, d: Derived, settings: Settings) -> Iterator[Excess]:
 
 
 def disk_shortfall(d: Derived, settings: Settings) -> str | None:
-    """Why the data directory cannot take the job's store now (None when it can)."""
-    root = settings.data_dir
-    while not root.exists() and root != root.parent:
-        root = root.parent
+    """Why the data directory (or the results directory, where the store goes) cannot take the
+    job's store now (None when it can)."""
+    root = _existing(settings.data_dir)
     if root == settings.data_dir and not DiskReserve(root).ensure():
         return (f"the data directory {settings.data_dir} is full: not even the "
                 f"{_human(DiskReserve.SIZE)} kept to record failures fit")
-    free = shutil.disk_usage(root).free - settings.disk_reserve_bytes
-    if free <= 0:
-        return (f"the data directory {settings.data_dir} is full ({_human(max(free, 0))} free "
-                f"beyond the {_human(settings.disk_reserve_bytes)} kept in reserve)")
-    if d.output_bytes > free:
-        return (f"the scene would write an estimated {_human(d.output_bytes)}, more than the "
-                f"{_human(free)} free in {settings.data_dir}")
+    for name, folder in (("data", settings.data_dir), ("results", settings.results_dir)):
+        free = shutil.disk_usage(_existing(folder)).free - settings.disk_reserve_bytes
+        if free <= 0:
+            return (f"the {name} directory {folder} is full ({_human(max(free, 0))} free "
+                    f"beyond the {_human(settings.disk_reserve_bytes)} kept in reserve)")
+        if d.output_bytes > free:
+            return (f"the scene would write an estimated {_human(d.output_bytes)}, more than "
+                    f"the {_human(free)} free in {folder}")
     return None
+
+
+def _existing(folder: Path) -> Path:
+    """The folder, or its nearest ancestor that exists."""
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
