@@ -82,9 +82,11 @@ class Monitor(threading.Thread):
         self._deadline: float | None = None
 
     def report(self, progress: Any) -> None:
-        """The engine's progress callback: keep the latest, the thread writes it."""
-        self._latest = {name: getattr(progress, name) for name in PROGRESS_FIELDS}
-        self._latest["message"] = PHASE_MESSAGES.get(progress.phase)
+        """The engine's progress callback: keep the latest, the thread writes it. The report
+        is made whole before it is published: the thread may take it at any moment."""
+        latest = {name: getattr(progress, name) for name in PROGRESS_FIELDS}
+        latest["message"] = PHASE_MESSAGES.get(progress.phase)
+        self._latest = latest
 
     def beat(self) -> None:
         latest, self._latest = self._latest, None

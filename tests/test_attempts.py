@@ -4,15 +4,20 @@ the job database. The hosts themselves are ``test_dask_hosts.py``."""
 
 from __future__ import annotations
 
+import sys
+import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from pipebed.engine import Progress
+from pipebed.engine.run import STEPPING
 from pipebed.server.app import create_app
-from pipebed.server.attempts import attempt_secret
+from pipebed.server.attempts import Channel, attempt_secret
 from pipebed.server.config import Settings
 from pipebed.server.jobs import JobStatus, JobStore
+from pipebed.server.worker import Monitor, WorkerTask
 from pydantic import ValidationError
 
 HOST = "http://127.0.0.1"
@@ -38,7 +43,8 @@ def test_an_attempt_speaks_only_with_its_own_secret(tmp_path: Path):
     http, store, job_id = app_and_job(tmp_path, token="server-token")
     key = http.app.state.attempt_key  # type: ignore[attr-defined]
     secret = attempt_secret(key, job_id, 1)
-    for wrong in ("", "server-token", attempt_secret(key, job_id, 2), secret[:-1] + "0"):
+    altered = secret[:-1] + ("1" if secret.endswith("0") else "0")
+    for wrong in ("", "server-token", attempt_secret(key, job_id, 2), altered):
         assert call(http, job_id, 1, "start", {"pid": 1}, wrong).status_code == 401
     assert store.get(job_id).worker_pid is None
     started = call(http, job_id, 1, "start", {"pid": 9}, secret).json()
@@ -92,3 +98,44 @@ def test_the_workers_url_is_an_allowed_host():
     assert settings.internal_url == "http://head-node:8000"
     assert "head-node" in settings.hosts
     assert Settings(host="10.77.0.1", port=9).internal_url == "http://10.77.0.1:9"
+
+
+class SilentChannel(Channel):
+    """A channel that accepts every heartbeat (the monitor's other side, without a server)."""
+
+    def call(self, operation: str, body: dict[str, Any]) -> dict[str, Any]:
+        return {"ours": True, "cancelled": False}
+
+
+def test_progress_reports_race_no_heartbeat(tmp_path: Path):
+    """The engine reports progress while the monitor thread takes the latest report to send:
+    the report must appear whole (before: the monitor could take it between its two
+    statements, and the next line raised TypeError, failing the job; seen under load in
+    ``test_dask_hosts.py``)."""
+    task = WorkerTask(job_id="j", attempt=1, job_dir=str(tmp_path), threads=1)
+    monitor = Monitor(SilentChannel("j", 1), task, threading.Event())
+    progress = Progress(step=1, n_steps=10, t=0.0, t_star=0.0, wall_s=1.0, eta_s=None,
+                        fraction=0.1, phase=STEPPING)
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def engine() -> None:
+        try:
+            for _ in range(200_000):
+                monitor.report(progress)
+        except BaseException as exc:  # noqa: BLE001 - the failure under test
+            errors.append(exc)
+        finally:
+            done.set()
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        thread = threading.Thread(target=engine)
+        thread.start()
+        while not done.is_set():
+            monitor.beat()
+        thread.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert errors == []
