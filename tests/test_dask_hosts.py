@@ -94,7 +94,9 @@ class Hosts:
         for ns in self.ns.values():
             ip("netns", "add", ns)
             ip("-n", ns, "link", "set", "lo", "up")
-        ip("-n", server, "link", "add", "br0", "type", "bridge")
+        # A fixed address: a bridge otherwise takes its ports' lowest one, which changes when
+        # a port goes, and the hosts' ARP caches would black-hole the server for seconds.
+        ip("-n", server, "link", "add", "br0", "address", "02:77:00:00:00:01", "type", "bridge")
         ip("-n", server, "addr", "add", f"{SERVER_IP}/24", "dev", "br0")
         ip("-n", server, "link", "set", "br0", "up")
         for name in ("w1", "w2"):
