@@ -100,9 +100,10 @@ class Channel(ABC):
     @abstractmethod
     def call(self, operation: str, body: dict[str, Any]) -> dict[str, Any]: ...
 
-    def start(self) -> str | None:
-        """Claim the attempt: the job's scene (JSON), or None when it is not ours."""
-        answer = self.call("start", {"pid": os.getpid()})
+    def start(self, patience_s: float) -> str | None:
+        """Claim the attempt: the job's scene (JSON), or None when it is not ours; tried again
+        for ``patience_s`` while the server cannot be reached."""
+        answer = self._patiently("start", {"pid": os.getpid()}, patience_s)
         return answer["scene"] if answer["ours"] else None
 
     def heartbeat(self, progress: dict[str, Any] | None) -> tuple[bool, bool]:
@@ -113,11 +114,15 @@ class Channel(ABC):
     def finish(self, operation: str, body: dict[str, Any], patience_s: float) -> bool:
         """``succeed`` or ``fail``, tried again for ``patience_s`` while the server cannot be
         reached (it may be restarting); whether the job took it."""
+        return self._patiently(operation, body, patience_s)["ours"]
+
+    def _patiently(self, operation: str, body: dict[str, Any], patience_s: float
+                   ) -> dict[str, Any]:
         deadline = time.monotonic() + patience_s
         while True:
             try:
-                return self.call(operation, body)["ours"]
-            except (OSError, ConnectionError) as exc:
+                return self.call(operation, body)
+            except OSError as exc:
                 if time.monotonic() > deadline:
                     raise
                 log.warning("job %s: %s not recorded yet: %s", self.job_id, operation, exc)

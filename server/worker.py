@@ -55,7 +55,7 @@ class WorkerTask:
     # go), after ``stop_grace_s`` otherwise (the job resumes from its last checkpoint).
     cancel_grace_s: float = 0.5
     stop_grace_s: float = 10.0
-    # How long the final status is tried again while the server cannot be reached.
+    # How long the claim and the final status are tried again while the server is unreachable.
     report_s: float = 120.0
 
     def channel(self) -> Channel:
@@ -176,7 +176,7 @@ def run_job(task: WorkerTask) -> str:
 
 def _run_locked(task: WorkerTask, channel: Channel, files: JobFiles, stop: threading.Event
                 ) -> str:
-    scene_json = channel.start()
+    scene_json = channel.start(task.report_s)
     if scene_json is None:
         return "stopped"
     monitor = Monitor(channel, task, stop)
