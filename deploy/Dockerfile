@@ -10,7 +10,7 @@ COPY server server
 COPY client client
 COPY viewer viewer
 COPY pipebed pipebed
-RUN pip install --no-cache-dir --prefix=/install ".[server,viewer,plot,dask]"
+RUN pip install --no-cache-dir --prefix=/install "./[all]"
 
 FROM python:3.11-slim-bookworm
 ENV PYTHONDONTWRITEBYTECODE=1 \
