@@ -84,7 +84,7 @@ from pipebed.engine.warmup import compile_kernels
 def signatures():
     out = {}
     for name, module in list(sys.modules.items()):
-        if name == "engine" or name.startswith("engine."):
+        if name.startswith("pipebed.engine."):
             for attr, obj in vars(module).items():
                 if isinstance(obj, Dispatcher):
                     out[f"{name}.{attr}"] = {str(s) for s in obj.signatures}
@@ -106,7 +106,7 @@ with tempfile.TemporaryDirectory() as scratch:
                 run(scene, out, resume=True)
 after = signatures()
 new = {k: sorted(v - before.get(k, set())) for k, v in after.items() if v - before.get(k, set())}
-print(json.dumps(new))
+print(json.dumps({"compiled": sum(map(len, before.values())), "new": new}))
 """
 
 
@@ -116,7 +116,9 @@ def test_compile_covers_every_kernel_of_the_scenes():
     env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", COVERAGE, json.dumps(TINY)], env=env,
                          check=True, capture_output=True, text=True, cwd=REPO, timeout=840)
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == {}
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    assert seen["compiled"] > 50  # the check sees the kernels (it saw none under a wrong name)
+    assert seen["new"] == {}
 
 
 class SlowFirstStep(Simulation):
