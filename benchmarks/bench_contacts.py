@@ -1,4 +1,4 @@
-"""Cost of the contact sub-step loop alone (engine/contacts.py) at 10^3, 10^4 and 10^5 spheres.
+"""Cost of the contact sub-step loop alone (engine/contacts/) at 10^3, 10^4 and 10^5 spheres.
 
 A dense bed proxy: spheres of d = 1 mm on a face-centred cubic lattice at solid fraction 0.735
 (neighbours 0.2 % of d apart), jittered by 0.3 % of d so that about 4.5 of the 12 touch, with
@@ -10,6 +10,9 @@ random velocities of 1 cm/s, in a triply periodic box; the paper's collision par
 - ``forces``: the force loop alone (``compute_forces``), per call (blocks of 50 calls);
 - ``search``: one neighbour-list build from scratch (``build_neighbours``), per call (blocks of
   10 calls).
+
+``forces`` and ``search`` call the kernel variant that ``advance`` uses for that many particles
+(the serial twins below ``integration.SERIAL_BELOW`` particles; column ``kernels``).
 
 Each figure is the best of a few repeated blocks (the machine is shared).
 
@@ -23,15 +26,11 @@ import time
 
 import numba
 import numpy as np
-from pipebed.engine.contacts import (
-    ContactState,
-    _threads_for,
-    advance,
-    build_neighbours,
-    compute_forces,
-    kernel_parameters,
-    lubrication_reach,
-)
+from pipebed.engine.contacts import ContactState, advance, lubrication_reach
+from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
+from pipebed.engine.contacts.integration import use_parallel
+from pipebed.engine.contacts.laws import law_parameters
+from pipebed.engine.contacts.neighbours import build_neighbours, build_neighbours_serial
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 D = 1e-3
@@ -62,7 +61,7 @@ def best_of(fn: object, repeat: int) -> float:
     return min(times)
 
 
-def measure(cells: int, repeat: int) -> dict[str, float]:
+def measure(cells: int, repeat: int) -> dict[str, float | str]:
     p, geometry = dense_bed(cells)
     n = len(p)
     params = ContactParams(fluid_dt=8.154e-5)
@@ -73,23 +72,25 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
         lambda: advance(p, state, geometry, params, None, None, ZETA[1] * params.fluid_dt, n_sub),
         repeat,
     )
-    prm = kernel_parameters(params, float(p.radius.max()))
+    law = law_parameters(params, float(p.radius.max()))
+    parallel = use_parallel(n)
+    force_kernel = compute_forces if parallel else compute_forces_serial
+    search_kernel = build_neighbours if parallel else build_neighbours_serial
     walls, pipe = geometry.wall_array(), np.zeros(3)
     xp, up, wp, um, wm, fnew, tnew = state.scratch
     h = ZETA[1] * params.fluid_dt / n_sub
 
     def forces() -> None:
-        compute_forces(p.position, p.velocity, p.angular_velocity, p.velocity,
-                       p.angular_velocity, p.radius, state.minv, state.nb_index,
-                       state.nb_count, state.nb_disp, state.wall_disp, geometry.lengths,
-                       geometry.periodic, walls, pipe, prm, h, fnew, tnew)  # fmt: skip
+        force_kernel(p.position, p.velocity, p.angular_velocity, p.velocity,
+                     p.angular_velocity, p.radius, state.minv, state.nb_index,
+                     state.nb_count, state.nb_disp, state.wall_disp, geometry.lengths,
+                     geometry.periodic, walls, pipe, law, h, fnew, tnew)  # fmt: skip
 
     def search() -> None:
-        build_neighbours(p.position, p.radius, geometry.lengths, geometry.periodic, state.ncell,
-                         lubrication_reach(params, float(p.radius.max())), state.skin,
-                         state.cell_of, state.cell_start,
-                         state.cell_order, state.old_index, state.old_count,
-                         state.nb_need)  # fmt: skip
+        search_kernel(p.position, p.radius, geometry.lengths, geometry.periodic, state.ncell,
+                      lubrication_reach(params, float(p.radius.max())), state.skin,
+                      state.cell_of, state.cell_start, state.cell_order, state.old_index,
+                      state.old_count, state.nb_need)  # fmt: skip
 
     def block(fn: object, calls: int) -> object:
         def run() -> None:
@@ -98,16 +99,14 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
 
         return run
 
-    with _threads_for(n):
-        threads = numba.get_num_threads()
-        forces()
-        search()
-        t_forces = best_of(block(forces, n_sub), repeat) / n_sub
-        t_search = best_of(block(search, 10), repeat) / 10
+    forces()
+    search()
+    t_forces = best_of(block(forces, n_sub), repeat) / n_sub
+    t_search = best_of(block(search, 10), repeat) / 10
     contacts = int(np.count_nonzero(np.any(state.nb_disp != 0.0, axis=2))) / n
     return {
         "n": n,
-        "threads": threads,
+        "kernels": f"parallel ({numba.get_num_threads()} threads)" if parallel else "serial",
         "neighbours": float(state.nb_count.mean()),
         "contacts": contacts,
         "advance": stage / n_sub / n * 1e9,
@@ -118,12 +117,12 @@ def measure(cells: int, repeat: int) -> dict[str, float]:
 
 def main() -> None:
     print(f"numba threads available: {numba.get_num_threads()}")
-    header = ("n", "threads", "neighbours/p", "contacts/p", "advance ns/p/sub-step",
+    header = ("n", "kernels", "neighbours/p", "contacts/p", "advance ns/p/sub-step",
               "forces ns/p", "search ns/p")  # fmt: skip
     print(" | ".join(header))
     for cells, repeat in ((6, 5), (14, 3), (29, 2)):
         r = measure(cells, repeat)
-        print(f"{r['n']} | {r['threads']} | {r['neighbours']:.1f} | {r['contacts']:.2f} | "
+        print(f"{r['n']} | {r['kernels']} | {r['neighbours']:.1f} | {r['contacts']:.2f} | "
               f"{r['advance']:.0f} | {r['forces']:.0f} | {r['search']:.0f}")  # fmt: skip
 
 

@@ -35,20 +35,8 @@ class Grid:
         return int(np.prod(self.shape))
 
     @property
-    def cell_volume(self) -> float:
-        return self.dx**3
-
-    @property
     def periodic(self) -> tuple[bool, bool, bool]:
         return tuple(not ({f"{a}-", f"{a}+"} & set(self.walls)) for a in "xyz")  # type: ignore
-
-    def wall_flags(self) -> np.ndarray:
-        """(3, 2) int8: 1 where face (axis, side) is a no-slip wall, 0 where periodic."""
-        flags = np.zeros((3, 2), dtype=np.int8)
-        for a, ax in enumerate("xyz"):
-            flags[a, 0] = f"{ax}-" in self.walls
-            flags[a, 1] = f"{ax}+" in self.walls
-        return flags
 
     @staticmethod
     def offsets(component: int) -> np.ndarray:

@@ -1,8 +1,9 @@
 """Initial particle configurations: random packing without overlap, and beds settled under gravity.
 
 ``random_positions`` is random sequential addition (larger spheres first) with a cell grid for
-the overlap checks; ``settle`` lets the spheres fall into a bed with the contact model of
-``engine.contacts`` and a cheap drag law in place of the fluid solver.
+the overlap checks (the cells of ``engine.contacts.neighbours``); ``settle`` lets the spheres
+fall into a bed with the contact model of ``engine.contacts`` and a cheap drag law in place of
+the fluid solver.
 """
 
 from __future__ import annotations
@@ -13,13 +14,52 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 from pipebed.engine.contacts import ContactState, advance, max_overlaps
+from pipebed.engine.contacts.neighbours import cell_coord, min_image, neighbour_cell
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 
 @njit(cache=True)
-def _cell_index(v: float, length: float, nc: int) -> int:
-    c = int(math.floor(v / length * nc))
-    return min(max(c, 0), nc - 1)
+def _fits(
+    c: np.ndarray,
+    r: float,
+    radius: np.ndarray,
+    position: np.ndarray,
+    lengths: np.ndarray,
+    periodic: np.ndarray,
+    clearance: float,
+    ncell: np.ndarray,
+    cell_count: np.ndarray,
+    cell_items: np.ndarray,
+) -> bool:
+    """Whether a sphere of radius r at c keeps |c - x_j| >= r + R_j + clearance from every placed
+    sphere j in the 27 cells around its own (``neighbours.neighbour_cell``, minimum image)."""
+    nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    ci = cell_coord(c[0], lengths[0], nx)
+    cj = cell_coord(c[1], lengths[1], ny)
+    ck = cell_coord(c[2], lengths[2], nz)
+    for oi in range(-1, 2):
+        ii = neighbour_cell(ci, oi, nx, periodic[0])
+        if ii < 0:
+            continue
+        for oj in range(-1, 2):
+            jj = neighbour_cell(cj, oj, ny, periodic[1])
+            if jj < 0:
+                continue
+            for ok in range(-1, 2):
+                kk = neighbour_cell(ck, ok, nz, periodic[2])
+                if kk < 0:
+                    continue
+                cc = (ii * ny + jj) * nz + kk
+                for p in range(cell_count[cc]):
+                    j = cell_items[cc, p]
+                    d2 = 0.0
+                    for a in range(3):
+                        d = min_image(c[a] - position[j, a], lengths[a], periodic[a])
+                        d2 += d * d
+                    lim = r + radius[j] + clearance
+                    if d2 < lim * lim:
+                        return False
+    return True
 
 
 @njit(cache=True)
@@ -40,7 +80,7 @@ def _sequential_addition(
     """Random sequential addition in the given order: a candidate centre is drawn uniformly in the
     region where the sphere fits (inside the pipe: |r_c| <= R_pipe - R - clearance; off the plane
     walls by R + clearance) and kept if |x_i - x_j| >= R_i + R_j + clearance for every placed j
-    (cell grid of cells at least 2 R_max + clearance wide, minimum image along periodic axes).
+    (``_fits``: cell grid of cells at least 2 R_max + clearance wide).
     Returns the number placed (stops at the first sphere not placed in max_attempts draws)."""
     np.random.seed(seed)  # noqa: NPY002 (Numba has only the legacy generator in nopython code)
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
@@ -72,56 +112,11 @@ def _sequential_addition(
                 th = 2.0 * math.pi * np.random.random()  # noqa: NPY002
                 c[1] = pipe[1] + rr * math.cos(th)
                 c[2] = pipe[2] + rr * math.sin(th)
-            ci = _cell_index(c[0], lengths[0], nx)
-            cj = _cell_index(c[1], lengths[1], ny)
-            ck = _cell_index(c[2], lengths[2], nz)
-            ok = True
-            for oi in range(-1, 2):
-                if not ok:
-                    break
-                ii = ci + oi
-                if periodic[0]:
-                    if nx < 3 and (oi == 1 or (nx == 1 and oi == -1)):
-                        continue
-                    ii %= nx
-                elif ii < 0 or ii >= nx:
-                    continue
-                for oj in range(-1, 2):
-                    if not ok:
-                        break
-                    jj = cj + oj
-                    if periodic[1]:
-                        if ny < 3 and (oj == 1 or (ny == 1 and oj == -1)):
-                            continue
-                        jj %= ny
-                    elif jj < 0 or jj >= ny:
-                        continue
-                    for ok_ in range(-1, 2):
-                        kk = ck + ok_
-                        if periodic[2]:
-                            if nz < 3 and (ok_ == 1 or (nz == 1 and ok_ == -1)):
-                                continue
-                            kk %= nz
-                        elif kk < 0 or kk >= nz:
-                            continue
-                        cc = (ii * ny + jj) * nz + kk
-                        for p in range(cell_count[cc]):
-                            j = cell_items[cc, p]
-                            d2 = 0.0
-                            for a in range(3):
-                                d = c[a] - position[j, a]
-                                if periodic[a]:
-                                    d -= lengths[a] * math.floor(d / lengths[a] + 0.5)
-                                d2 += d * d
-                            lim = r + radius[j] + clearance
-                            if d2 < lim * lim:
-                                ok = False
-                                break
-                        if not ok:
-                            break
-            if not ok:
+            if not _fits(c, r, radius, position, lengths, periodic, clearance, ncell, cell_count,
+                         cell_items):  # fmt: skip
                 continue
-            cc = (ci * ny + cj) * nz + ck
+            cc = (cell_coord(c[0], lengths[0], nx) * ny + cell_coord(c[1], lengths[1], ny)) * nz
+            cc += cell_coord(c[2], lengths[2], nz)
             if cell_count[cc] >= cap:
                 continue
             cell_items[cc, cell_count[cc]] = i

@@ -54,11 +54,6 @@ class Particles:
         self.fixed = np.ascontiguousarray(self.fixed, dtype=np.bool_).reshape(n)
 
     @classmethod
-    def empty(cls) -> Particles:
-        """No particles."""
-        return cls.create(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
-
-    @classmethod
     def create(
         cls,
         position: np.ndarray,

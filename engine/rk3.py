@@ -9,5 +9,3 @@ import numpy as np
 ALPHA = np.array([32.0, 25.0, 45.0]) / 60.0
 BETA = np.array([0.0, -17.0, -25.0]) / 60.0
 ZETA = ALPHA + BETA
-STAGE_END = np.cumsum(ZETA)
-"""Fraction of the step reached at the end of each stage: 8/15, 2/3, 1."""

@@ -18,11 +18,11 @@ import numpy as np
 
 from . import rk3
 from .boundary import fill_velocity_ghosts
-from .contacts import ContactState
+from .contacts import ContactSetup, ContactState
 from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
 from .grid import Grid
-from .ibm import ContactSetup, ParticleModel, pipe_solid_masks
+from .ibm import ParticleModel, pipe_solid_masks
 from .placement import random_positions, settle
 from .pressure import PoissonSolver
 from .rigid import ContactParams, Geometry, Particles
@@ -120,9 +120,9 @@ class Simulation:
                 grid_spacing=d.dx)
             self.contacts = ContactSetup(ContactState(), geometry, params, d.particle_substeps)
             if scene.run.initial == "settled":
-                self.settle_info = settle(self.particles, geometry, params, scene.fluid.density,
-                                          scene.fluid.dynamic_viscosity, scene.gravity,
-                                          t_max=2.0, state=self.contacts.state)
+                settle(self.particles, geometry, params, scene.fluid.density,
+                       scene.fluid.dynamic_viscosity, scene.gravity, t_max=2.0,
+                       state=self.contacts.state)
                 self.models.append("settled_start")
         overrides = scene.numerics.markers
         self.particle_model = ParticleModel(
