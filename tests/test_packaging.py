@@ -75,6 +75,7 @@ def test_the_wheel_holds_one_top_level_package(tmp_path: Path) -> None:
     tops = {name.split("/")[0] for name in zipfile.ZipFile(wheel).namelist()}
     assert tops == {"pipebed", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("pipebed/engine/simulation.py", "pipebed/server/app.py",
+    for module in ("pipebed/engine/simulation.py", "pipebed/engine/contacts/forces.py",
+                   "pipebed/engine/ibm/model.py", "pipebed/server/app.py",
                    "pipebed/server/routes/jobs.py", "pipebed/client/jobs.py"):
         assert module in names
