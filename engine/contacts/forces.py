@@ -19,7 +19,7 @@ from pipebed.engine.contacts.laws import (
     lubrication_force,
     pipe_curvature,
 )
-from pipebed.engine.contacts.neighbours import min_image
+from pipebed.engine.contacts.neighbours import SERIAL_KERNEL, min_image
 
 _Force = tuple[float, float, float, float, float, float, float, float, float]
 
@@ -250,7 +250,7 @@ def compute_forces(
                    lengths, periodic, walls, pipe, law, h, force, torque)  # fmt: skip
 
 
-@njit(cache=True)
+@njit(**SERIAL_KERNEL)
 def compute_forces_serial(
     x: np.ndarray,
     u: np.ndarray,

@@ -16,6 +16,7 @@ from numba import njit, prange
 from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
 from pipebed.engine.contacts.laws import ContactLaw, law_parameters
 from pipebed.engine.contacts.neighbours import (
+    SERIAL_KERNEL,
     build_neighbours,
     build_neighbours_serial,
     carry_history,
@@ -133,7 +134,7 @@ def correct_and_predict(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndar
                      lengths, periodic, lim2, moved)  # fmt: skip
 
 
-@njit(cache=True)
+@njit(**SERIAL_KERNEL)
 def correct_and_predict_serial(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndarray,
                                dw: np.ndarray, force: np.ndarray, torque: np.ndarray,
                                scratch: np.ndarray, minv: np.ndarray, iinv: np.ndarray,

@@ -14,6 +14,13 @@ import math
 import numpy as np
 from numba import njit, prange
 
+SERIAL_KERNEL = {"cache": True, "_nrt": False}
+"""Options of the serial twins of the parallel kernels (``*_serial``, for small systems): no
+reference counting. The twins allocate nothing, and Numba's reference counting of the arrays
+handed to a helper called once per particle made a serial loop 1.5-2x slower than the same loop
+under ``prange`` (whose body the parfor pass compiles without it); measured with
+benchmarks/bench_contacts.py and docs/performance_contacts.md."""
+
 
 @njit(cache=True)
 def min_image(d: float, length: float, periodic: bool) -> float:
@@ -158,7 +165,7 @@ def build_neighbours(
     return _fits(nb_need, nb_index.shape[1])
 
 
-@njit(cache=True)
+@njit(**SERIAL_KERNEL)
 def build_neighbours_serial(
     x: np.ndarray,
     radius: np.ndarray,
@@ -196,7 +203,7 @@ def carry_history(
         _carry_one(i, old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
 
 
-@njit(cache=True)
+@njit(**SERIAL_KERNEL)
 def carry_history_serial(
     old_index: np.ndarray,
     old_count: np.ndarray,
