@@ -192,7 +192,22 @@ def _rebuild(x: np.ndarray, radius: np.ndarray, lengths: np.ndarray, periodic: n
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=True)
+def _copy_lists(index: np.ndarray, count: np.ndarray, disp: np.ndarray, to_index: np.ndarray,
+                to_count: np.ndarray, to_disp: np.ndarray) -> None:  # fmt: skip
+    """to_* <- the lists (an array copy may need a temporary: reference counting on, unlike
+    the ``SERIAL_KERNEL`` caller ``_substeps``)."""
+    to_index[:, :] = index
+    to_count[:] = count
+    to_disp[:, :, :] = disp
+
+
+@njit(cache=True, _nrt=True)
+def _copy_positions(x: np.ndarray, to: np.ndarray) -> None:
+    to[:, :] = x
+
+
+@njit(**SERIAL_KERNEL)
 def _substeps(
     x: np.ndarray,
     u: np.ndarray,
@@ -252,17 +267,13 @@ def _substeps(
                         rebuild = True
                         break
             if rebuild:
-                old_index[:, :] = nb_index
-                old_count[:] = nb_count
-                old_disp[:, :, :] = nb_disp
+                _copy_lists(nb_index, nb_count, nb_disp, old_index, old_count, old_disp)
                 if not _rebuild(xp, radius, lengths, periodic, ncell, law.reach, skin, cell_of,
                                 cell_start, cell_order, nb_index, nb_count, nb_need, old_index,
                                 old_count, old_disp, nb_disp, parallel):  # fmt: skip
-                    nb_index[:, :] = old_index
-                    nb_count[:] = old_count
-                    nb_disp[:, :, :] = old_disp
+                    _copy_lists(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
                     return q
-                x_ref[:, :] = xp
+                _copy_positions(xp, x_ref)
                 rebuild = False
         if parallel:
             compute_forces(xp, up, wp, um, wm, radius, minv, nb_index, nb_count, nb_disp,

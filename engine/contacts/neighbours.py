@@ -15,11 +15,12 @@ import numpy as np
 from numba import njit, prange
 
 SERIAL_KERNEL = {"cache": True, "_nrt": False}
-"""Options of the serial twins of the parallel kernels (``*_serial``, for small systems): no
-reference counting. The twins allocate nothing, and Numba's reference counting of the arrays
-handed to a helper called once per particle made a serial loop 1.5-2x slower than the same loop
-under ``prange`` (whose body the parfor pass compiles without it); measured with
-benchmarks/bench_contacts.py and docs/performance_contacts.md."""
+"""Options of the serial twins of the parallel kernels (``*_serial``, for small systems) and of
+the sub-step loop that calls them: no reference counting (Numba's ``_nrt`` option; the helpers
+they call inherit it). They allocate nothing, and the reference counting of the arrays handed to
+a helper once per particle made a serial loop 1.5-2x slower than the same loop under ``prange``
+(measured with benchmarks/bench_contacts.py, docs/performance_contacts.md)."""
+
 
 
 @njit(cache=True)
