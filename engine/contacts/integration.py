@@ -27,8 +27,9 @@ from pipebed.engine.contacts.state import ContactState, pipe_array
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 SERIAL_BELOW = 4000
-"""Particle count below which the sub-steps run the serial kernels (one thread per 2000
-particles at least, as measured in benchmarks/bench_contacts.py)."""
+"""Particle count below which the sub-steps run the serial kernels: the switch point of the
+former rule of one thread per 2000 particles (serial and parallel timings by particle count:
+docs/performance_contacts.md)."""
 
 
 def use_parallel(n: int) -> bool:
