@@ -38,7 +38,7 @@ import viser._messages
 import websockets.sync.client
 import zarr
 import zstandard
-from pipebed.engine.store import FRAME_CHUNK
+from pipebed.engine.store import FRAME_CHUNK, encode_attrs
 from pipebed.server.viewer import StoreReader, StoreViewer
 
 D = 5.0e-3
@@ -72,7 +72,7 @@ def write_store(path: Path, n: int, n_frames: int, seed: int = 0) -> None:
         "species": [{"name": "grain", "diameter": d, "density": 2500.0}],
     }
     root = zarr.open_group(str(path), mode="w", zarr_format=3)
-    root.attrs.update(
+    root.attrs.update(encode_attrs(
         {
             "scene": scene,
             "species": ["grain"],
@@ -86,7 +86,7 @@ def write_store(path: Path, n: int, n_frames: int, seed: int = 0) -> None:
             "units": {},
             "models": [],
         }
-    )
+    ))
     frames = np.stack([pos0 + vel * f * dt for f in range(n_frames)])
     frames[..., 0] %= LENGTH
     opts = {"chunks": (FRAME_CHUNK, n, 3), "dimension_names": ("frame", "particle", "xyz")}

@@ -21,6 +21,7 @@ import xarray as xr
 import zarr
 from pipebed.engine import Scene, run
 from pipebed.engine.plots import plot_store
+from pipebed.engine.store import read_attrs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -76,7 +77,7 @@ def main() -> None:
             continue
         if case in to_run or args.cases == "":
             plot_store(store, img)
-        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+        attrs = read_attrs(zarr.open_group(str(store), mode="r"))
         status = attrs.get("status")
         if status != "finished" and not (args.partial and status == "running"):
             print(f"{case}: {store} is not finished ({status}); skipped")

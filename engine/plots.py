@@ -28,6 +28,9 @@ import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 from matplotlib.collections import EllipseCollection  # noqa: E402
 
+from .series import MEAN_VELOCITY  # noqa: E402
+from .store import read_attrs  # noqa: E402
+
 TRANSIENT_FRACTION = 0.2
 """Share of the run greyed as start-up where the scene averages from t* = 0."""
 GENERIC_STORE_NAMES = ("store", "result", "results", "out", "run")
@@ -73,7 +76,7 @@ def plot_store(store: Path, out: Path | None = None) -> list[Path]:
     """Write the PNGs of ``store`` into ``out`` (default: the store's folder); their paths."""
     store = Path(store)
     root = zarr.open_group(str(store), mode="r")
-    attrs = dict(root.attrs)
+    attrs = read_attrs(root)
     scene, domain = attrs["scene"], attrs["domain"]
     species = attrs.get("species", [])
     name = scene.get("name", store.stem)
@@ -167,7 +170,7 @@ def _series(
     for ax in (ax1, ax2):
         ax.axvspan(t[0] if len(t) else 0.0, window.transient_end, color="0.9", zorder=0)
     for s, sp in enumerate(species):
-        key = f"mean_velocity_{sp}"
+        key = MEAN_VELOCITY.format(species=sp)
         if key in series:
             u = series[key][...] / (u_b or 1.0)
             colour = f"C{s}"
@@ -176,18 +179,21 @@ def _series(
             if averaged.any():
                 ax1.hlines(u[averaged].mean(), window.start, window.end, colors=colour, ls="--",
                            lw=1)
-    ax1.set_ylabel("mean $u_p / U_b$ (–)" if u_b else "mean $u_p$ (m/s)")
+    keys = [MEAN_VELOCITY.format(species=sp) for sp in species]
+    units = next((series[k].attrs.get("units") for k in keys if k in series), "m/s")
+    ax1.set_ylabel("mean $u_p / U_b$ (–)" if u_b else f"mean $u_p$ ({units})")
     dpdx = -series["pressure_gradient"][...]
+    dpdx_units = series["pressure_gradient"].attrs.get("units", "Pa/m")
     ax2.plot(t, dpdx, color="0.6", lw=1, label="start-up (greyed)")
     ax2.plot(t[steady], dpdx[steady], color="C3", label="$-dp/dx$")
     if averaged.any():
         mean = float(dpdx[averaged].mean())
         ax2.hlines(mean, window.start, window.end, colors="k", ls="--", lw=1,
-                   label=f"mean {mean:.4g} Pa/m")
+                   label=f"mean {mean:.4g} {dpdx_units}")
     limits = _limits(dpdx[steady]) if steady.sum() > 1 else None
     if limits is not None:
         ax2.set_ylim(*limits)
-    ax2.set_ylabel("$-dp/dx$ (Pa/m)")
+    ax2.set_ylabel(f"$-dp/dx$ ({dpdx_units})")
     ax2.set_xlabel("$t^* = t U_b / D$ (–)" if u_b else "t (s)")
     ax2.legend(fontsize=8, loc="best")
     if species:

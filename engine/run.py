@@ -13,7 +13,6 @@ its last complete one). A process that installed its own handlers (the job worke
 from __future__ import annotations
 
 import json
-import math
 import signal
 import threading
 import time
@@ -27,9 +26,10 @@ import numpy as np
 
 from . import __version__
 from .scene import Scene
+from .series import series_meta, series_names, series_values
 from .simulation import Simulation, SimulationError
 from .stats import ParticleStatistics
-from .store import ResultStore, StoreExists
+from .store import ResultStore, StoreExists, read_attrs
 
 
 class Cancelled(RuntimeError):
@@ -102,6 +102,9 @@ class Schedule:
         return False
 
 
+PARTICLE_ARRAYS = ("position", "velocity", "angular_velocity", "hydrodynamic_force")
+
+
 class Recorder:
     """Frames (particles and series), statistics and field snapshots, on their schedules."""
 
@@ -116,16 +119,10 @@ class Recorder:
         if sim.particles is not None:
             self.stats = ParticleStatistics.for_simulation(sim)
         self.average_from = scene.run.average_from_t_star
+        self.average_start = np.full(2, np.nan)
+        """(t, t*) of the first frame in the statistics' averages."""
         self.series_sums: dict[str, float] = {}
         self.series_samples = 0
-
-    @staticmethod
-    def series_names(scene: Scene) -> list[str]:
-        names = ["pressure_gradient", "flow_rate", "kinetic_energy"]
-        if scene.derived().n_particles:
-            names += [f"mean_velocity_{s.name}" for s in scene.species]
-            names += ["bed_height", "particle_flux"]
-        return names
 
     def averaging(self) -> bool:
         sim = self.sim
@@ -138,44 +135,43 @@ class Recorder:
         if self.fields.due(sim.t, last):
             g = sim.grid
             inner = (slice(1, g.shape[0] + 1), slice(1, g.shape[1] + 1), slice(1, g.shape[2] + 1))
-            self.store.append_fields(sim.t, {
+            self.store.append_fields(sim.t, sim.t_star, sim.step_count, {
                 "u": sim.u[inner], "v": sim.v[inner], "w": sim.w[inner],
                 "p": sim.p[inner] * sim.scene.fluid.density})
 
     def _frame(self) -> None:
         sim = self.sim
-        series = {"pressure_gradient": sim.pressure_gradient(), "flow_rate": sim.flow_rate(),
-                  "kinetic_energy": sim.kinetic_energy()}
-        particles: dict[str, np.ndarray] = {}
+        empty = np.zeros((0, 3))
+        particles = dict.fromkeys(PARTICLE_ARRAYS, empty)
         if sim.particles is not None:
             pt = sim.particles
             particles = {"position": pt.position, "velocity": pt.velocity,
                          "angular_velocity": pt.angular_velocity,
                          "hydrodynamic_force": sim.particle_model.hydrodynamic_force}
-            for i, name in enumerate(self.species):
-                sel = pt.species == i
-                series[f"mean_velocity_{name}"] = (float(pt.velocity[sel, 0].mean())
-                                                   if sel.any() else math.nan)
-            series["particle_flux"] = float((pt.volume * pt.velocity[:, 0]).sum()
-                                            / sim.grid.lengths[0])
             self.stats.sample(pt.position, pt.velocity, pt.radius, pt.species, self.averaging())
-            series["bed_height"] = self.stats.bed_height()
+            if self.averaging() and np.isnan(self.average_start[0]):
+                self.average_start[:] = sim.t, sim.t_star
+        series = series_values(sim, self.stats, self.species)
         if self.averaging():
             for name, value in series.items():
                 self.series_sums[name] = self.series_sums.get(name, 0.0) + value
             self.series_samples += 1
-        self.store.append_frame(sim.t, sim.step_count, particles, series)
+        self.store.append_frame(sim.t, sim.t_star, sim.step_count, particles, series)
         if self.stats is not None and self.stats.samples:
             self._write_stats()
 
     def _write_stats(self) -> None:
-        dims = ["species", "y", "z"]
-        g = self.sim.grid
-        for axis, name in ((1, "y"), (2, "z")):
-            self.store.write_static("stats", name, g.coordinates(-1, axis)[1:-1], [name])
-        self.store.write_static("stats", "concentration", self.stats.mean_concentration(), dims)
-        self.store.write_static("stats", "streamwise_velocity",
-                                self.stats.mean_streamwise_velocity(), dims)
+        """The averaged maps, with their averaging window (CF ``cell_methods`` and the first
+        and last frame averaged, in s and t*)."""
+        sim = self.sim
+        window = {"cell_methods": "time: mean x: mean",
+                  "averaging_start_time": float(self.average_start[0]),
+                  "averaging_end_time": sim.t, "averaging_time_units": "s",
+                  "averaging_start_t_star": float(self.average_start[1]),
+                  "averaging_end_t_star": sim.t_star, "averaged_frames": self.stats.samples}
+        self.store.write_stats({"concentration": self.stats.mean_concentration(),
+                                "streamwise_velocity": self.stats.mean_streamwise_velocity()},
+                               window)
 
     def summary(self) -> dict[str, Any]:
         n = max(self.series_samples, 1)
@@ -194,7 +190,8 @@ class Recorder:
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         state = {"recorder.schedule": np.array([self.frames.next_time, self.fields.next_time]),
-                 "recorder.series_samples": np.array([self.series_samples])}
+                 "recorder.series_samples": np.array([self.series_samples]),
+                 "recorder.average_start": self.average_start.copy()}
         names = sorted(self.series_sums)
         state["recorder.series_sums"] = np.array([self.series_sums[k] for k in names])
         if self.stats is not None:
@@ -206,6 +203,7 @@ class Recorder:
         self.frames.next_time, self.fields.next_time = (float(x)
                                                         for x in state["recorder.schedule"])
         self.series_samples = int(state["recorder.series_samples"][0])
+        self.average_start[:] = state["recorder.average_start"]
         self.series_sums = dict(zip(names, (float(x) for x in state["recorder.series_sums"]),
                                     strict=True))
         if self.stats is not None:
@@ -260,7 +258,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
         if not out.exists():
             raise FileNotFoundError(f"{out}: no store to resume")
         store = ResultStore.open(out)
-        stored = Scene.model_validate(json.loads(json.dumps(store.root.attrs["scene"])))
+        stored = Scene.model_validate(read_attrs(store.root)["scene"])
         if not continues(stored, scene):
             raise ValueError(f"{out} holds another scene: resume takes the scene it was run "
                              f"with, and may change only run.{', run.'.join(CONTINUABLE)}")
@@ -284,11 +282,14 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
         attrs = {"scene": json.loads(scene.to_json()), "code_version": __version__,
                  "models": sim.models, "species": [s.name for s in scene.species],
                  "domain": _domain_attrs(sim), "derived": _derived_attrs(sim)}
-        store = ResultStore.create(out, attrs, len(sim.particles) if sim.particles else 0,
-                                   Recorder.series_names(scene), overwrite=overwrite)
-        if sim.particles is not None:
-            store.write_static("particles", "diameter", 2.0 * sim.particles.radius, ["particle"])
-            store.write_static("particles", "species", sim.particles.species, ["particle"])
+        pt = sim.particles
+        static = ({"diameter": 2.0 * pt.radius, "species": pt.species} if pt is not None else
+                  {"diameter": np.zeros(0), "species": np.zeros(0, dtype=np.int32)})
+        species = [s.name for s in scene.species]
+        series = {n: series_meta(n, species) for n in series_names(species, pt is not None)}
+        store = ResultStore.create(out, attrs, sim.grid, series, species, static,
+                                   fields=scene.run.field_interval is not None,
+                                   overwrite=overwrite)
         recorder = Recorder(sim, store)
         recorder.record()
     interval = checkpoint_interval or scene.run.checkpoint_interval

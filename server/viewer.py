@@ -34,6 +34,8 @@ import viser.uplot
 import zarr
 import zarr.errors
 import zarr.storage
+from pipebed.engine.series import MEAN_VELOCITY
+from pipebed.engine.store import read_attrs
 
 FloatArray = npt.NDArray[np.float64]
 log = logging.getLogger("pipebed.viewer")
@@ -603,8 +605,6 @@ class StoreReader:
     shown before its time stamp is.
     """
 
-    SERIES = ("pressure_gradient", "flow_rate", "kinetic_energy", "bed_height", "particle_flux")
-
     def __init__(self, store: str | Path, token: str | None = None) -> None:
         self.location = str(store)
         if not self.location.startswith(("http://", "https://")) and not Path(store).is_dir():
@@ -634,7 +634,7 @@ class StoreReader:
         with self._lock:
             try:
                 root = zarr.open_group(self._store, mode="r", zarr_format=3, use_consolidated=False)
-                self.attrs = dict(root.attrs)
+                self.attrs = read_attrs(root)
             except _MISSING:
                 self.attrs = {}
             for name in ("time", "step", "particles/position", "particles/velocity"):
@@ -1243,7 +1243,7 @@ class StoreViewer:
         times = self.reader.times()
         curves = []
         for s in self.species:
-            u = self.reader.series(f"mean_velocity_{s.name}")
+            u = self.reader.series(MEAN_VELOCITY.format(species=s.name))
             if u is not None:
                 curves.append((s, u))
         n = min([len(times)] + [len(u) for _, u in curves]) if curves else 0

@@ -6,7 +6,6 @@ and the job's folder; the engine is imported here, after the Numba thread count 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -121,16 +120,6 @@ def _import_engine(task: WorkerTask) -> Any:
     return engine
 
 
-def has_checkpoint(store: Path) -> bool:
-    """Whether the store holds a complete checkpoint (the checkpoint group's ``current``
-    attribute names it, docs/conventions.md); without one a run starts over."""
-    try:
-        meta = json.loads((store / "checkpoint" / "zarr.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return meta.get("attributes", {}).get("current") is not None
-
-
 def run_job(task: WorkerTask) -> str:
     """Run one attempt; returns ``successful``, ``failed`` or ``stopped`` (to be resumed)."""
     stop = threading.Event()
@@ -161,7 +150,7 @@ def _run_locked(task: WorkerTask, store: JobStore, files: JobFiles, stop: thread
     try:
         engine = _import_engine(task)
         scene = engine.Scene.model_validate_json(job.scene)
-        resume = has_checkpoint(files.store)
+        resume = engine.store.has_checkpoint(files.store)  # else the run starts over
         options = {}
         if task.checkpoint_interval is not None:
             options["checkpoint_interval"] = task.checkpoint_interval

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pipebed.engine import plots
+from pipebed.engine.store import read_attrs
 from test_viewer import SERIES, U_B, D, SyntheticStore
 
 AVERAGE_FROM = 0.2
@@ -17,7 +18,7 @@ def _store(path: Path) -> SyntheticStore:
     """A pipe store whose pressure gradient starts with a spike 20 times its later level."""
     store = SyntheticStore(path, n_large=20, n_small=20)
     store.writer.set_attrs(
-        scene={**store.writer.root.attrs["scene"], "run": {"steps": 100,
+        scene={**read_attrs(store.writer.root)["scene"], "run": {"steps": 100,
                                                           "average_from_t_star": AVERAGE_FROM}}
     )
     zeros = np.zeros_like(store.pos0)
@@ -29,7 +30,7 @@ def _store(path: Path) -> SyntheticStore:
         series["mean_velocity_large"] = 0.5 * U_B
         particles = {"position": store.pos0, "velocity": zeros, "angular_velocity": zeros,
                      "hydrodynamic_force": zeros}
-        store.writer.append_frame(t, 10 * f, particles, series)
+        store.writer.append_frame(t, t_star, 10 * f, particles, series)
     store.write_stats()
     store.finish()
     return store

@@ -15,7 +15,7 @@ import xarray as xr
 import zarr
 from pipebed.engine import Cancelled, Scene, run
 from pipebed.engine.stats import ParticleStatistics, bed_height
-from pipebed.engine.store import ResultStore
+from pipebed.engine.store import ResultStore, read_attrs
 
 COARSE = ["run.steps=150", "run.output_interval=2e-3", "run.average_from_t_star=0.0"]
 CELLS = {"case1": 6, "case2": 6, "case3": 8}
@@ -36,7 +36,7 @@ def test_paper_case_runs_and_store_follows_the_contract(scenes_dir, tmp_path, ca
     root = open_group(out)
     n = root.sizes["frame"]
     assert n >= 3 and "time" in root and "step" in root
-    attrs = zarr.open_group(str(out), mode="r").attrs
+    attrs = read_attrs(zarr.open_group(str(out), mode="r"))
     assert attrs["scene"]["name"] == case and attrs["status"] == "finished"
     assert {"fluid", "pipe_wall", "flow_rate_control", "ibm", "particle_contacts"} <= set(
         attrs["models"])
@@ -96,6 +96,7 @@ def test_bed_height_of_a_layer():
 
 
 def read_all(store: Path) -> dict[str, np.ndarray]:
+    """Every array of the store, as readers see it (its consolidated metadata)."""
     g = zarr.open_group(str(store), mode="r")
     out = {}
 
@@ -103,8 +104,7 @@ def read_all(store: Path) -> dict[str, np.ndarray]:
         for name, arr in group.arrays():
             out[prefix + name] = arr[...]
         for name, sub in group.groups():
-            if name != "checkpoint":
-                walk(sub, prefix + name + "/")
+            walk(sub, prefix + name + "/")
     walk(g, "")
     return out
 
@@ -179,7 +179,7 @@ def test_a_finished_run_continues_to_a_later_end_bit_for_bit(scenes_dir, tmp_pat
     assert whole.keys() == split.keys() and len(whole["time"]) == 9
     for key in whole:
         np.testing.assert_array_equal(whole[key], split[key], err_msg=key)
-    attrs = zarr.open_group(str(tmp_path / "split.zarr"), mode="r").attrs
+    attrs = read_attrs(zarr.open_group(str(tmp_path / "split.zarr"), mode="r"))
     assert attrs["scene"]["run"]["t_star_end"] == 0.12 and attrs["status"] == "finished"
     assert attrs["summary"]["steps"] == 40
 
@@ -202,6 +202,7 @@ def test_a_run_that_ended_inside_a_step_continues_to_the_same_end(scenes_dir, tm
 SIGNAL_HOOK = """
 import os, signal, sys, time
 import pipebed.engine.simulation, pipebed.engine.store
+from pipebed import engine
 from pipebed.engine.cli import main
 
 kind, at = os.environ["PIPEBED_TEST_SIGNAL"].split(":")

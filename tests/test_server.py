@@ -23,6 +23,7 @@ import httpx
 import numpy as np
 import pytest
 import zarr
+from pipebed.engine.store import has_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 NUMBA_CACHE = REPO / ".cache" / "numba"
@@ -159,13 +160,6 @@ def wait_for(
 
 def finished(info: dict[str, Any]) -> bool:
     return info["status"] in ("successful", "failed", "dismissed")
-
-
-def has_checkpoint(store: Path) -> bool:
-    try:
-        return zarr.open_group(str(store / "checkpoint"), mode="r").attrs.get("current") is not None
-    except Exception:  # noqa: BLE001 - the store is being written; not there yet
-        return False
 
 
 def final_data(store: Path) -> dict[str, np.ndarray]:

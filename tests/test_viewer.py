@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 import pytest
 from pipebed.engine import Scene
+from pipebed.engine.grid import Grid
+from pipebed.engine.series import series_meta
 from pipebed.engine.store import ResultStore
 from pipebed.server.viewer import (
     CAMERA_FOV,
@@ -160,9 +162,11 @@ class SyntheticStore:
             },
             "derived": derived,
         }
-        self.writer = ResultStore.create(path, attrs, len(self.diameter), SERIES, overwrite=True)
-        self.writer.write_static("particles", "diameter", self.diameter, ["particle"])
-        self.writer.write_static("particles", "species", self.species, ["particle"])
+        names = attrs["species"]
+        self.writer = ResultStore.create(
+            path, attrs, Grid((20, 12, 12), BOX / 12), {s: series_meta(s, names) for s in SERIES},
+            names, {"diameter": self.diameter, "species": self.species}, fields=False,
+            overwrite=True)
         self.n = 0
 
     def append(self, count: int) -> None:
@@ -181,7 +185,8 @@ class SyntheticStore:
                 series[f"mean_velocity_{name}"] = float(vel[f, self.species == s, 0].mean())
                 series[f"mean_velocity_{name}"] *= 0.9 + 0.02 * f
             series["bed_height"] = 0.3 * D
-            self.writer.append_frame(f * self.dt, 100 * f, particles, series)
+            self.writer.append_frame(f * self.dt, f * self.dt * U_B / D, 100 * f, particles,
+                                     series)
         self.n += count
 
     def write_stats(self) -> None:
@@ -191,9 +196,8 @@ class SyntheticStore:
         yy, zz = np.meshgrid(y, y, indexing="ij")
         inside = (yy - BOX / 2) ** 2 + (zz - BOX / 2) ** 2 <= (D / 2) ** 2
         conc = np.stack([np.where(inside & (zz < BOX / 2 - D / 6), c, 0.0) for c in (0.5, 0.1)])
-        dims = ["species", "y", "z"]
-        self.writer.write_static("stats", "concentration", conc, dims)
-        self.writer.write_static("stats", "streamwise_velocity", 0.0 * conc, dims)
+        self.writer.write_stats({"concentration": conc, "streamwise_velocity": 0.0 * conc},
+                                {"averaged_frames": self.n})
 
     def finish(self) -> None:
         """Mark the store finished."""
