@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 import zarr
-
 from pipebed.engine.grid import Grid
 from pipebed.engine.series import series_meta, series_names
 from pipebed.engine.store import ResultStore
@@ -56,7 +55,7 @@ def own_writer(path: Path, n: int, frames: int) -> float:
 def xarray_append(path: Path, n: int, frames: int) -> tuple[float, bool]:
     """xarray's append, group by group, then the same publish; and whether a root
     ``zarr.json`` without the consolidated metadata was seen between the two."""
-    store = make(path, n)
+    make(path, n)
     lost = False
     start = time.perf_counter()
     for f in range(frames):
@@ -82,14 +81,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--particles", type=int, default=2000)
     parser.add_argument("--frames", type=int, default=100)
+    parser.add_argument("--repeat", type=int, default=3, help="the best of this many, in turn")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        own = own_writer(Path(tmp) / "own.zarr", args.particles, args.frames)
-        other, lost = xarray_append(Path(tmp) / "xarray.zarr", args.particles, args.frames)
-        same = xr.open_datatree(Path(tmp) / "own.zarr", engine="zarr")["particles"].sizes
-    print(f"{args.particles} particles, {args.frames} frames ({dict(same)})")
-    print(f"ResultStore.append_frame (zarr Array.append): {own * 1e3:7.1f} ms per frame")
-    print(f"xarray to_zarr(append_dim='frame'):          {other * 1e3:7.1f} ms per frame")
+    own, other, lost = [], [], False
+    for _ in range(args.repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            own.append(own_writer(Path(tmp) / "own.zarr", args.particles, args.frames))
+            seconds, dropped = xarray_append(Path(tmp) / "xr.zarr", args.particles, args.frames)
+            other.append(seconds)
+            lost |= dropped
+    print(f"{args.particles} particles, {args.frames} frames, best of {args.repeat}")
+    print(f"ResultStore.append_frame (zarr Array.append): {min(own) * 1e3:7.1f} ms per frame")
+    print(f"xarray to_zarr(append_dim='frame'):          {min(other) * 1e3:7.1f} ms per frame")
     print(f"xarray's append dropped the root's consolidated metadata: {lost}")
 
 

@@ -1,7 +1,7 @@
 """Server-side update rate of the 3D viewer for 10^3, 10^4 and 10^5 particles.
 
 For each size a synthetic pipe store is written (docs/conventions.md layout, frames chunked by
-``engine.store.FRAME_CHUNK`` as the engine writes them), a
+``engine.store.PARTICLE_FRAME_CHUNK`` as the engine writes them), a
 :class:`server.viewer.StoreViewer` is opened on it and one websocket client is connected that
 reads and discards everything the viewer sends (so that the messages are really serialised and
 sent). Then, per size and for one copy of the particles and for three (the periodic images):
@@ -38,7 +38,7 @@ import viser._messages
 import websockets.sync.client
 import zarr
 import zstandard
-from pipebed.engine.store import FRAME_CHUNK, encode_attrs
+from pipebed.engine.store import PARTICLE_FRAME_CHUNK, encode_attrs
 from pipebed.server.viewer import StoreReader, StoreViewer
 
 D = 5.0e-3
@@ -89,7 +89,7 @@ def write_store(path: Path, n: int, n_frames: int, seed: int = 0) -> None:
     ))
     frames = np.stack([pos0 + vel * f * dt for f in range(n_frames)])
     frames[..., 0] %= LENGTH
-    opts = {"chunks": (FRAME_CHUNK, n, 3), "dimension_names": ("frame", "particle", "xyz")}
+    opts = {"chunks": (PARTICLE_FRAME_CHUNK, n, 3), "dimension_names": ("frame", "particle", "xyz")}
     root.create_array("particles/position", data=frames, **opts)
     root.create_array("particles/velocity", data=np.broadcast_to(vel, frames.shape), **opts)
     root.create_array("particles/diameter", data=np.full(n, d), dimension_names=("particle",))

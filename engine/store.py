@@ -47,8 +47,10 @@ import zarr
 from .grid import Grid
 from .series import COORDINATES, FRAME, VARIABLES, Meta
 
-FRAME_CHUNK = 64
-"""Frames per chunk of the scalar series (a few bytes a frame)."""
+FRAME_CHUNK = 4096
+"""Frames per chunk of the arrays of one value a frame (the coordinates of the frames and the
+series): a reader opening a group loads its index coordinate ``frame`` whole, over HTTP one
+request a chunk, so the chunks are few and large (32 kB)."""
 PARTICLE_FRAME_CHUNK = 4
 """Frames per chunk of the particle arrays: small, so an appended frame rewrites little and a
 viewer decodes little to show one frame."""
@@ -116,6 +118,22 @@ class ResultStore:
     def __init__(self, root: zarr.Group, path: Path) -> None:
         self.root = root
         self.path = path
+        self._opened: dict[str, zarr.Array] = {}
+        """The growing arrays by path, opened once: an appended array keeps its shape."""
+
+    def _array(self, path: str) -> zarr.Array:
+        if path not in self._opened:
+            self._opened[path] = self.root[path]
+        return self._opened[path]
+
+    def _append(self, group: str, name: str, value: Any) -> None:
+        arr = self._array(f"{group}/{name}" if group else name)
+        arr.append(np.asarray(value, dtype=arr.dtype)[None])
+
+    def _append_coords(self, group: str, dim: str, time: float, t_star: float,
+                       step: int) -> None:
+        for name, value in (("step", step), ("t_star", t_star), ("time", time), (dim, time)):
+            self._append(group, name, value)
 
     # ---- creation --------------------------------------------------------------------------
     @classmethod
@@ -125,13 +143,15 @@ class ResultStore:
                overwrite: bool = False) -> ResultStore:
         """A new store: root attributes, the (empty) frame arrays of ``series`` (name: its
         metadata and species), the particles' ``diameter`` and ``species``, and, with
-        ``fields``, the (empty) fluid snapshots on ``grid``."""
+        ``fields``, the (empty) fluid snapshots on ``grid``. It is made in a folder beside
+        ``path`` and renamed into place once published, so no reader meets it half-made."""
         path = Path(path)
-        if path.exists():
-            if not overwrite:
-                raise StoreExists(f"{path} exists: pass --resume to continue it or "
-                                  "--overwrite to replace it")
-            shutil.rmtree(path)
+        if path.exists() and not overwrite:
+            raise StoreExists(f"{path} exists: pass --resume to continue it or "
+                              "--overwrite to replace it")
+        for stale in path.parent.glob(f".{path.name}.*.partial"):  # a creation killed earlier
+            shutil.rmtree(stale, ignore_errors=True)
+        final, path = path, path.with_name(f".{path.name}.{os.getpid()}.partial")
         n_p = len(particles["diameter"])
         units = _units({name: meta for name, (meta, _) in series.items()})
         root = xr.Dataset(coords=_coords("frame"), attrs=encode_attrs(
@@ -166,10 +186,13 @@ class ResultStore:
                                         **_faces(grid)}), path, "fields", chunk=1)
         else:
             _to_zarr(xr.Dataset(), path, "fields")
-        store = cls(zarr.open_group(str(path), mode="r+", zarr_format=3,
-                                    use_consolidated=False), path)
-        store.publish()
-        return store
+        with _quiet():
+            zarr.consolidate_metadata(str(path))
+        if final.exists():
+            shutil.rmtree(final)
+        path.rename(final)
+        return cls(zarr.open_group(str(final), mode="r+", zarr_format=3,
+                                   use_consolidated=False), final)
 
     @classmethod
     def open(cls, path: str | Path) -> ResultStore:
@@ -189,26 +212,24 @@ class ResultStore:
     # ---- frames -----------------------------------------------------------------------------
     @property
     def n_frames(self) -> int:
-        return int(self.root["time"].shape[0])
+        return int(self._array("time").shape[0])
 
     def append_frame(self, time: float, t_star: float, step: int,
                      particles: dict[str, np.ndarray], series: dict[str, float]) -> None:
         """One frame: the particles' arrays and the series, then the coordinates of the frame
         in each group (the root's last), then publish."""
         for group, values in (("particles", particles), ("series", series)):
-            g = self.root[group]
             for name, value in values.items():
-                g[name].append(np.asarray(value)[None])
-            _append_coords(g, "frame", time, t_star, step)
-        _append_coords(self.root, "frame", time, t_star, step)
+                self._append(group, name, value)
+            self._append_coords(group, "frame", time, t_star, step)
+        self._append_coords("", "frame", time, t_star, step)
         self.publish()
 
     def append_fields(self, time: float, t_star: float, step: int,
                       fields: dict[str, np.ndarray]) -> None:
-        g = self.root["fields"]
         for name, value in fields.items():
-            g[name].append(value[None])
-        _append_coords(g, "snapshot", time, t_star, step)
+            self._append("fields", name, value)
+        self._append_coords("fields", "snapshot", time, t_star, step)
         self.publish()
 
     def write_stats(self, maps: dict[str, np.ndarray], window: dict[str, Any]) -> None:
@@ -229,6 +250,7 @@ class ResultStore:
     def truncate(self, n_frames: int, n_snapshots: int) -> None:
         """Drop frames written after the checkpoint that a resumed run continues from."""
         keep = {"frame": n_frames, "snapshot": n_snapshots}
+        self._opened.clear()
         with _quiet():
             for arr in _arrays(self.root):
                 dims = arr.metadata.dimension_names or ()
@@ -239,7 +261,7 @@ class ResultStore:
     @property
     def n_snapshots(self) -> int:
         g = self.root["fields"]
-        return int(g["snapshot"].shape[0]) if "snapshot" in g else 0
+        return int(self._array("fields/snapshot").shape[0]) if "snapshot" in g else 0
 
     # ---- checkpoints ------------------------------------------------------------------------
     def write_checkpoint(self, state: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
@@ -294,8 +316,10 @@ def _faces(grid: Grid) -> dict[str, tuple[str, np.ndarray, dict[str, str]]]:
 def _to_zarr(ds: xr.Dataset, path: Path, group: str | None, mode: str = "a",
              chunk: int = FRAME_CHUNK) -> None:
     """Write ``ds`` into ``group`` (not yet published); arrays along a growing dimension are
-    chunked ``chunk`` frames at a time, whole along the others."""
-    encoding = {name: {"chunks": tuple(chunk if d in FRAME_DIMS else max(n, 1)
+    chunked ``chunk`` frames at a time (``FRAME_CHUNK`` where they hold one value a frame),
+    whole along the others."""
+    encoding = {name: {"chunks": tuple((chunk if var.ndim > 1 else FRAME_CHUNK)
+                                       if d in FRAME_DIMS else max(n, 1)
                                        for d, n in zip(var.dims, var.shape, strict=True))}
                 for name, var in ds.variables.items() if set(var.dims) & set(FRAME_DIMS)}
     with _quiet():
@@ -306,11 +330,6 @@ def _to_zarr(ds: xr.Dataset, path: Path, group: str | None, mode: str = "a",
 def _strings(values: list[str]) -> np.ndarray:
     """Labels as zarr's variable-length strings (fixed-length ones have no v3 spec yet)."""
     return np.array(values, dtype=object)
-
-
-def _append_coords(group: zarr.Group, dim: str, time: float, t_star: float, step: int) -> None:
-    for name, value in (("step", step), ("t_star", t_star), ("time", time), (dim, time)):
-        group[name].append(np.asarray([value], dtype=group[name].dtype))
 
 
 @contextlib.contextmanager
