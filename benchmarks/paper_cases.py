@@ -22,6 +22,7 @@ import zarr
 
 from pipebed.engine import Scene, run
 from pipebed.engine.plots import plot_store
+from pipebed.engine.store import read_attrs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -77,7 +78,7 @@ def main() -> None:
             continue
         if case in to_run or args.cases == "":
             plot_store(store, img)
-        attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+        attrs = read_attrs(zarr.open_group(str(store), mode="r"))
         status = attrs.get("status")
         if status != "finished" and not (args.partial and status == "running"):
             print(f"{case}: {store} is not finished ({status}); skipped")

@@ -34,6 +34,7 @@ import numpy.typing as npt
 import viser
 import viser.uplot
 
+from pipebed.engine.series import MEAN_VELOCITY
 from pipebed.viewer.bed import (
     BED_SPEED_FRACTION,
     BedSurface,
@@ -584,7 +585,7 @@ class StoreViewer:
         times = self.reader.times()
         curves = []
         for s in self.species:
-            u = self.reader.series(f"mean_velocity_{s.name}")
+            u = self.reader.series(MEAN_VELOCITY.format(species=s.name))
             if u is not None:
                 curves.append((s, u))
         n = min([len(times)] + [len(u) for _, u in curves]) if curves else 0

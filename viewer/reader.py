@@ -14,6 +14,7 @@ import zarr
 import zarr.errors
 import zarr.storage
 
+from pipebed.engine.store import read_attrs
 from pipebed.viewer.geometry import FloatArray, species_colour
 
 #: Most bytes of frames (positions and velocities) the reader keeps from its last chunk.
@@ -209,8 +210,6 @@ class StoreReader:
     shown before its time stamp is.
     """
 
-    SERIES = ("pressure_gradient", "flow_rate", "kinetic_energy", "bed_height", "particle_flux")
-
     def __init__(self, store: str | Path, token: str | None = None) -> None:
         self.location = str(store)
         if not self.location.startswith(("http://", "https://")) and not Path(store).is_dir():
@@ -240,7 +239,7 @@ class StoreReader:
         with self._lock:
             try:
                 root = zarr.open_group(self._store, mode="r", zarr_format=3, use_consolidated=False)
-                self.attrs = dict(root.attrs)
+                self.attrs = read_attrs(root)
             except MISSING:
                 self.attrs = {}
             for name in ("time", "step", "particles/position", "particles/velocity"):
