@@ -15,6 +15,9 @@ import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
+import numpy.typing as npt
+
 if TYPE_CHECKING:
     from .rigid import Geometry
 
@@ -64,6 +67,14 @@ class Domain:
         if self.kind == "pipe":
             return self.centre[vertical - 1] - self.radius
         return 0.0
+
+    def bottom(self, y: npt.ArrayLike) -> np.ndarray:
+        """Height z (m) of the lowest wall at each y: the pipe's circle below its axis, or 0."""
+        y = np.asarray(y, dtype=np.float64)
+        if self.kind != "pipe":
+            return np.zeros_like(y)
+        yc, zc = self.centre
+        return zc - np.sqrt(np.clip(self.radius**2 - (y - yc) ** 2, 0.0, None))
 
     @property
     def fluid_volume(self) -> float:

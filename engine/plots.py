@@ -129,7 +129,7 @@ def _maps(
         )
         for ax, data, label, title in panels:
             im = ax.imshow(data.T, origin="lower", extent=extent, cmap="viridis")
-            if "diameter" in domain:
+            if domain.get("diameter"):
                 c = [x * 1e3 for x in domain["centre"]]
                 ax.add_patch(
                     plt.Circle(c, domain["diameter"] / 2 * 1e3, fill=False, color="0.3", lw=1)
@@ -248,7 +248,7 @@ def _snapshot(
         ax.set_ylim(0, lz)
     side.set_xlim(0, lx)
     end.set_xlim(0, ly)
-    if "diameter" in domain:
+    if domain.get("diameter"):
         c = [x * 1e3 for x in domain["centre"]]
         r = domain["diameter"] / 2 * 1e3
         end.add_patch(plt.Circle(c, r, fill=False, color="0.3", lw=1))

@@ -214,13 +214,8 @@ class Recorder:
 
 
 def _domain_attrs(sim: Simulation) -> dict[str, Any]:
-    scene = sim.scene
-    out: dict[str, Any] = {"kind": scene.domain.kind, "lengths": list(sim.grid.lengths),
-                           "grid": list(sim.grid.shape), "dx": sim.grid.dx,
-                           "walls": list(scene.domain.walls)}
-    if sim.wall is not None:
-        out.update(diameter=scene.domain.diameter, centre=list(sim.wall.centre))
-    return out
+    """The store's ``domain``: the engine's one description of it, with the grid."""
+    return {**sim.domain.to_attrs(), "grid": list(sim.grid.shape), "dx": sim.grid.dx}
 
 
 CONTINUABLE = ("t_end", "t_star_end", "steps", "checkpoint_interval")

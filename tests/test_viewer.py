@@ -230,7 +230,7 @@ def test_reader_and_numbers(finished_store: SyntheticStore) -> None:
 
     attrs = reader.attrs
     domain = domain_from_attrs(attrs)
-    assert domain.kind == "pipe" and domain.pipe_diameter == D
+    assert domain.kind == "pipe" and domain.diameter == D
     species = species_from_attrs(attrs)
     theta = shields_numbers(attrs, species, D)
     # theta = 8 mu U_b / D / ((rho_p - rho_f) g d): 0.02 for the large spheres at this U_b.
@@ -271,7 +271,7 @@ def test_store_appears_later(tmp_path: Path) -> None:
 
         store = SyntheticStore(path)
         viewer.refresh()
-        assert viewer.configured and viewer.domain.pipe_diameter == D
+        assert viewer.configured and viewer.domain.diameter == D
         assert "viewer_test" in viewer.title.content
         assert viewer.n_frames == 0 and "no frames yet" in viewer.info.content
         assert viewer.live.value  # the store is running

@@ -165,8 +165,8 @@ class StoreViewer:
         with self._lock:
             self._configure()
             self.title.content = self._title()
-            self.show_images.disabled = not self.domain.periodic_x
-            self.show_images.value = self.domain.periodic_x
+            self.show_images.disabled = not self.domain.periodic[0]
+            self.show_images.value = self.domain.periodic[0]
             self.live.value = self.reader.status != "finished"
             self._draw_walls()
             self._set_initial_camera()
@@ -193,7 +193,7 @@ class StoreViewer:
         return (np.asarray(x, dtype=np.float64) / self.length).astype(np.float32)
 
     def _images(self) -> tuple[int, ...]:
-        return (-1, 0, 1) if self.domain.periodic_x else (0,)
+        return (-1, 0, 1) if self.domain.periodic[0] else (0,)
 
     # ----------------------------------------------------------------------------- GUI
     def _build_gui(self) -> None:
@@ -224,8 +224,8 @@ class StoreViewer:
             self.show_surface = gui.add_checkbox("Bed surface", initial_value=True)
             self.show_images = gui.add_checkbox(
                 "Periodic images",
-                initial_value=self.domain.periodic_x,
-                disabled=not self.domain.periodic_x,
+                initial_value=self.domain.periodic[0],
+                disabled=not self.domain.periodic[0],
             )
             self.show_walls = gui.add_checkbox("Pipe / walls", initial_value=True)
             self.legend = gui.add_html("")
@@ -284,9 +284,9 @@ class StoreViewer:
     def drawn_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper corners of what is drawn (in D): the domain, with its periodic
         images along x when they are shown."""
-        lengths = self.domain.lengths / self.length
+        lengths = np.asarray(self.domain.lengths) / self.length
         lo, hi = np.zeros(3), lengths.copy()
-        if self.domain.periodic_x and self.show_images.value:
+        if self.domain.periodic[0] and self.show_images.value:
             lo[0], hi[0] = -lengths[0], 2.0 * lengths[0]
         return lo, hi
 
@@ -299,7 +299,7 @@ class StoreViewer:
         """
         lo, hi = self.drawn_bounds()
         centre = 0.5 * (lo + hi)
-        centre[1:] = self.domain.axis / self.length
+        centre[1:] = np.asarray(self.domain.centre) / self.length
         direction = {
             "Side": np.array([0.0, -1.0, 0.0]),
             "End-on": np.array([-1.0, 0.0, 0.0]),
@@ -328,7 +328,7 @@ class StoreViewer:
         cam.position = tuple(pos)
         cam.fov = CAMERA_FOV
         cam.near = 0.01
-        cam.far = 100.0 * float(np.max(self.domain.lengths) / self.length)
+        cam.far = 100.0 * float(max(self.domain.lengths) / self.length)
 
     # ----------------------------------------------------------------------------- walls
     def _draw_walls(self) -> None:
@@ -339,9 +339,10 @@ class StoreViewer:
         lx = float(self.domain.lengths[0]) / self.length
         shifts = self._images() if self.show_images.value else (0,)
         visible = self.show_walls.value
-        if self.domain.kind == "pipe" and self.domain.pipe_diameter is not None:
+        if self.domain.kind == "pipe" and self.domain.diameter is not None:
             verts, faces = pipe_mesh(
-                lx, 0.5 * self.domain.pipe_diameter / self.length, self.domain.axis / self.length
+                lx, 0.5 * self.domain.diameter / self.length,
+                np.asarray(self.domain.centre) / self.length,
             )
             for k in shifts:
                 self._wall_handles.append(
@@ -375,7 +376,7 @@ class StoreViewer:
                 )
             )
         else:
-            lengths = self.domain.lengths / self.length
+            lengths = np.asarray(self.domain.lengths) / self.length
             for k in shifts:
                 if self.domain.kind == "box":
                     for n, (verts, faces) in enumerate(box_wall_meshes(lengths, self.domain.walls)):
@@ -494,7 +495,7 @@ class StoreViewer:
         d_ref = 2.0 * float(np.max(radii))
         surface = bed_surface(pos, radii, self.domain, d_ref)
         self.surface = surface
-        period = float(self.domain.lengths[0]) if self.domain.periodic_x else None
+        period = float(self.domain.lengths[0]) if self.domain.periodic[0] else None
         verts, faces = surface_mesh(surface, period)
         lx = float(self.domain.lengths[0]) / self.length
         if len(faces) == 0:
@@ -633,7 +634,7 @@ class StoreViewer:
         self._stats_key = key
         vmax = max(float(np.nanmax(conc)), 1e-6)
         mask = None
-        if self.domain.kind == "pipe" and self.domain.pipe_diameter:
+        if self.domain.kind == "pipe" and self.domain.diameter:
             # Cell-centre coordinates: stored, or those of a uniform grid over the box.
             coords = []
             for axis, name in ((1, "y"), (2, "z")):
@@ -642,8 +643,8 @@ class StoreViewer:
                 if c is None or len(c) != n:
                     c = (np.arange(n) + 0.5) * self.domain.lengths[axis] / n
                 coords.append(c)
-            yc, zc = self.domain.axis
-            r2 = (0.5 * self.domain.pipe_diameter) ** 2
+            yc, zc = self.domain.centre
+            r2 = (0.5 * self.domain.diameter) ** 2
             mask = (coords[0][:, None] - yc) ** 2 + (coords[1][None, :] - zc) ** 2 <= r2
         self.stats_note.content = (
             f"solid volume fraction, y →, z ↑ (0 … {vmax:.2f}){_gradient_html(vmax, '')}"

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from pipebed.engine.domain import Domain
 from pipebed.viewer.geometry import FloatArray, colormap
-from pipebed.viewer.reader import Domain
 
 #: Bed particles: streamwise speed below this fraction of the reference velocity.
 BED_SPEED_FRACTION = 0.1
@@ -65,9 +65,9 @@ def bed_surface(
     height and ``has_bed`` False.
     """
     lx = float(domain.lengths[0])
-    if domain.kind == "pipe" and domain.pipe_diameter is not None:
-        r_pipe = 0.5 * domain.pipe_diameter
-        yc, zc = domain.axis
+    if domain.kind == "pipe" and domain.diameter is not None:
+        r_pipe = 0.5 * domain.diameter
+        yc, zc = domain.centre
         y_lo, y_hi, z_lo, z_hi = yc - r_pipe, yc + r_pipe, zc - r_pipe, zc + r_pipe
     else:
         y_lo, y_hi, z_lo, z_hi = 0.0, float(domain.lengths[1]), 0.0, float(domain.lengths[2])
@@ -84,7 +84,7 @@ def bed_surface(
     sub = (np.arange(6) + 0.5) / 6.0
     ys = y_lo + (np.arange(ny)[:, None] + sub[None, :]) * hy
     zs = z_lo + (np.arange(nz)[:, None] + sub[None, :]) * dz
-    if domain.kind == "pipe" and domain.pipe_diameter is not None:
+    if domain.kind == "pipe" and domain.diameter is not None:
         inside = (ys[:, None, :, None] - yc) ** 2 + (zs[None, :, None, :] - zc) ** 2 <= r_pipe**2
         fluid_frac = inside.mean(axis=(2, 3))
     else:
@@ -118,7 +118,7 @@ def bed_surface(
     for k in range(nz - 2, -1, -1):
         run = dense[:, :, k] & dense[:, :, k + 1]
         top[:, :, k] = np.where(run, top[:, :, k + 1], k)
-    floor = domain.floor(yb)
+    floor = domain.bottom(yb)
     start = np.searchsorted(zb, floor)
     reach = np.searchsorted(zb, floor + d_ref)
     k_idx = np.arange(nz)

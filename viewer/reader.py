@@ -14,6 +14,8 @@ import zarr
 import zarr.errors
 import zarr.storage
 
+from pipebed.engine.domain import Domain
+from pipebed.engine.scene import Scene
 from pipebed.engine.store import read_attrs
 from pipebed.viewer.geometry import FloatArray, species_colour
 
@@ -25,67 +27,12 @@ BLOCK_CACHE_BYTES = 256 * 2**20
 MISSING = (KeyError, FileNotFoundError, zarr.errors.BaseZarrError)
 
 
-@dataclass
-class Domain:
-    """Geometry of the flow domain, in metres."""
-
-    kind: str
-    lengths: FloatArray
-    pipe_diameter: float | None = None
-    centre: FloatArray | None = None
-    walls: tuple[str, ...] = ()
-
-    @property
-    def periodic_x(self) -> bool:
-        """Whether the domain is periodic along x (the streamwise direction)."""
-        return self.kind != "box" or not ({"x-", "x+"} & set(self.walls))
-
-    @property
-    def axis(self) -> FloatArray:
-        """(y, z) of the pipe axis, or of the box centre."""
-        if self.centre is not None:
-            return self.centre
-        return 0.5 * self.lengths[1:]
-
-    def floor(self, y: FloatArray) -> FloatArray:
-        """Height of the bottom wall at the given y (the pipe's lowest point across y)."""
-        if self.kind == "pipe" and self.pipe_diameter is not None:
-            r = 0.5 * self.pipe_diameter
-            yc, zc = self.axis
-            return zc - np.sqrt(np.clip(r * r - (y - yc) ** 2, 0.0, None))
-        return np.zeros_like(y)
-
-
-def _first(mapping: dict[str, Any], *keys: str) -> Any:
-    for key in keys:
-        if mapping.get(key) is not None:
-            return mapping[key]
-    return None
-
-
 def domain_from_attrs(attrs: dict[str, Any]) -> Domain:
-    """The domain from the store's root attributes (``domain``, falling back to the scene)."""
-    dom = attrs.get("domain") or {}
-    scene_dom = (attrs.get("scene") or {}).get("domain") or {}
-    kind = str(_first(dom, "kind") or _first(scene_dom, "kind") or "periodic")
-    diameter = _first(dom, "pipe_diameter", "diameter") or _first(scene_dom, "diameter")
-    lengths = _first(dom, "lengths", "size", "box_size", "extent")
-    if lengths is None and kind == "pipe":
-        width = _first(scene_dom, "box_width") or 1.2 * float(diameter)
-        lengths = [_first(dom, "length") or scene_dom["length"], width, width]
-    if lengths is None:
-        lengths = _first(scene_dom, "size") or [1.0, 1.0, 1.0]
-    centre = _first(dom, "centre", "center", "pipe_centre", "pipe_center", "axis")
-    if centre is not None:
-        centre = np.asarray(centre, dtype=np.float64)[-2:]
-    walls = _first(dom, "walls") or _first(scene_dom, "walls") or ()
-    return Domain(
-        kind=kind,
-        lengths=np.asarray(lengths, dtype=np.float64),
-        pipe_diameter=float(diameter) if kind == "pipe" and diameter else None,
-        centre=centre,
-        walls=tuple(walls),
-    )
+    """The domain the engine wrote (the root attribute ``domain``, ``Domain.to_attrs``); a store
+    without it (written before) gets it from its scene, as the engine derives it."""
+    if attrs.get("domain"):
+        return Domain.from_attrs(attrs["domain"])
+    return Scene.model_validate(attrs["scene"]).derived().domain
 
 
 @dataclass
@@ -130,8 +77,8 @@ def bulk_velocity(attrs: dict[str, Any]) -> float:
 
 def reference_length(domain: Domain, species: list[SpeciesInfo]) -> float:
     """D: the pipe diameter, or the largest species' diameter where there is no pipe."""
-    if domain.pipe_diameter:
-        return domain.pipe_diameter
+    if domain.diameter:
+        return domain.diameter
     diameters = [s.diameter for s in species if s.diameter > 0]
     return max(diameters) if diameters else float(np.max(domain.lengths))
 
@@ -161,14 +108,7 @@ def shields_numbers(
     theta = 8 mu U_b / D / ((rho_p - rho_f) |g| d), the laminar wall shear stress over the
     particles' apparent weight per area.
     """
-    derived = attrs.get("derived") or {}
-    given = (
-        _first(derived, "shields", "shields_numbers", "shields_number")
-        if isinstance(derived, dict)
-        else None
-    )
-    if isinstance(given, list | tuple) and len(given) == len(species):
-        given = {s.name: v for s, v in zip(species, given, strict=True)}
+    given = (attrs.get("derived") or {}).get("shields")  # Derived.shields: species -> theta
     if isinstance(given, dict):
         return {
             s.name: float(given[s.name])
