@@ -94,6 +94,7 @@ class Derived:
 
     def as_dict(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out["domain"] = self.domain.to_attrs()
         out["n_cells"] = self.n_cells
         out["n_particles"] = self.n_particles
         return out
