@@ -29,10 +29,13 @@ MISSING = (KeyError, FileNotFoundError, zarr.errors.BaseZarrError)
 
 def domain_from_attrs(attrs: dict[str, Any]) -> Domain:
     """The domain the engine wrote (the root attribute ``domain``, ``Domain.to_attrs``); a store
-    without it (written before) gets it from its scene, as the engine derives it."""
+    without it (written before) gets it from its scene, as the engine derives it; a store with
+    neither (not written yet) a unit box until it is."""
     if attrs.get("domain"):
         return Domain.from_attrs(attrs["domain"])
-    return Scene.model_validate(attrs["scene"]).derived().domain
+    if attrs.get("scene"):
+        return Scene.model_validate(attrs["scene"]).derived().domain
+    return Domain("periodic", (1.0, 1.0, 1.0))  # nothing written yet: the viewer waits
 
 
 @dataclass

@@ -14,12 +14,16 @@ import math
 import numpy as np
 from numba import njit, prange
 
-SERIAL_KERNEL = {"cache": True, "_nrt": False}
+SERIAL_KERNEL = {"cache": True, "_nrt": False, "nogil": True}
 """Options of the serial twins of the parallel kernels (``*_serial``, for small systems) and of
 the sub-step loop that calls them: no reference counting (Numba's ``_nrt`` option; the helpers
 they call inherit it). They allocate nothing, and the reference counting of the arrays handed to
 a helper once per particle made a serial loop 1.5-2x slower than the same loop under ``prange``
-(measured with benchmarks/bench_contacts.py, docs/performance_contacts.md)."""
+(measured with benchmarks/bench_contacts.py, docs/performance_contacts.md). They release the GIL
+(``nogil``): the sub-step loop runs all of a stage's sub-steps in one call, and the job worker's
+heartbeat thread must run meanwhile, or a cancelled job would not stop until the stage ends (a
+parallel region releases the GIL by itself; the serial loop held it, and
+``tests/test_server_faults.py::test_cancel_within_a_second_during_a_long_step`` failed)."""
 
 
 
