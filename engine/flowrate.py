@@ -14,10 +14,14 @@ divergence-free, so the projection is not undone; the ghost layers of u are refi
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 from numba import njit, prange
 
 from .boundary import fill_ghosts
+from .model import StageModel
+from .rk3 import ZETA
 
 
 @njit(parallel=True, cache=True)
@@ -41,8 +45,11 @@ def add_uniform(u: np.ndarray, fj: np.ndarray, fk: np.ndarray, delta: float) -> 
             u[i, fj[m], fk[m]] += delta
 
 
-class FlowRateControl:
-    """Holds the flow rate at ``bulk_velocity * area`` and records the pressure gradient."""
+class FlowRateControl(StageModel):
+    """Holds the flow rate at ``bulk_velocity * area`` and records the pressure gradient: ``gx``
+    of the last stage, and ``gx_step``, the zeta-weighted mean over the stages of the step."""
+
+    name = "correction"
 
     def __init__(self, fluid_j: np.ndarray, fluid_k: np.ndarray, dx: float, area: float,
                  bulk_velocity: float, walled: np.ndarray) -> None:
@@ -51,6 +58,18 @@ class FlowRateControl:
         self.discrete_area = fluid_j.size * dx * dx
         self.target = bulk_velocity * area
         self.gx = 0.0
+        self.gx_step = 0.0
+
+    def stage(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, k: int, zeta_dt: float) -> None:
+        """After the projection of stage k: the flow rate corrected, gx_step accumulated."""
+        self.correct(u, zeta_dt)
+        self.gx_step = (0.0 if k == 0 else self.gx_step) + ZETA[k] * self.gx
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        return {"gx": np.array([self.gx, self.gx_step])}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        self.gx, self.gx_step = (float(x) for x in state["gx"])
 
     def correct(self, u: np.ndarray, zeta_dt: float) -> None:
         delta = (self.target - flow_rate(u, self.fj, self.fk, self.dx)) / self.discrete_area

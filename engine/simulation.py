@@ -2,10 +2,14 @@
 
 One step (method.md section 3), for each RK3 stage k with zeta_k dt:
     u*   predictor (5)-(6)                               fluid.predictor
-    u**  pipe-wall forcing (7), (12)                     walls.PipeWall.force
+    u**  pipe-wall forcing (7), (12)                     walls.PipeWall.stage
     u*** particle forcing (8) and particle motion        ibm.ParticleModel.stage
     u^k  projection (9)-(11)                             pressure.PoissonSolver.project
-         flow-rate control                               flowrate.FlowRateControl.correct
+         flow-rate control                               flowrate.FlowRateControl.stage
+
+The wall, the particles and the flow-rate control are models (``engine.model.StageModel``): each
+does its stage work, keeps its checkpoint state and its timer; ``forcings`` and ``corrections``
+list the ones the scene needs, in the order of the stage.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from .flowrate import FlowRateControl
 from .fluid import kinetic_energy, max_speed, predictor
 from .grid import Grid
 from .ibm import ParticleModel, pipe_solid_masks
+from .model import StageModel
 from .placement import random_positions, settle
 from .pressure import PoissonSolver
 from .rigid import ContactParams, Particles
@@ -55,6 +60,8 @@ class Simulation:
         self.contacts: ContactSetup | None = None
         if d.n_particles:
             self._build_particles()
+        self.forcings: list[StageModel] = [m for m in (self.wall, self.particle_model) if m]
+        self.corrections: list[StageModel] = [self.flow] if self.flow is not None else []
         self.t = 0.0
         self.step_count = 0
         self.dt = d.dt
@@ -62,7 +69,6 @@ class Simulation:
         self.timers: dict[str, float] = {}
         self._previous: dict[str, np.ndarray] | None = None
         self._previous_clock = (0.0, 0)
-        self._gx_step = 0.0
         self._speed: float | None = None
         """max(|u|+|v|+|w|) of the fields as the last guard saw them (None: not known)."""
         self._initial_flow()
@@ -176,7 +182,6 @@ class Simulation:
             self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
         self._keep_previous()
         dt = self.dt = self.time_step()
-        self._gx_step = 0.0
         for k in range(3):
             self.stage(k, dt)
         self.t += dt
@@ -191,8 +196,8 @@ class Simulation:
         gx = self.flow.gx if self.flow is not None else 0.0
         lap = self._lap
         clock = perf_counter()
-        if self.particle_model is not None:
-            self.particle_model.begin_stage(self.u, self.v, self.w)
+        for model in self.forcings:
+            model.begin_stage(self.u, self.v, self.w)
         us, vs, ws = self._star
         predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs,
                   self.scene.fluid.kinematic_viscosity, self.grid.dx, dt,
@@ -201,18 +206,14 @@ class Simulation:
         self.u, self.v, self.w = us, vs, ws
         fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
         clock = lap("advection_diffusion", clock)
-        if self.wall is not None:
-            self.wall.force(self.u, self.v, self.w)
-            clock = lap("wall_forcing", clock)
-        if self.particle_model is not None:
-            self.particle_model.stage(self.u, self.v, self.w, k, zeta_dt)
-            clock = lap("particles", clock)
+        for model in self.forcings:
+            model.stage(self.u, self.v, self.w, k, zeta_dt)
+            clock = lap(model.name, clock)
         self.pressure.project(self.u, self.v, self.w, self.p, zeta_dt)
         clock = lap("pressure", clock)
-        if self.flow is not None:
-            self.flow.correct(self.u, zeta_dt)
-            self._gx_step += rk3.ZETA[k] * self.flow.gx
-        lap("correction", clock)
+        for model in self.corrections:
+            model.stage(self.u, self.v, self.w, k, zeta_dt)
+            clock = lap(model.name, clock)
 
     def _lap(self, part: str, since: float) -> float:
         now = perf_counter()
@@ -257,9 +258,8 @@ class Simulation:
 
     def _kinematics(self) -> dict[str, np.ndarray]:
         out = {"u": self.u, "v": self.v, "w": self.w, "p": self.p}
-        if self.particles is not None:
-            out.update(position=self.particles.position, velocity=self.particles.velocity,
-                       angular_velocity=self.particles.angular_velocity)
+        for model in self.forcings + self.corrections:
+            out.update({f"{model.name}.{k}": v for k, v in model.kinematics().items()})
         return out
 
     def proceed(self) -> bool:
@@ -291,7 +291,7 @@ class Simulation:
         driving along +x): the zeta-weighted mean of the stages' uniform body force."""
         if self.flow is None:
             return 0.0
-        gx = self._gx_step if self.step_count else self.flow.gx
+        gx = self.flow.gx_step if self.step_count else self.flow.gx
         return -self.scene.fluid.density * gx
 
     def flow_rate(self) -> float:
@@ -303,39 +303,24 @@ class Simulation:
 
     # ---- checkpoints ---------------------------------------------------------------------
     def state_arrays(self) -> dict[str, Any]:
-        """Everything needed to continue bit for bit."""
+        """Everything needed to continue bit for bit: the fields, the clock, and each model's
+        state under its name (``name.key``)."""
         state: dict[str, Any] = {
             "u": self.u, "v": self.v, "w": self.w, "p": self.p,
-            "clock": np.array([self.t, self.dt, self.flow.gx if self.flow else 0.0,
-                               self._gx_step]),
+            "clock": np.array([self.t, self.dt]),
             "step": np.array([self.step_count]),
         }
-        if self.particles is not None:
-            pt = self.particles
-            state.update({"particles.position": pt.position, "particles.velocity": pt.velocity,
-                          "particles.angular_velocity": pt.angular_velocity})
-            for key, value in self.particle_model.state_arrays().items():
-                state[f"ibm.{key}"] = value
-            if self.contacts is not None:
-                for key, value in self.contacts.state.to_arrays().items():
-                    state[f"contacts.{key}"] = value
+        for model in self.forcings + self.corrections:
+            state.update({f"{model.name}.{k}": v for k, v in model.state_arrays().items()})
         return state
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
         self._speed = None
         for name in ("u", "v", "w", "p"):
             getattr(self, name)[...] = state[name]
-        self.t, self.dt, gx, self._gx_step = (float(x) for x in state["clock"])
-        if self.flow is not None:
-            self.flow.gx = gx
+        self.t, self.dt = (float(x) for x in state["clock"][:2])
         self.step_count = int(state["step"][0])
-        if self.particles is not None:
-            for name in ("position", "velocity", "angular_velocity"):
-                getattr(self.particles, name)[...] = state[f"particles.{name}"]
-            self.particle_model.load_state(_section(state, "ibm."))
-            if self.contacts is not None:
-                self.contacts.state = ContactState.from_arrays(_section(state, "contacts."))
-
-
-def _section(state: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        for model in self.forcings + self.corrections:
+            prefix = f"{model.name}."
+            model.load_state({k.removeprefix(prefix): v for k, v in state.items()
+                              if k.startswith(prefix)})

@@ -23,6 +23,7 @@ from numba import njit, prange
 from .boundary import fill_velocity_ghosts
 from .domain import Domain
 from .grid import Grid
+from .model import StageModel
 
 
 @dataclass(frozen=True)
@@ -84,8 +85,10 @@ def force_wall(f: np.ndarray, j: np.ndarray, k: np.ndarray, j_nb: np.ndarray, k_
             f[i, solid_j[m], solid_k[m]] = 0.0
 
 
-class PipeWall:
+class PipeWall(StageModel):
     """The seamless virtual boundary of the domain's pipe (along x, radius R, axis ``centre``)."""
+
+    name = "wall_forcing"
 
     def __init__(self, grid: Grid, domain: Domain) -> None:
         self.grid = grid
@@ -101,3 +104,7 @@ class PipeWall:
             force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, pts.solid_j,
                        pts.solid_k, buf)
         fill_velocity_ghosts(u, v, w, self.walled)
+
+    def stage(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, k: int, zeta_dt: float) -> None:
+        """u* -> u**: the same forcing in every stage."""
+        self.force(u, v, w)

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipebed.engine.contacts.integration import advance, free_motion
-from pipebed.engine.contacts.state import ContactSetup
+from pipebed.engine.contacts.state import ContactSetup, ContactState
 from pipebed.engine.grid import Grid
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
@@ -30,6 +30,7 @@ from pipebed.engine.markers import (
     retracted_radius,
     saff_kuijlaars,
 )
+from pipebed.engine.model import StageModel
 
 
 def _counts(radius: NDArray[np.float64], species: NDArray[np.int32], dx: float,
@@ -76,7 +77,7 @@ def _solid_layout(grid: Grid, solid_masks: Sequence[NDArray[np.bool_]] | None
     return solid, near, 1
 
 
-class ParticleModel:
+class ParticleModel(StageModel):
     """Rigid spheres coupled to the fluid by Uhlmann's IBM, one call per RK stage.
 
     ``stage`` takes u** (after the pipe-wall forcing), adds zeta_k dt f in place (u***, eq. (8)) and
@@ -137,6 +138,8 @@ class ParticleModel:
     slip and the force no longer depend on the step length (Simulation: tau = dt_max / 3, the
     mean stage of the longest step, so the mean relaxation per stage is Uhlmann's).
     """
+
+    name = "particles"
 
     def __init__(self, grid: Grid, particles: Any, *, rho_f: float, nu: float,
                  gravity: Sequence[float], n_markers: int | Sequence[int] | None = None,
@@ -285,14 +288,29 @@ class ParticleModel:
             return
         free_motion(p, dv, dw, zeta_dt, self.lengths, self.periodic.astype(np.bool_))
 
+    def kinematics(self) -> dict[str, NDArray[np.float64]]:
+        p = self.particles
+        return {"position": p.position, "velocity": p.velocity,
+                "angular_velocity": p.angular_velocity}
+
     def state_arrays(self) -> dict[str, NDArray[np.float64]]:
-        """History for a checkpoint: the internal-fluid integrals of the last stage."""
-        return {"ibm_momentum_prev": self._momentum_prev.copy(),
-                "ibm_angular_prev": self._angular_prev.copy(),
-                "ibm_has_history": np.array([float(self._has_history)])}
+        """For a checkpoint: the particles, the internal-fluid integrals of the last stage and
+        the contact history (``contact_*``)."""
+        state = {**self.kinematics(),
+                 "ibm_momentum_prev": self._momentum_prev.copy(),
+                 "ibm_angular_prev": self._angular_prev.copy(),
+                 "ibm_has_history": np.array([float(self._has_history)])}
+        if self.contacts is not None:
+            state.update({f"contact_{k}": v for k, v in self.contacts.state.to_arrays().items()})
+        return state
 
     def load_state(self, d: Mapping[str, Any]) -> None:
         """Restore what ``state_arrays`` saved."""
+        for name, array in self.kinematics().items():
+            array[...] = d[name]
         self._momentum_prev[:] = np.asarray(d["ibm_momentum_prev"])
         self._angular_prev[:] = np.asarray(d["ibm_angular_prev"])
         self._has_history = bool(np.asarray(d["ibm_has_history"]).ravel()[0])
+        if self.contacts is not None:
+            self.contacts.state = ContactState.from_arrays(
+                {k.removeprefix("contact_"): v for k, v in d.items() if k.startswith("contact_")})
