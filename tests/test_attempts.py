@@ -89,7 +89,7 @@ def test_results_are_served_from_the_configured_directory(tmp_path: Path):
 
 def test_results_must_be_a_posix_path():
     assert Settings(data_dir=Path("d")).results_dir == Path("d") / "jobs"
-    assert Settings(results="/mnt/shared/pipebed").results_dir == Path("/mnt/shared/pipebed")
+    assert Settings(results="/mnt/nfs/pipebed").results_dir == Path("/mnt/nfs/pipebed")
     with pytest.raises(ValidationError, match="file://"):
         Settings(results="s3://bucket/pipebed")
 
