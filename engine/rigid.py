@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-CUTOFF_CELLS_PP = 0.55
-"""Pair lubrication cut-off h_pp,dx / dx at 8 cells per diameter (docs/validation_bounce.md,
-resolved squeeze test)."""
-CUTOFF_POWER_PP = 0.55
+CUTOFF_CELLS_PP = 0.45
+"""Pair lubrication cut-off h_pp,dx / dx of the smooth switch-on (17') at 8 cells per diameter
+(docs/validation_bounce.md, resolved squeeze test)."""
+CUTOFF_POWER_PP = 0.63
 """q of h_pp,dx = c dx (N / 8)^q, N cells per (mean) diameter."""
-CUTOFF_CELLS_PW = 0.8
-"""Wall lubrication cut-off h_pw,dx / dx at 8 cells per diameter."""
-CUTOFF_POWER_PW = 0.45
+CUTOFF_CELLS_PW = 0.66
+"""Wall lubrication cut-off h_pw,dx / dx of (17') at 8 cells per diameter."""
+CUTOFF_POWER_PW = 0.42
 """q of h_pw,dx = c dx (N / 8)^q."""
 _FACES = {"x-": (0, -1), "x+": (0, 1), "y-": (1, -1), "y+": (1, 1), "z-": (2, -1), "z+": (2, 1)}
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -207,20 +207,48 @@ def lambda_pw(eps: float) -> float:
     return 1 / eps - 1 / 5 * math.log(eps) - 1 / 21 * eps * math.log(eps)
 
 
-@pytest.mark.parametrize("eps", [-0.01, 0.0002, 0.001, 0.003, 0.01, 0.02, 0.024, 0.03, 0.07, 0.1])
-def test_lubrication_factor_formula(eps: float) -> None:
-    """(17), (18'), (19), with the regularisation below eps_sigma and no correction beyond
-    eps_dx; (18') for equal spheres is 1/(4 eps) - (9/40) ln eps - (3/112) eps ln eps."""
-    def pp(e: float) -> float:
-        return 1 / (4 * e) - 9 / 40 * math.log(e) - 3 / 112 * e * math.log(e)
+def switched(lam: Callable[[float], float], eps: float, eps_dx: float,
+             eps_sigma: float = 0.001) -> float:
+    """(17') written out: [lam(e) - lam(r(e))] - [lam(e_r) - lam(r(e_r))] below e_r = 3 eps_dx,
+    e = max(eps, eps_sigma), r(e) = (e^3 + eps_dx^3)^(1/3); zero from e_r on and in contact."""
+    reach = 3.0 * eps_dx
+    if eps < 0.0 or eps >= reach:
+        return 0.0
+    e = max(eps, eps_sigma)
 
-    for wall, lam, eps_dx in ((False, pp, 0.025), (True, lambda_pw, 0.075)):
-        if eps < 0.0 or eps >= eps_dx:
-            expected = 0.0
-        else:
-            expected = lam(max(eps, 0.001)) - lam(eps_dx)
+    def resolved(x: float) -> float:
+        return (x**3 + eps_dx**3) ** (1.0 / 3.0)
+
+    return lam(e) - lam(resolved(e)) - lam(reach) + lam(resolved(reach))
+
+
+def lambda_pp_equal(e: float) -> float:
+    """(18') for equal spheres."""
+    return 1 / (4 * e) - 9 / 40 * math.log(e) - 3 / 112 * e * math.log(e)
+
+
+@pytest.mark.parametrize("eps", [-0.01, 0.0002, 0.001, 0.003, 0.01, 0.02, 0.024, 0.03, 0.07, 0.1,
+                                 0.2, 0.3])
+def test_lubrication_factor_formula(eps: float) -> None:
+    """(17') with (18'), (19): the regularisation below eps_sigma, the smooth switch-on and no
+    correction beyond 3 eps_dx; (18') for equal spheres is 1/(4 eps) - (9/40) ln eps
+    - (3/112) eps ln eps."""
+    for wall, lam, eps_dx in ((False, lambda_pp_equal, 0.025), (True, lambda_pw, 0.075)):
         got = lubrication_factor(eps, 0.001, eps_dx, wall, 1.0)
-        assert got == pytest.approx(expected, rel=1e-12)
+        assert got == pytest.approx(switched(lam, eps, eps_dx), rel=1e-12, abs=1e-14)
+
+
+def test_lubrication_switch_on_is_continuous() -> None:
+    """(17') has no jump where it switches on (3 eps_dx), rises monotonically towards contact, and
+    near contact is the sharp (17) but for the smoothing: lam(eps_sigma) - lam(eps_dx) to 2 %."""
+    for wall, lam, eps_dx in ((False, lambda_pp_equal, 0.025), (True, lambda_pw, 0.075)):
+        reach = 3.0 * eps_dx
+        assert abs(lubrication_factor(reach * (1 - 1e-9), 0.001, eps_dx, wall, 1.0)) < 1e-6
+        values = [lubrication_factor(e, 0.001, eps_dx, wall, 1.0)
+                  for e in np.geomspace(0.001, reach, 60)[::-1]]
+        assert np.all(np.diff(values) > 0.0)
+        sharp = lam(0.001) - lam(eps_dx)
+        assert lubrication_factor(0.001, 0.001, eps_dx, wall, 1.0) == pytest.approx(sharp, rel=0.02)
 
 
 @pytest.mark.parametrize("eps", [0.0005, 0.005, 0.05])
@@ -230,7 +258,7 @@ def test_lubrication_force_on_sphere_near_wall(eps: float) -> None:
     p = sphere_above_wall(np.array([0.0, 0.0, -v]), r, gap=eps * r)
     state = ContactState()
     advance(p, state, wall_box(), params, None, None, 1e-12, 1)
-    expected = 6 * math.pi * 2e-3 * r * v * (lambda_pw(max(eps, 0.001)) - lambda_pw(0.075))
+    expected = 6 * math.pi * 2e-3 * r * v * switched(lambda_pw, eps, 0.075)
     assert state.force[0, 2] == pytest.approx(expected, rel=1e-6)
     assert np.allclose(state.force[0, :2], 0.0) and np.allclose(state.torque, 0.0)
 
@@ -250,10 +278,10 @@ def pair_force(r1: float, r2: float, gap: float, params: ContactParams) -> np.nd
 @pytest.mark.parametrize("beta", [1.0, 0.5, 0.25])
 def test_pair_lubrication_is_jeffrey_onishi(beta: float, grid: bool) -> None:
     """The pair kernel's force is Jeffrey & Onishi's squeeze force in the relative normal
-    velocity, (17) with (18'): F_1 = -6 pi mu a_1 u_n [S(xi) - S(xi_dx)], xi = 2 h / (a_1 + a_2),
-    for eps_sigma <= xi < eps_dx (to 1e-6; the former (18) in u_n gave twice this for beta = 1),
-    the value at eps_sigma below it, and zero from the cut-off on. With a grid the cut-off is the
-    gap cutoff_cells_pp dx; without, the radius fraction eps_pp_dx."""
+    velocity, (17') with (18'): F_1 = -6 pi mu a_1 u_n S'(xi), S' the switched S of ``switched``,
+    xi = 2 h / (a_1 + a_2), for eps_sigma <= xi < 3 xi_dx (to 1e-6; the former (18) in u_n gave
+    twice this for beta = 1), the value at eps_sigma below it, and zero from 3 xi_dx on. With a
+    grid the cut-off is the gap cutoff_cells_pp dx; without, the radius fraction eps_pp_dx."""
     a1 = 5e-4
     a2 = beta * a1
     am = 0.5 * (a1 + a2)
@@ -261,10 +289,9 @@ def test_pair_lubrication_is_jeffrey_onishi(beta: float, grid: bool) -> None:
     params = ContactParams(fluid_dt=DT, viscosity=1e-3, grid_spacing=dx if grid else 0.0)
     xi_dx = params.cutoff_gap(False, am) / am if grid else params.eps_pp_dx
     for xi in [0.3 * params.eps_sigma, *np.geomspace(params.eps_sigma, xi_dx, 7)[:-1],
-               0.999 * xi_dx, xi_dx, 1.5 * xi_dx]:
+               0.999 * xi_dx, xi_dx, 1.5 * xi_dx, 2.99 * xi_dx, 3.0 * xi_dx, 4.0 * xi_dx]:
         f = pair_force(a1, a2, xi * am, params)
-        lam = 0.0 if xi >= xi_dx else (jeffrey_onishi(max(xi, params.eps_sigma), beta)
-                                       - jeffrey_onishi(xi_dx, beta))
+        lam = switched(lambda e: jeffrey_onishi(e, beta), xi, xi_dx, params.eps_sigma)
         expected = -6 * math.pi * 1e-3 * a1 * 0.03 * lam
         assert f[0, 0] == pytest.approx(expected, rel=1e-6, abs=1e-18)
         assert f[1, 0] == -f[0, 0]
@@ -294,7 +321,7 @@ def test_pipe_wall_lubrication_has_the_concave_gap(eps: float) -> None:
     def lam(e: float) -> float:
         return kappa / e - 1 / 5 * math.log(e) - 1 / 21 * e * math.log(e)
 
-    expected = 6 * math.pi * 1e-3 * r * v * (lam(max(eps, 0.001)) - lam(0.075))
+    expected = 6 * math.pi * 1e-3 * r * v * switched(lam, eps, 0.075)
     assert state.force[0, 2] == pytest.approx(expected, rel=1e-6)
 
 
@@ -374,16 +401,17 @@ def test_periodic_wrap_and_pipe_wall() -> None:
 def test_resolved_squeeze_plus_lubrication_is_stokes(case: str) -> None:
     """A sphere driven at Re = 1 towards a wall / towards a second sphere, 8 cells per diameter,
     the real engine (``reference.squeeze_approach``): the resolved IBM force plus the contact
-    kernel's lubrication force (cut-off from the grid) is within 15 % of the exact Stokes force
-    (Brenner's wall / free-surface series) from h = 0.1 d, where the small box adds little, down
-    to the last step (0.0016 d; eps_sigma a = 0.0005 d in the benchmark). Measured: at most 11 %,
-    where the correction starts (docs/validation_bounce.md; benchmarks/validate_squeeze.py for
-    8, 12, 16 cells from h = d). With the former radius-fraction cut-offs (0.3 dx for the wall at
-    8 cells) and the doubled pair formula this fails (0.58 of Brenner at h = 0.034 d; 0.39 and
-    1.77 of the pair force at 0.015 d and 0.0016 d)."""
+    kernel's lubrication force (17') is the exact Stokes force (Brenner's wall / free-surface
+    series) within 12 % from h = 0.1 d to 0.035 d, where the start from rest at 0.6 d, the IBM
+    ripple of a single step and the small box still show (measured: 1.00-1.09), and within 5 %
+    below, down to the last step (0.0016 d; eps_sigma a = 0.0005 d in the benchmark; measured
+    1.00-1.03). benchmarks/validate_squeeze.py runs 8, 12, 16 cells from h = 1.4 d: 2-4 %
+    (docs/validation_bounce.md). The sharp switch-on (17) with the cut-offs fitted to it fails
+    (1.09 of Brenner at 0.03 d), as do the former radius-fraction cut-offs (0.58 of Brenner at
+    0.034 d) and the doubled pair formula (1.77 of the pair force at 0.0016 d)."""
     r = squeeze_approach(case, 8, reynolds=1.0, gap0=0.6, gap_end=4e-4)
     d = 2.0 * r.radius
     ratio = (r.force_ibm + r.force_lub) / r.exact(r.gap)
     for hd in (0.1, 0.07, 0.05, 0.035, 0.025, 0.015, 0.01, 0.004, 0.0015, 0.0005):
         k = int(np.argmin(np.abs(np.log(r.gap / (hd * d)))))  # the step nearest that gap
-        assert abs(ratio[k] - 1.0) < 0.15, (r.gap[k] / d, ratio[k])
+        assert abs(ratio[k] - 1.0) < (0.12 if hd >= 0.035 else 0.05), (r.gap[k] / d, ratio[k])

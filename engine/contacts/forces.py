@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from pipebed.engine.contacts.laws import (
+    REACH,
     ContactLaw,
     contact_force,
     cutoff,
@@ -49,7 +50,7 @@ def pair_force(
     n = (x_b - x_a) / |x_b - x_a| (minimum image), gap h = |x_b - x_a| - R_a - R_b,
     contact-point relative velocity u_ab = u_a - u_b + (R_a w_a + R_b w_b) x n, u_n = u_ab . n;
     contact (h < 0): ``contact_force`` with m_e = (1/m_a + 1/m_b)^-1 (22);
-    else lubrication (17), (18') with eps = 2 h / (R_a + R_b), beta = min / max radius and the
+    else lubrication (17'), (18') with eps = 2 h / (R_a + R_b), beta = min / max radius and the
     prefactor 6 pi mu max(R_a, R_b) (equal and opposite on b).
     Returns (F on a, c = n x F_t (torque on a: R_a c, on b: R_b c), new delta_t)."""
     z = 0.0
@@ -59,7 +60,7 @@ def pair_force(
     ra, rb = radius[a], radius[b]
     rm = 0.5 * (ra + rb)
     eps_dx = cutoff(law.eps_pp_dx, law.cdx_pp, law.q_pp, law.dx, rm)
-    reach = ra + rb + (eps_dx * rm if law.lubrication else 0.0)
+    reach = ra + rb + (REACH * eps_dx * rm if law.lubrication else 0.0)
     dx = min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
     dy = min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
     dz = min_image(x[b, 2] - x[a, 2], lengths[2], periodic[2])
@@ -134,7 +135,7 @@ def wall_force(
     """Force of wall object k on particle i, eqs (17), (19)-(25) with m_e = m_i (22).
 
     n from the particle to the wall, u_iw = u_i + R_i w_i x n, u_n = u_iw . n;
-    contact: ``contact_force``; else lubrication (17), (19), eps = h / R_i, with the concave
+    contact: ``contact_force``; else lubrication (17'), (19), eps = h / R_i, with the concave
     pipe's kappa (``pipe_curvature``) in the singular term.
     Returns (F, c = n x F_t (torque R_i c), new delta_t)."""
     z = 0.0
@@ -143,7 +144,7 @@ def wall_force(
     ri = radius[i]
     gap, nx, ny, nz = wall_gap(i, k, x, radius, walls, pipe)
     eps_dx = cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri)
-    if gap >= (eps_dx * ri if law.lubrication else 0.0):
+    if gap >= (REACH * eps_dx * ri if law.lubrication else 0.0):
         return z, z, z, z, z, z, z, z, z
     vx = u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny)
     vy = u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz)

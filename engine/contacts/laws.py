@@ -86,27 +86,52 @@ def pipe_curvature(radius: float, pipe_radius: float) -> float:
     return 2.0 * q**1.5 / (1.0 + q)
 
 
+SWITCH_POWER = 3.0
+"""p of the smooth switch-on of (17'): the grid resolves the gap as if it were
+(h^p + h_dx^p)^(1/p) (docs/validation_bounce.md: p = 3 leaves 2-4 %, the sharp p = oo 8-12 %)."""
+REACH = 3.0
+"""The correction (17') acts below REACH h_dx (shifted there to zero: continuous)."""
+
+
+@njit(cache=True)
+def _lam(eps: float, wall: bool, shape: float) -> float:
+    """lambda_pw (19) with kappa = ``shape`` for a wall, lambda_pp (18') with beta = ``shape``."""
+    return lambda_pw(eps, shape) if wall else lambda_pp(eps, shape)
+
+
+@njit(cache=True)
+def _resolved(eps: float, eps_dx: float) -> float:
+    """The gap the grid resolves, eq. (17'): (eps^p + eps_dx^p)^(1/p), p = ``SWITCH_POWER``."""
+    return (eps**SWITCH_POWER + eps_dx**SWITCH_POWER) ** (1.0 / SWITCH_POWER)
+
+
 @njit(cache=True)
 def lubrication_factor(eps: float, eps_sigma: float, eps_dx: float, wall: bool, shape: float
                        ) -> float:  # fmt: skip
-    """dF_lub / (-6 pi mu a u_n) of eq. (17): lambda(max(eps, eps_sigma)) - lambda(eps_dx) for
-    0 <= eps < eps_dx, zero otherwise (and zero when eps_dx <= eps_sigma: a grid fine enough to
-    resolve the gap down to the roughness needs no correction). For a wall lambda = lambda_pw (19)
-    with kappa = ``shape``, eps = h / a; for a pair lambda = lambda_pp (18') with beta = ``shape``
-    = a_2 / a_1 <= 1, eps = 2 h / (a_1 + a_2), and a = a_1 the larger radius."""
-    if eps < 0.0 or eps >= eps_dx or eps_dx <= eps_sigma:
+    """dF_lub / (-6 pi mu a u_n) of eq. (17'), the smooth switch-on of (17):
+
+        [lambda(e) - lambda(e_dx(e))] - [lambda(e_r) - lambda(e_dx(e_r))]   for 0 <= eps < e_r,
+
+    e = max(eps, eps_sigma), e_dx(e) = (e^3 + eps_dx^3)^(1/3) (``_resolved``: the resolved force
+    is taken as the exact force at that wider gap; the sharp (17) is max(e, eps_dx)),
+    e_r = ``REACH`` eps_dx (the second bracket makes it vanish there), zero otherwise and zero
+    when eps_dx <= eps_sigma (a grid fine enough to resolve the gap down to the roughness needs
+    no correction). For a wall lambda = lambda_pw (19) with kappa = ``shape``, eps = h / a; for a
+    pair lambda = lambda_pp (18') with beta = ``shape`` = a_2 / a_1 <= 1,
+    eps = 2 h / (a_1 + a_2), and a = a_1 the larger radius."""
+    reach = REACH * eps_dx
+    if eps < 0.0 or eps >= reach or eps_dx <= eps_sigma:
         return 0.0
     e = max(eps, eps_sigma)
-    if wall:
-        return lambda_pw(e, shape) - lambda_pw(eps_dx, shape)
-    return lambda_pp(e, shape) - lambda_pp(eps_dx, shape)
+    return (_lam(e, wall, shape) - _lam(_resolved(e, eps_dx), wall, shape)
+            - _lam(reach, wall, shape) + _lam(_resolved(reach, eps_dx), wall, shape))
 
 
 @njit(cache=True)
 def lubrication_force(eps: float, eps_dx: float, wall: bool, shape: float, a: float, un: float,
                       law: ContactLaw) -> float:  # fmt: skip
-    """dF_lub . n of eq. (17) for a normal approach velocity u_n = u_ab . n:
-    -6 pi mu a u_n [lambda(max(eps, eps_sigma)) - lambda(eps_dx)] (``lubrication_factor``)."""
+    """dF_lub . n of eq. (17') for a normal approach velocity u_n = u_ab . n:
+    -6 pi mu a u_n ``lubrication_factor``."""
     c = lubrication_factor(eps, law.eps_sigma, eps_dx, wall, shape)
     c *= -6.0 * math.pi * law.viscosity * a * un
     return c
@@ -130,12 +155,12 @@ def spring_dashpot(m_e: float, restitution: float, contact_time: float) -> tuple
 
 def lubrication_reach(params: ContactParams, r_max: float) -> float:
     """The largest gap (m) at which a pair of spheres of radius at most ``r_max`` still feels
-    lubrication: the grid cut-off h_pp,dx, or eps_pp,dx r_max without a grid; zero with
-    lubrication off (the extra neighbour distance)."""
+    lubrication: ``REACH`` times the grid cut-off h_pp,dx, or times eps_pp,dx r_max without a
+    grid; zero with lubrication off (the extra neighbour distance)."""
     if not params.lubrication:
         return 0.0
     gap = params.cutoff_gap(False, r_max)
-    return gap if gap > 0.0 else params.eps_pp_dx * r_max
+    return REACH * (gap if gap > 0.0 else params.eps_pp_dx * r_max)
 
 
 def law_parameters(params: ContactParams, r_max: float) -> ContactLaw:
