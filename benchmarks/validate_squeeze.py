@@ -46,6 +46,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipebed.engine.contacts import lubrication_factor  # noqa: E402
+from pipebed.engine.contacts.laws import lambda_pp, lambda_pw  # noqa: E402
 from pipebed.engine.reference import Squeeze, squeeze_approach  # noqa: E402
 from pipebed.engine.rigid import ContactParams  # noqa: E402
 
@@ -199,6 +200,51 @@ def power_fit(cells: list[float], c: list[float]) -> tuple[float, float]:
     return float(math.exp(b)), float(q)
 
 
+SWITCHES = ((math.inf, 1.0), (3.0, 3.0), (2.0, 4.0), (4.0, 4.0))
+"""(p, reach / h_dx) of the switch-on forms compared: the sharp (17) (p = oo, the correction
+ending at h_dx) and the smooth (17') with other powers; the engine's is (3, 3)."""
+
+
+def switched(run: Run, h: np.ndarray, c: float, power: float, reach: float) -> np.ndarray:
+    """The correction (17') with the power ``power`` and the reach ``reach`` h_dx (N), for
+    comparing switch-on forms; (3, 3) is ``Run.correction``, (oo, 1) the sharp (17)."""
+    a, wall = run.a, run.case == "wall"
+    e_dx = c * run.dx / a
+
+    def lam(e: float) -> float:
+        return lambda_pw(e, 1.0) if wall else lambda_pp(e, 1.0)
+
+    def resolved(e: float) -> float:
+        return max(e, e_dx) if math.isinf(power) else (e**power + e_dx**power) ** (1 / power)
+
+    e_r = reach * e_dx
+    f = [0.0 if x / a >= e_r else lam(max(x / a, EPS_SIGMA)) - lam(resolved(max(x / a, EPS_SIGMA)))
+         - lam(e_r) + lam(resolved(e_r)) for x in h]
+    return stokes(run) * np.array(f)
+
+
+def switch_table(runs: list[Run], box: BoxDrag | None, case: str) -> list[str]:
+    """Largest error with the best c of each run alone, for each form of ``SWITCHES``."""
+    sel = sorted((r for r in runs if r.case == case), key=lambda r: (r.cells, r.reynolds))
+    lines = [f"{case}, largest error with the best c of each run alone, by switch-on form:", "",
+             "| form | " + " | ".join(r.label for r in sel) + " |",
+             "| --- " + "| ---: " * len(sel) + "|"]
+    for power, reach in SWITCHES:
+        name = ("sharp (17)" if math.isinf(power)
+                else f"(17'), p = {power:g}, to {reach:g} h_dx")
+        cells = []
+        for r in sel:
+            low = max(EPS_SIGMA * 0.5, min(r.gap) / DIAMETER * 1.01)
+            h = np.geomspace(low, r.top, 120) * DIAMETER
+            ref = r.exact(h) + (0.0 if box is None else box(h) * stokes(r))
+            f = smoothed(r, h)
+            err, c = min((float(np.max(np.abs((f + switched(r, h, c, power, reach)) / ref - 1))), c)
+                         for c in np.linspace(0.2, 2.0, 91))
+            cells.append(f"{err * 100:.1f} % (c {c:.2f})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def cutoff(runs: list[Run], case: str, box: BoxDrag | None) -> tuple[float, float]:
     """(c, worst error): the c in 0.05 ... 3 that minimises the largest error over all grids."""
     sel = [r for r in runs if r.case == case]
@@ -233,6 +279,7 @@ def report(runs: list[Run], doc: Path, img: Path, raw: bool) -> str:
                         f"{worst(r, engine_cells(r), box) * 100:.1f} % ({r.label})" for r in sel)
             + ".")
         lines.append("")
+        lines.extend(switch_table(runs, box, case))
         head = "| h / d | " + " | ".join(
             f"{r.label}: IBM raw | IBM | IBM + lub" for r in sel) + " |"
         lines.append(head)

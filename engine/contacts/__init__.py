@@ -2,22 +2,23 @@
 
 Model (Costa et al. 2015, the corrected formulas of method.md):
 
-- Lubrication (17), (18'), (19) for a gap h >= 0, switched on by ``ContactParams.lubrication``:
-  dF = -6 pi mu a u_n [lambda(eps) - lambda(eps_dx)] n_ij, with eps clipped to eps_sigma below it
-  and no correction at eps >= eps_dx or in contact (h < 0). A wall: a = R_i, eps = h / R_i,
+- Lubrication (17'), (18'), (19) for a gap h >= 0, switched on by ``ContactParams.lubrication``: dF
+  = -6 pi mu a u_n [lambda(e) - lambda(r(e)) - (the same at 3 eps_dx)] n_ij, r(e) = (e^3 +
+  eps_dx^3)^(1/3), e = max(eps, eps_sigma), no correction at eps >= 3 eps_dx or in contact (h < 0)
+  (the smooth switch-on of (17), ``laws.lubrication_factor``). A wall: a = R_i, eps = h / R_i,
   Brenner's lambda_pw (19); for the pipe wall h = R_pipe - |r_c| - R_i in the cross-section, the
-  normal is radial, and the singular term carries the concave-gap factor kappa
-  (``pipe_curvature``, +24 % for a 1 mm sphere in a 5 mm pipe). A pair: Jeffrey & Onishi's
-  near-field terms in the relative normal velocity (18'), a = a_1 = max(R_i, R_j),
-  beta = a_2 / a_1 <= 1, eps = xi = 2 h / (R_i + R_j); the singular term is
-  6 pi mu (R_i R_j / (R_i + R_j))^2 u_n / h, symmetric in the radii; the O(xi ln xi) term, which
-  is not, is the larger sphere's, and b gets exactly -F (momentum is conserved).
-- Cut-offs: with a grid (``ContactParams.grid_spacing`` dx > 0) the correction starts at the gap
-  h_dx = c dx (N / 8)^q below which the grid no longer resolves the squeeze flow (N = 2 R / dx
-  cells per diameter, R = R_i for a wall, (R_i + R_j) / 2 for a pair; c, q measured by
-  benchmarks/validate_squeeze.py, docs/validation_bounce.md; ``ContactParams.cutoff_gap``),
-  eps_dx = h_dx / R; without a grid, Costa's radius fractions eps_pp,dx, eps_pw,dx.
-  eps_sigma = 0.001 stays a fraction of the radius (roughness).
+  normal is radial, and the singular term carries the concave-gap factor kappa (``pipe_curvature``,
+  +24 % for a 1 mm sphere in a 5 mm pipe). A pair: Jeffrey & Onishi's near-field terms in the
+  relative normal velocity (18'), a = a_1 = max(R_i, R_j), beta = a_2 / a_1 <= 1, eps = xi = 2 h /
+  (R_i + R_j); the singular term is 6 pi mu (R_i R_j / (R_i + R_j))^2 u_n / h, symmetric in the
+  radii; the O(xi ln xi) term, which is not, is the larger sphere's, and b gets exactly -F
+  (momentum is conserved).
+- Cut-offs: with a grid (``ContactParams.grid_spacing`` dx > 0) h_dx = c dx (N / 8)^q, the gap
+  below which the grid no longer resolves the squeeze flow (N = 2 R / dx cells per diameter, R =
+  R_i for a wall, (R_i + R_j) / 2 for a pair; c, q measured by benchmarks/validate_squeeze.py,
+  docs/validation_bounce.md; ``ContactParams.cutoff_gap``), eps_dx = h_dx / R; without a grid,
+  Costa's radius fractions eps_pp,dx, eps_pw,dx. eps_sigma = 0.001 stays a fraction of the radius
+  (roughness).
 - Soft-sphere contact for an overlap delta_n = -h > 0, linear spring-dashpot (20)-(25) with the
   Coulomb cap on magnitudes (23), torques (27).
 
