@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -15,7 +16,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from pipebed.engine import Progress, Scene, run
+from pipebed.engine import Progress, Scene, cache, run
+from pipebed.engine.cache import source_stamp
 from pipebed.engine.run import COMPILING, STEPPING
 from pipebed.engine.simulation import Simulation
 from pipebed.engine.warmup import WARMUP_SCENES
@@ -54,11 +56,38 @@ def test_one_cache_folder_for_the_engine_numba_and_spawned_workers(tmp_path):
     does) sets the checkout's .cache/numba, and a spawned worker process inherits it; a given
     NUMBA_CACHE_DIR is kept."""
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
-    default = str(REPO / ".cache" / "numba")
+    stamp = f"src-{source_stamp()}"
+    default = str(REPO / ".cache" / "numba" / stamp)
     assert cache_dirs(tmp_path, env) == {"engine": default, "numba": default, "spawned": default}
-    given = str(tmp_path / "kernels")
-    assert cache_dirs(tmp_path, {**env, "NUMBA_CACHE_DIR": given}) == {
-        "engine": given, "numba": given, "spawned": given}
+    given = str(tmp_path / "kernels" / stamp)
+    for passed in (tmp_path / "kernels", given, tmp_path / "kernels" / "src-0123456789abcdef"):
+        assert cache_dirs(tmp_path, {**env, "NUMBA_CACHE_DIR": str(passed)}) == {
+            "engine": given, "numba": given, "spawned": given}
+
+
+def test_kernel_cache_follows_every_kernel_source(tmp_path, monkeypatch):
+    """The kernel folder changes with any engine file that defines kernels, not with the others:
+    Numba checks only a kernel's own file, so the contact kernels kept the force law of an edited
+    contacts/laws.py (the smooth lubrication switch-on was first measured with the old one).
+    Older source versions beyond KEEP are removed."""
+    copy = tmp_path / "engine"
+    shutil.copytree(REPO / "engine", copy, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(cache, "ENGINE", copy)
+    first = cache.source_stamp()
+    (copy / "scene.py").write_text((copy / "scene.py").read_text() + "\n# no kernel here\n")
+    assert cache.source_stamp() == first
+    laws = copy / "contacts" / "laws.py"
+    laws.write_text(laws.read_text().replace("SWITCH_POWER = 3.0", "SWITCH_POWER = 4.0"))
+    second = cache.source_stamp()
+    assert second != first
+    base = tmp_path / "kernels"
+    for k in range(cache.KEEP + 2):
+        (base / f"src-old{k}").mkdir(parents=True)
+        os.utime(base / f"src-old{k}", (k, k))
+    folder = cache.kernel_folder(base)
+    assert folder == base / f"src-{second}"
+    kept = sorted(p.name for p in base.iterdir())
+    assert kept == sorted([folder.name] + [f"src-old{k}" for k in (5, 4, 3)])
 
 
 TINY = {
