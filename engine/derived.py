@@ -28,6 +28,7 @@ from .scene import (
     Scene,
     Species,
 )
+from .series import PARTICLE_ARRAYS
 
 NS_PER_CELL_STEP = 300.0
 """Fluid cost per cell and step for estimates: the 96 x 96 x 320 pipe measured 1302 ns on one
@@ -133,27 +134,28 @@ def _contact_time_step(scene: Scene, g: float) -> float:
     return math.pi * CONTACT_OVERLAP * worst / scene.collisions.stretch_steps
 
 
-def derive(scene: Scene) -> Derived:
+def _grid(scene: Scene) -> tuple[float, tuple[int, int, int], tuple[float, float, float]]:
+    """dx, the grid and its lengths. dx is set by the cross-section (y): the pipe box or the box
+    side fits a whole number of cells; the other directions take the nearest whole number of
+    cells of that dx."""
     num = scene.numerics
-    preset = num.preset
-    fidelity = num.fidelity or DEFAULT_FIDELITY
     d_max = max((s.diameter for s in scene.species), default=None)
     if num.dx is not None:
         dx_req = num.dx
     elif d_max is not None:
-        dx_req = d_max / (num.cells_per_diameter or preset.cells_per_diameter)
+        dx_req = d_max / (num.cells_per_diameter or num.preset.cells_per_diameter)
     else:
         dx_req = scene.reference_length / 32.0
     size = scene.size
-    # dx is set by the cross-section (y): the pipe box or the box side fits a whole number of
-    # cells; the other directions take the nearest whole number of cells of that dx.
     ny = max(1, round(size[1] / dx_req))
     dx = size[1] / ny
     grid = (max(1, round(size[0] / dx)), ny, max(1, round(size[2] / dx)))
-    lengths = (grid[0] * dx, grid[1] * dx, grid[2] * dx)
+    return dx, grid, (grid[0] * dx, grid[1] * dx, grid[2] * dx)
 
-    g = float(np.linalg.norm(scene.gravity))
-    nu = scene.fluid.kinematic_viscosity
+
+def _velocity_scale(scene: Scene, g: float) -> float:
+    """The fastest velocity expected: the flow's peak (2 U_b in a pipe, 1.5 U_b between
+    walls), the settling speed, or a hand-placed particle's surface speed."""
     u_b = scene.flow.bulk_velocity if scene.flow else 0.0
     peak = {"pipe": 2.0, "box": 1.5, "periodic": 1.0}[scene.domain.kind]
     if scene.domain.kind == "box" and not {"y-", "y+", "z-", "z+"} & set(scene.domain.walls):
@@ -163,52 +165,44 @@ def derive(scene: Scene) -> Derived:
     u_hand = max((float(np.linalg.norm(p.velocity))
                   + float(np.linalg.norm(p.angular_velocity)) * radius.get(p.species, 0.0)
                   for p in scene.particles), default=0.0)
-    velocity_scale = max(peak * abs(u_b), u_settle, u_hand, 1e-12)
-    dt_adv = CFL_LIMIT * dx / velocity_scale
-    dt_visc = VISCOUS_LIMIT * dx**2 / nu
-    dt_contact = _contact_time_step(scene, g)
+    return max(peak * abs(u_b), u_settle, u_hand, 1e-12)
+
+
+def _time_step(scene: Scene, dx: float, velocity_scale: float, dt_visc: float,
+               dt_contact: float) -> tuple[float, str]:
+    """The time step and how it was chosen: the scene's, or its CFL's capped by the viscous
+    and the contact limits."""
+    num = scene.numerics
     if num.dt is not None:
-        dt, dt_mode = num.dt, "fixed"
-    else:
-        cfl = num.cfl if num.cfl is not None else preset.cfl
-        dt = min(cfl * dx / velocity_scale, 0.9 * dt_visc)
-        dt_mode = f"cfl {cfl} (adapted to the velocity every step)"
-        if dt_contact < dt:
-            dt = dt_contact
-            dt_mode += (f", at most {dt:.3e} s so that impacts overlap below "
-                        f"{CONTACT_OVERLAP:g} d (N dt is the contact time)")
-    cfl_value = velocity_scale * dt / dx
-    d_ref = scene.reference_length
+        return num.dt, "fixed"
+    cfl = num.cfl if num.cfl is not None else num.preset.cfl
+    dt = min(cfl * dx / velocity_scale, 0.9 * dt_visc)
+    dt_mode = f"cfl {cfl} (adapted to the velocity every step)"
+    if dt_contact < dt:
+        dt = dt_contact
+        dt_mode += (f", at most {dt:.3e} s so that impacts overlap below "
+                    f"{CONTACT_OVERLAP:g} d (N dt is the contact time)")
+    return dt, dt_mode
+
+
+def _end(scene: Scene, dt: float) -> tuple[int, float, float | None]:
+    """Steps, end time and time limit: the first reached of t_end, t_star_end and steps."""
+    u_b = scene.flow.bulk_velocity if scene.flow else 0.0
     t_candidates = []
     if scene.run.t_end is not None:
         t_candidates.append(scene.run.t_end)
     if scene.run.t_star_end is not None and u_b != 0.0:
-        t_candidates.append(scene.run.t_star_end * d_ref / abs(u_b))
+        t_candidates.append(scene.run.t_star_end * scene.reference_length / abs(u_b))
     steps_candidates = [math.ceil(t / dt - 1e-9) for t in t_candidates]
     if scene.run.steps is not None:
         steps_candidates.append(scene.run.steps)
     n_steps = min(steps_candidates)
     t_end = min(t_candidates + [n_steps * dt]) if t_candidates else n_steps * dt
+    return n_steps, t_end, min(t_candidates) if t_candidates else None
 
-    counts_random = dict(zip([s.name for s in scene.species], scene._random_counts(),
-                             strict=True))
-    placed = Counter(p.species for p in scene.particles)
-    counts_placed = {s.name: placed[s.name] for s in scene.species}
-    retraction = num.marker_retraction if num.marker_retraction is not None \
-        else preset.marker_retraction
-    markers = {s.name: (num.markers or marker_count(s.diameter / dx, retraction))
-               for s in scene.species}
-    n_markers = sum(markers[n] * (counts_random[n] + counts_placed[n]) for n in markers)
-    n_cells = math.prod(grid)
-    shields = {}
-    if scene.domain.kind == "pipe" and u_b != 0.0:
-        tau_w = 8.0 * scene.fluid.dynamic_viscosity * abs(u_b) / scene.domain.diameter
-        for s in scene.species:
-            dens = abs(s.density - scene.fluid.density) * g * s.diameter
-            shields[s.name] = tau_w / dens if dens > 0 else math.inf
-    re_b = abs(u_b) * d_ref / nu if scene.flow else None
-    n_particles = sum(counts_random.values()) + sum(counts_placed.values())
-    substeps = num.particle_substeps or preset.particle_substeps
+
+def _models(scene: Scene, n_particles: int) -> list[str]:
+    """The models a scene runs (the store's ``models`` attribute)."""
     models = ["fluid"]
     if scene.domain.kind == "pipe":
         models.append("pipe_wall")
@@ -224,8 +218,49 @@ def derive(scene: Scene) -> Derived:
                 models.append("particle_contacts")
             if scene.collisions.lubrication:
                 models.append("lubrication")
+    return models
+
+
+def _shields(scene: Scene, g: float) -> dict[str, float]:
+    """Each species' Shields number on the laminar pipe wall's shear stress 8 mu U_b / D."""
+    u_b = scene.flow.bulk_velocity if scene.flow else 0.0
+    shields = {}
+    if scene.domain.kind == "pipe" and u_b != 0.0:
+        tau_w = 8.0 * scene.fluid.dynamic_viscosity * abs(u_b) / scene.domain.diameter
+        for s in scene.species:
+            dens = abs(s.density - scene.fluid.density) * g * s.diameter
+            shields[s.name] = tau_w / dens if dens > 0 else math.inf
+    return shields
+
+
+def derive(scene: Scene) -> Derived:
+    num = scene.numerics
+    preset = num.preset
+    d_max = max((s.diameter for s in scene.species), default=None)
+    dx, grid, lengths = _grid(scene)
+    g = float(np.linalg.norm(scene.gravity))
+    nu = scene.fluid.kinematic_viscosity
+    u_b = scene.flow.bulk_velocity if scene.flow else 0.0
+    velocity_scale = _velocity_scale(scene, g)
+    dt_visc = VISCOUS_LIMIT * dx**2 / nu
+    dt_contact = _contact_time_step(scene, g)
+    dt, dt_mode = _time_step(scene, dx, velocity_scale, dt_visc, dt_contact)
+    n_steps, t_end, time_limit = _end(scene, dt)
+
+    counts_random = dict(zip([s.name for s in scene.species], scene.random_counts(),
+                             strict=True))
+    placed = Counter(p.species for p in scene.particles)
+    counts_placed = {s.name: placed[s.name] for s in scene.species}
+    retraction = num.marker_retraction if num.marker_retraction is not None \
+        else preset.marker_retraction
+    markers = {s.name: (num.markers or marker_count(s.diameter / dx, retraction))
+               for s in scene.species}
+    n_markers = sum(markers[n] * (counts_random[n] + counts_placed[n]) for n in markers)
+    n_cells = math.prod(grid)
+    n_particles = sum(counts_random.values()) + sum(counts_placed.values())
+    substeps = num.particle_substeps or preset.particle_substeps
     return Derived(
-        fidelity=fidelity,
+        fidelity=num.fidelity or DEFAULT_FIDELITY,
         dx=dx,
         grid=grid,
         lengths=lengths,
@@ -234,14 +269,14 @@ def derive(scene: Scene) -> Derived:
         cells_per_diameter=(d_max / dx) if d_max else None,
         dt=dt,
         dt_mode=dt_mode,
-        dt_advective_limit=dt_adv,
+        dt_advective_limit=CFL_LIMIT * dx / velocity_scale,
         dt_viscous_limit=dt_visc,
         dt_contact_limit=dt_contact,
         velocity_scale=velocity_scale,
-        cfl=cfl_value,
+        cfl=velocity_scale * dt / dx,
         viscous_number=nu * dt / dx**2,
-        reynolds_bulk=re_b,
-        shields=shields,
+        reynolds_bulk=abs(u_b) * scene.reference_length / nu if scene.flow else None,
+        shields=_shields(scene, g),
         counts_random=counts_random,
         counts_placed=counts_placed,
         particle_substeps=substeps,
@@ -251,26 +286,36 @@ def derive(scene: Scene) -> Derived:
         n_steps=n_steps,
         t_end=t_end,
         step_limit=scene.run.steps,
-        time_limit=min(t_candidates) if t_candidates else None,
+        time_limit=time_limit,
         memory_bytes=(n_cells * BYTES_PER_CELL + n_markers * BYTES_PER_MARKER
                       + n_particles * BYTES_PER_PARTICLE),
         estimated_wall_s=n_steps * 1e-9 * (
             n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP
             + (3 * substeps * n_particles * NS_PER_PARTICLE_SUBSTEP if n_particles > 0 else 0)),
         output_bytes=_output_bytes(scene.run, t_end, n_cells, n_particles),
-        models=models,
+        models=_models(scene, n_particles),
     )
 
 
-FRAME_FLOATS_PER_PARTICLE = 12
+FRAME_FLOATS_PER_PARTICLE = 3 * len(PARTICLE_ARRAYS)
 """Position, velocity, angular velocity and hydrodynamic force of a particle in each frame."""
 FIELD_FLOATS_PER_CELL = 4
 """u, v, w, p in each field snapshot and checkpoint."""
 CHECKPOINT_SLOTS = 2
+DEFAULT_FRAMES = 200
+"""Frames of a run whose scene gives no ``run.output_interval``."""
+
+
+def frame_interval(run: Run, t_end: float) -> float:
+    """Simulated seconds between frames: ``run.output_interval``, else t_end / DEFAULT_FRAMES
+    (the frame writers' schedule, engine/writers.py)."""
+    return run.output_interval or t_end / DEFAULT_FRAMES
+
+
 def _output_bytes(run: Run, t_end: float, n_cells: int, n_particles: int) -> int:
-    """The store's size bound: frames on run.output_interval (default t_end / 200), field
-    snapshots on run.field_interval, two checkpoint slots (float64, before compression)."""
-    n_frames = math.floor(t_end / (run.output_interval or t_end / 200.0)) + 2
+    """The store's size bound: frames every ``frame_interval``, field snapshots on
+    run.field_interval, two checkpoint slots (float64, before compression)."""
+    n_frames = math.floor(t_end / frame_interval(run, t_end)) + 2
     n_fields = math.floor(t_end / run.field_interval) + 2 if run.field_interval else 0
     return 8 * (n_frames * (n_particles * FRAME_FLOATS_PER_PARTICLE + 16)
                 + (n_fields + CHECKPOINT_SLOTS) * n_cells * FIELD_FLOATS_PER_CELL

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 from matplotlib.collections import EllipseCollection  # noqa: E402
 
-from .series import MEAN_VELOCITY  # noqa: E402
+from .series import MEAN_VELOCITY, PRESSURE_GRADIENT, units  # noqa: E402
 from .store import read_attrs  # noqa: E402
 
 TRANSIENT_FRACTION = 0.2
@@ -179,11 +179,9 @@ def _series(
             if averaged.any():
                 ax1.hlines(u[averaged].mean(), window.start, window.end, colors=colour, ls="--",
                            lw=1)
-    keys = [MEAN_VELOCITY.format(species=sp) for sp in species]
-    units = next((series[k].attrs.get("units") for k in keys if k in series), "m/s")
-    ax1.set_ylabel("mean $u_p / U_b$ (–)" if u_b else f"mean $u_p$ ({units})")
-    dpdx = -series["pressure_gradient"][...]
-    dpdx_units = series["pressure_gradient"].attrs.get("units", "Pa/m")
+    ax1.set_ylabel("mean $u_p / U_b$ (–)" if u_b else f"mean $u_p$ ({units(MEAN_VELOCITY)})")
+    dpdx = -series[PRESSURE_GRADIENT][...]
+    dpdx_units = units(PRESSURE_GRADIENT)
     ax2.plot(t, dpdx, color="0.6", lw=1, label="start-up (greyed)")
     ax2.plot(t[steady], dpdx[steady], color="C3", label="$-dp/dx$")
     if averaged.any():

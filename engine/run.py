@@ -1,8 +1,10 @@
-"""Running a scene into a store: the step loop with its writers on a schedule.
+"""Running a scene into a store: the step loop, with its writers on schedules.
 
-The loop holds no I/O of its own: output writers are objects on a simulated-time or wall-clock
-schedule (frames, field snapshots, checkpoints), and stopping is one ``proceed`` check
-(the scene's t_end / t_star_end / steps, a cancellation request, SIGINT or SIGTERM).
+The loop (``advance``) holds no I/O of its own: it steps the Simulation, then lets the output
+writers of engine/writers.py (statistics, series, particle frames, fields, checkpoints, each on a
+simulated-time, step or wall-clock schedule) write when due. Stopping is one ``proceed`` check
+(the scene's t_end / t_star_end / steps), and at a step boundary a cancellation request, SIGINT
+or SIGTERM.
 
 SIGINT (Ctrl-C) and SIGTERM only set a flag: the loop sees it at the next step boundary, writes
 its checkpoint there and raises KeyboardInterrupt (status "interrupted"), so ``--resume``
@@ -27,10 +29,10 @@ import numpy as np
 from pipebed import __version__
 
 from .scene import Scene
-from .series import series_meta, series_names, series_values
+from .series import PRESSURE_GRADIENT, series_meta, series_names
 from .simulation import Simulation, SimulationError
-from .stats import ParticleStatistics
 from .store import ResultStore, StoreExists, read_attrs
+from .writers import Output, WallTime
 
 
 class Cancelled(RuntimeError):
@@ -86,133 +88,6 @@ class StopSignals:
         self._previous.clear()
 
 
-class Schedule:
-    """Fires every ``interval`` of simulated time (the first time at t = 0)."""
-
-    def __init__(self, interval: float | None) -> None:
-        self.interval = interval
-        self.next_time = 0.0
-
-    def due(self, t: float, last: bool) -> bool:
-        if self.interval is None:
-            return False
-        if t >= self.next_time * (1.0 - 1e-12) or last:
-            while self.next_time <= t * (1.0 + 1e-12):
-                self.next_time += self.interval
-            return True
-        return False
-
-
-PARTICLE_ARRAYS = ("position", "velocity", "angular_velocity", "hydrodynamic_force")
-
-
-class Recorder:
-    """Frames (particles and series), statistics and field snapshots, on their schedules."""
-
-    def __init__(self, sim: Simulation, store: ResultStore) -> None:
-        self.sim, self.store = sim, store
-        scene = sim.scene
-        t_end = sim.derived.t_end
-        self.frames = Schedule(scene.run.output_interval or t_end / 200.0)
-        self.fields = Schedule(scene.run.field_interval)
-        self.species = [s.name for s in scene.species]
-        self.stats = None
-        if sim.particles is not None:
-            self.stats = ParticleStatistics.for_simulation(sim)
-        self.average_from = scene.run.average_from_t_star
-        self.average_start = np.full(2, np.nan)
-        """(t, t*) of the first frame in the statistics' averages."""
-        self.series_sums: dict[str, float] = {}
-        self.series_samples = 0
-
-    def averaging(self) -> bool:
-        sim = self.sim
-        return (sim.t_star if sim.scene.flow else sim.t) >= self.average_from
-
-    def record(self, last: bool = False) -> None:
-        sim = self.sim
-        if self.frames.due(sim.t, last):
-            self._frame()
-        if self.fields.due(sim.t, last):
-            g = sim.grid
-            inner = (slice(1, g.shape[0] + 1), slice(1, g.shape[1] + 1), slice(1, g.shape[2] + 1))
-            self.store.append_fields(sim.t, sim.t_star, sim.step_count, {
-                "u": sim.u[inner], "v": sim.v[inner], "w": sim.w[inner],
-                "p": sim.p[inner] * sim.scene.fluid.density})
-
-    def _frame(self) -> None:
-        sim = self.sim
-        empty = np.zeros((0, 3))
-        particles = dict.fromkeys(PARTICLE_ARRAYS, empty)
-        if sim.particles is not None:
-            pt = sim.particles
-            particles = {"position": pt.position, "velocity": pt.velocity,
-                         "angular_velocity": pt.angular_velocity,
-                         "hydrodynamic_force": sim.particle_model.hydrodynamic_force}
-            self.stats.sample(pt.position, pt.velocity, pt.radius, pt.species, self.averaging())
-            if self.averaging() and np.isnan(self.average_start[0]):
-                self.average_start[:] = sim.t, sim.t_star
-        series = series_values(sim, self.stats, self.species)
-        if self.averaging():
-            for name, value in series.items():
-                self.series_sums[name] = self.series_sums.get(name, 0.0) + value
-            self.series_samples += 1
-        self.store.append_frame(sim.t, sim.t_star, sim.step_count, particles, series)
-        if self.stats is not None and self.stats.samples:
-            self._write_stats()
-
-    def _write_stats(self) -> None:
-        """The averaged maps, with their averaging window (CF ``cell_methods`` and the first
-        and last frame averaged, in s and t*)."""
-        sim = self.sim
-        window = {"cell_methods": "time: mean x: mean",
-                  "averaging_start_time": float(self.average_start[0]),
-                  "averaging_end_time": sim.t, "averaging_time_units": "s",
-                  "averaging_start_t_star": float(self.average_start[1]),
-                  "averaging_end_t_star": sim.t_star, "averaged_frames": self.stats.samples}
-        self.store.write_stats({"concentration": self.stats.mean_concentration(),
-                                "streamwise_velocity": self.stats.mean_streamwise_velocity()},
-                               window)
-
-    def summary(self) -> dict[str, Any]:
-        n = max(self.series_samples, 1)
-        means = {k: v / n for k, v in self.series_sums.items()}
-        sim = self.sim
-        out: dict[str, Any] = {"t": sim.t, "t_star": sim.t_star, "steps": sim.step_count,
-                               "averaged_frames": self.series_samples, "mean": means}
-        if sim.flow is not None and "pressure_gradient" in means:
-            scene = sim.scene
-            d_h = scene.reference_length
-            u_b = scene.flow.bulk_velocity
-            if u_b:
-                out["darcy_friction_factor"] = (-means["pressure_gradient"] * 2.0 * d_h
-                                                / (scene.fluid.density * u_b**2))
-        return out
-
-    def state_arrays(self) -> dict[str, np.ndarray]:
-        state = {"recorder.schedule": np.array([self.frames.next_time, self.fields.next_time]),
-                 "recorder.series_samples": np.array([self.series_samples]),
-                 "recorder.average_start": self.average_start.copy()}
-        names = sorted(self.series_sums)
-        state["recorder.series_sums"] = np.array([self.series_sums[k] for k in names])
-        if self.stats is not None:
-            for k, v in self.stats.state_arrays().items():
-                state[f"recorder.stats.{k}"] = v
-        return state
-
-    def load_state(self, state: dict[str, np.ndarray], names: list[str]) -> None:
-        self.frames.next_time, self.fields.next_time = (float(x)
-                                                        for x in state["recorder.schedule"])
-        self.series_samples = int(state["recorder.series_samples"][0])
-        self.average_start[:] = state["recorder.average_start"]
-        self.series_sums = dict(zip(names, (float(x) for x in state["recorder.series_sums"]),
-                                    strict=True))
-        if self.stats is not None:
-            prefix = "recorder.stats."
-            self.stats.load_state({k[len(prefix):]: v for k, v in state.items()
-                                   if k.startswith(prefix)})
-
-
 def _domain_attrs(sim: Simulation) -> dict[str, Any]:
     """The store's ``domain``: the engine's one description of it, with the grid."""
     return {**sim.domain.to_attrs(), "grid": list(sim.grid.shape), "dx": sim.grid.dx}
@@ -248,97 +123,127 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
     """
     out = Path(out)
     start = time.monotonic()
-    state: dict[str, np.ndarray] = {}
-    meta: dict[str, Any] = {"step": 0, "t": 0.0}
-    if resume:
-        if not out.exists():
-            raise FileNotFoundError(f"{out}: no store to resume")
-        store = ResultStore.open(out)
-        stored = Scene.model_validate(read_attrs(store.root)["scene"])
-        if not continues(stored, scene):
-            raise ValueError(f"{out} holds another scene: resume takes the scene it was run "
-                             f"with, and may change only run.{', run.'.join(CONTINUABLE)}")
-        state, meta = store.read_checkpoint()
-    elif out.exists() and not overwrite:
-        raise StoreExists(f"{out} exists: pass --resume to continue it or --overwrite "
-                          "to replace it")
-    wall_before = float(meta.get("wall_s", 0.0))
+    store, stored, state, meta = _previous(out, scene, resume, overwrite)
+    wall = WallTime(float(meta.get("wall_s", 0.0)), start)
     if progress is not None:
-        progress(_compiling(scene, int(meta["step"]), float(meta["t"]), wall_before))
+        progress(_compiling(scene, int(meta["step"]), float(meta["t"]), wall.before))
     sim = Simulation(scene)
+    if store is None:
+        store = _create(sim, out, overwrite)
+    output = Output.for_scene(sim, store, checkpoint_interval=checkpoint_interval, wall=wall)
     if resume:
-        recorder = Recorder(sim, store)
         sim.load_state(state)
-        recorder.load_state(state, meta["series_names"])
+        output.load_state(state)
         store.truncate(meta["n_frames"], meta["n_snapshots"])
         if stored != scene:
             store.set_attrs(scene=json.loads(scene.to_json()), derived=_derived_attrs(sim),
                             status="running")
     else:
-        attrs = {"scene": json.loads(scene.to_json()), "code_version": __version__,
-                 "models": sim.models, "species": [s.name for s in scene.species],
-                 "domain": _domain_attrs(sim), "derived": _derived_attrs(sim)}
-        pt = sim.particles
-        static = ({"diameter": 2.0 * pt.radius, "species": pt.species} if pt is not None else
-                  {"diameter": np.zeros(0), "species": np.zeros(0, dtype=np.int32)})
-        species = [s.name for s in scene.species]
-        series = {n: series_meta(n, species) for n in series_names(species, pt is not None)}
-        store = ResultStore.create(out, attrs, sim.grid, series, species, static,
-                                   fields=scene.run.field_interval is not None,
-                                   overwrite=overwrite)
-        recorder = Recorder(sim, store)
-        recorder.record()
-    interval = checkpoint_interval or scene.run.checkpoint_interval
-    last_checkpoint = time.monotonic()
+        output.write_due(sim)
+    advance(sim, output, should_stop=should_stop, progress=progress,
+            progress_every=progress_every)
+    output.checkpoint(sim)
+    summary = _summary(sim, output)
+    output.set_status("finished", summary=summary)
+    return summary
 
-    def checkpoint() -> None:
-        state = {**sim.state_arrays(), **recorder.state_arrays()}
-        store.write_checkpoint(state, {
-            "n_frames": store.n_frames, "n_snapshots": store.n_snapshots,
-            "series_names": sorted(recorder.series_sums), "step": sim.step_count,
-            "t": sim.t, "wall_s": wall_before + time.monotonic() - start})
 
+def advance(sim: Simulation, output: Output, *, should_stop: Callable[[], bool] | None = None,
+            progress: Callable[[Progress], None] | None = None,
+            progress_every: int = 10) -> None:
+    """Step ``sim`` while it ``proceed``s, letting ``output``'s writers write when due after
+    each step; the loop itself does no I/O. A stop (``should_stop``, SIGINT, SIGTERM) is seen
+    at a step boundary: a checkpoint, then Cancelled or KeyboardInterrupt."""
     step0 = sim.step_count
     rate = _StepRate()
     signals = StopSignals().install()
     try:
         while sim.proceed():
-            if signals.signum is not None:
-                checkpoint()
-                raise KeyboardInterrupt(f"{signal.Signals(signals.signum).name} at step "
-                                        f"{sim.step_count}")
-            if should_stop is not None and should_stop():
-                checkpoint()
-                store.set_attrs(status="cancelled")
-                raise Cancelled(f"cancelled at step {sim.step_count}")
+            _stop_if_asked(sim, output, signals, should_stop)
             sim.step()
-            recorder.record(last=not sim.proceed())
-            now = time.monotonic()
-            rate.stepped(now)
-            if now - last_checkpoint >= interval:
-                checkpoint()
-                last_checkpoint = now
+            output.write_due(sim, last=not sim.proceed())
+            rate.stepped(time.monotonic())
             if progress is not None and (sim.step_count % progress_every == 0
                                          or sim.step_count == step0 + 1 or not sim.proceed()):
-                progress(_progress(sim, rate, wall_before + now - start))
+                progress(_progress(sim, rate, output.wall()))
     except SimulationError as exc:
-        checkpoint()
-        store.set_attrs(status="failed", error=str(exc))
+        output.checkpoint(sim)
+        output.set_status("failed", error=str(exc))
         raise
     except KeyboardInterrupt:
         # at a step boundary after its checkpoint (a signal), or anywhere (a second signal, or
         # no handler of ours): a mid-step state is never written, the last checkpoint stands
-        store.set_attrs(status="interrupted")
+        output.set_status("interrupted")
         raise
     finally:
         signals.restore()
     if progress is not None:  # also when a resumed run had nothing left to do
-        progress(_progress(sim, rate, wall_before + time.monotonic() - start))
-    checkpoint()
-    summary = recorder.summary()
-    summary["wall_s"] = wall_before + time.monotonic() - start
-    store.set_attrs(status="finished", summary=summary)
-    return summary
+        progress(_progress(sim, rate, output.wall()))
+
+
+def _stop_if_asked(sim: Simulation, output: Output, signals: StopSignals,
+                   should_stop: Callable[[], bool] | None) -> None:
+    """At a step boundary: after a signal, or when ``should_stop`` says so, a checkpoint and
+    the exception that ends the run."""
+    if signals.signum is not None:
+        output.checkpoint(sim)
+        raise KeyboardInterrupt(f"{signal.Signals(signals.signum).name} at step "
+                                f"{sim.step_count}")
+    if should_stop is not None and should_stop():
+        output.checkpoint(sim)
+        output.set_status("cancelled")
+        raise Cancelled(f"cancelled at step {sim.step_count}")
+
+
+def _previous(out: Path, scene: Scene, resume: bool, overwrite: bool
+              ) -> tuple[ResultStore | None, Scene | None, dict[str, np.ndarray], dict[str, Any]]:
+    """The store to resume (with the scene it was run with, and its checkpoint's state and
+    metadata), or None for a new run, after refusing a store that may not be replaced."""
+    if not resume:
+        if out.exists() and not overwrite:
+            raise StoreExists(f"{out} exists: pass --resume to continue it or --overwrite "
+                              "to replace it")
+        return None, None, {}, {"step": 0, "t": 0.0}
+    if not out.exists():
+        raise FileNotFoundError(f"{out}: no store to resume")
+    store = ResultStore.open(out)
+    stored = Scene.model_validate(read_attrs(store.root)["scene"])
+    if not continues(stored, scene):
+        raise ValueError(f"{out} holds another scene: resume takes the scene it was run "
+                         f"with, and may change only run.{', run.'.join(CONTINUABLE)}")
+    state, meta = store.read_checkpoint()
+    return store, stored, state, meta
+
+
+def _create(sim: Simulation, out: Path, overwrite: bool) -> ResultStore:
+    """A new store for ``sim``'s scene: its attributes, the series of the registry, the
+    particles' static arrays, and the fields' arrays where the scene asks for snapshots."""
+    scene = sim.scene
+    species = [s.name for s in scene.species]
+    attrs = {"scene": json.loads(scene.to_json()), "code_version": __version__,
+             "models": sim.models, "species": species,
+             "domain": _domain_attrs(sim), "derived": _derived_attrs(sim)}
+    pt = sim.particles
+    static = ({"diameter": 2.0 * pt.radius, "species": pt.species} if pt is not None else
+              {"diameter": np.zeros(0), "species": np.zeros(0, dtype=np.int32)})
+    series = {n: series_meta(n, species) for n in series_names(species, pt is not None)}
+    return ResultStore.create(out, attrs, sim.grid, series, species, static,
+                              fields=scene.run.field_interval is not None, overwrite=overwrite)
+
+
+def _summary(sim: Simulation, output: Output) -> dict[str, Any]:
+    """The run's summary: where it ended, the series' means over the frames averaged, the
+    Darcy friction factor of a flow, and the wall time."""
+    means = output.means()
+    out: dict[str, Any] = {"t": sim.t, "t_star": sim.t_star, "steps": sim.step_count,
+                           "averaged_frames": output.averaged_frames(), "mean": means}
+    scene = sim.scene
+    if sim.flow is not None and PRESSURE_GRADIENT in means and scene.flow.bulk_velocity:
+        u_b = scene.flow.bulk_velocity
+        out["darcy_friction_factor"] = (-means[PRESSURE_GRADIENT] * 2.0
+                                        * scene.reference_length / (scene.fluid.density * u_b**2))
+    out["wall_s"] = output.wall()
+    return out
 
 
 class _StepRate:
@@ -394,4 +299,4 @@ def _derived_attrs(sim: Simulation) -> dict[str, Any]:
 
 
 __all__ = ["COMPILING", "CONTINUABLE", "STEPPING", "Cancelled", "Progress", "StoreExists",
-           "continues", "run"]
+           "advance", "continues", "run"]

@@ -1,8 +1,8 @@
 """What the result store holds, in one table: the CF ``units`` and ``long_name`` of every
 variable and coordinate, and the series a frame records with how each is computed.
 
-The store writer (engine/store.py, engine/run.py), the plots (engine/plots.py) and the viewer
-(server/viewer.py) all read these tables, so adding a series is one entry of ``SERIES``. A name
+The store writer (engine/store.py, engine/writers.py), the plots (engine/plots.py) and the viewer
+(viewer/) all read these tables, so adding a series is one entry of ``SERIES``. A name
 with ``{species}`` stands for one series per particle species (``mean_velocity_small``, ...).
 Units are UDUNITS strings (``1`` is dimensionless), as CF asks.
 """
@@ -62,6 +62,9 @@ class Series:
 
 MEAN_VELOCITY = "mean_velocity_{species}"
 """The per-species mean streamwise velocity (plots and viewer draw it per species)."""
+PRESSURE_GRADIENT = "pressure_gradient"
+"""The mean streamwise pressure gradient (plots draw it, the run's summary turns its mean into a
+friction factor)."""
 
 
 def _mean_velocity(sim: Simulation, stats: ParticleStatistics | None, s: int) -> float:
@@ -76,7 +79,7 @@ def _particle_flux(sim: Simulation, stats: ParticleStatistics | None, s: int) ->
 
 
 SERIES: tuple[Series, ...] = (
-    Series("pressure_gradient", Meta("Pa/m", "mean streamwise pressure gradient dp/dx"),
+    Series(PRESSURE_GRADIENT, Meta("Pa/m", "mean streamwise pressure gradient dp/dx"),
            lambda sim, stats, s: sim.pressure_gradient()),
     Series("flow_rate", Meta("m3/s", "volume flow rate along x"),
            lambda sim, stats, s: sim.flow_rate()),
@@ -90,6 +93,9 @@ SERIES: tuple[Series, ...] = (
     Series("particle_flux", Meta("m3/s", "streamwise particle volume flux"),
            _particle_flux, particles=True),
 )
+
+PARTICLE_ARRAYS = ("position", "velocity", "angular_velocity", "hydrodynamic_force")
+"""The particle arrays of a frame (``particles/<name>``, each (frame, particle, xyz))."""
 
 FRAME = Meta("s", "simulated time", "T")
 """The index of the ``frame`` (and ``snapshot``) dimension: its simulated time, so that
@@ -149,6 +155,15 @@ def series_values(sim: Simulation, stats: ParticleStatistics | None,
         else:
             out[entry.name] = float(entry.compute(sim, stats, -1))
     return out
+
+
+def units(name: str) -> str:
+    """The units of the series ``name`` (a per-species one by its ``{species}`` pattern, e.g.
+    ``MEAN_VELOCITY``)."""
+    for entry in SERIES:
+        if entry.name == name:
+            return entry.meta.units
+    raise KeyError(f"no series {name!r} in engine/series.py SERIES")
 
 
 def series_meta(name: str, species: list[str]) -> tuple[Meta, str]:

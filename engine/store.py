@@ -45,7 +45,7 @@ import xarray as xr
 import zarr
 
 from .grid import Grid
-from .series import COORDINATES, FRAME, VARIABLES, Meta
+from .series import COORDINATES, FRAME, PARTICLE_ARRAYS, VARIABLES, Meta
 
 FRAME_CHUNK = 4096
 """Frames per chunk of the arrays of one value a frame (the coordinates of the frames and the
@@ -159,7 +159,7 @@ class ResultStore:
         _to_zarr(root, path, None, mode="w")
         vectors = {name: (("frame", "particle", "xyz"), np.zeros((0, n_p, 3)),
                           _attrs(f"particles/{name}"))
-                   for name in ("position", "velocity", "angular_velocity", "hydrodynamic_force")}
+                   for name in PARTICLE_ARRAYS}
         flags = {"flag_values": np.arange(len(species), dtype=np.int32),
                  "flag_meanings": " ".join(species)}
         _to_zarr(xr.Dataset(
@@ -214,25 +214,30 @@ class ResultStore:
     def n_frames(self) -> int:
         return int(self._array("time").shape[0])
 
+    def append(self, group: str, dim: str, time: float, t_star: float, step: int,
+               values: Mapping[str, Any]) -> None:
+        """One entry along ``dim`` of ``group`` ('' the root): its ``values``, then the
+        coordinates of the entry; not published (the writers publish once per step)."""
+        for name, value in values.items():
+            self._append(group, name, value)
+        self._append_coords(group, dim, time, t_star, step)
+
     def append_frame(self, time: float, t_star: float, step: int,
                      particles: dict[str, np.ndarray], series: dict[str, float]) -> None:
         """One frame: the particles' arrays and the series, then the coordinates of the frame
         in each group (the root's last), then publish."""
-        for group, values in (("particles", particles), ("series", series)):
-            for name, value in values.items():
-                self._append(group, name, value)
-            self._append_coords(group, "frame", time, t_star, step)
-        self._append_coords("", "frame", time, t_star, step)
+        self.append("particles", "frame", time, t_star, step, particles)
+        self.append("series", "frame", time, t_star, step, series)
+        self.append("", "frame", time, t_star, step, {})
         self.publish()
 
     def append_fields(self, time: float, t_star: float, step: int,
                       fields: dict[str, np.ndarray]) -> None:
-        for name, value in fields.items():
-            self._append("fields", name, value)
-        self._append_coords("fields", "snapshot", time, t_star, step)
+        self.append("fields", "snapshot", time, t_star, step, fields)
         self.publish()
 
-    def write_stats(self, maps: dict[str, np.ndarray], window: dict[str, Any]) -> None:
+    def write_stats(self, maps: dict[str, np.ndarray], window: dict[str, Any],
+                    publish: bool = True) -> None:
         """The time-averaged cross-section maps (species, y, z), each with its averaging
         window as attributes: created by xarray, then written over in place (xarray's append
         mode keeps an existing variable's attributes)."""
@@ -245,7 +250,8 @@ class ResultStore:
             _to_zarr(xr.Dataset({name: (("species", "y", "z"), value,
                                         {**_attrs(f"stats/{name}"), **window})
                                  for name, value in maps.items()}), self.path, "stats")
-        self.publish()
+        if publish:
+            self.publish()
 
     def truncate(self, n_frames: int, n_snapshots: int) -> None:
         """Drop frames written after the checkpoint that a resumed run continues from."""

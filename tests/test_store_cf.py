@@ -147,7 +147,7 @@ def test_the_checkpoint_is_not_in_the_data_tree(store: Path):
         tree = xr.open_datatree(store, engine="zarr", consolidated=consolidated)
         assert set(tree.groups) == {"/", *(f"/{g}" for g in GROUPS[1:])}, tree.groups
         names = {str(name) for node in tree.subtree for name in node.variables}
-        assert not [n for n in names if n.startswith(("sim", "recorder", "fluid", "__meta__"))]
+        assert not [n for n in names if n.startswith(("sim", "output", "fluid", "__meta__"))]
 
 
 def test_a_scene_without_particles_opens_as_one_tree(tmp_path: Path):

@@ -3,7 +3,9 @@
 reader    the store as it grows: domain, species, frames, series, maps (local path or URL)
 geometry  colours and meshes: the pipe, the box walls, the spheres
 bed       the bed: resting particles, the bed surface, the cross-section maps
-app       ``StoreViewer``: the viser scene and panel, live and played back
+draw      the 3D scene: camera presets, walls, particles, bed surface
+panel     the panel: layout, status, Shields numbers, series, cross-section maps
+app       ``StoreViewer``: set-up, handlers, playback and live follow
 """
 
 from pipebed.viewer.app import StoreViewer, serve_store, start_viewer

@@ -64,28 +64,63 @@ def bed_surface(
     ``threshold``; its top is the bed height. A column without such a run keeps the wall
     height and ``has_bed`` False.
     """
-    lx = float(domain.lengths[0])
-    if domain.kind == "pipe" and domain.diameter is not None:
-        r_pipe = 0.5 * domain.diameter
-        yc, zc = domain.centre
-        y_lo, y_hi, z_lo, z_hi = yc - r_pipe, yc + r_pipe, zc - r_pipe, zc + r_pipe
-    else:
-        y_lo, y_hi, z_lo, z_hi = 0.0, float(domain.lengths[1]), 0.0, float(domain.lengths[2])
-    bx, by, bz = SURFACE_BINS
-    nx = max(1, min(bx, int(round(lx / (2.0 * d_ref)))))
-    ny = max(1, min(by, int(round((y_hi - y_lo) / d_ref))))
-    dz = max(0.25 * d_ref, (z_hi - z_lo) / bz)
-    nz = max(1, int(math.ceil((z_hi - z_lo) / dz)))
-    hx, hy = lx / nx, (y_hi - y_lo) / ny
-    yb = y_lo + (np.arange(ny) + 0.5) * hy
-    zb = z_lo + (np.arange(nz) + 0.5) * dz
+    cols = _Columns.of(domain, d_ref)
+    conc = _concentration(positions, radii, domain, cols)
+    # Moving average over four slabs (k - 2 ... k + 1).
+    nx, ny, nz = conc.shape
+    padded = np.pad(conc, ((0, 0), (0, 0), (2, 2)))
+    csum = np.concatenate([np.zeros((nx, ny, 1)), np.cumsum(padded, axis=2)], axis=2)
+    dense = (csum[:, :, 4:] - csum[:, :, :-4])[:, :, :nz] / 4.0 >= threshold
+    return _top_of_bed(dense, domain, cols, d_ref)
 
+
+@dataclass(frozen=True)
+class _Columns:
+    """The bed-surface grid: ``n`` columns along x and y and slabs along z, of sizes ``h``,
+    from the corner (``y_lo``, ``z_lo``) of the fluid's cross-section."""
+
+    n: tuple[int, int, int]
+    h: tuple[float, float, float]
+    y_lo: float
+    z_lo: float
+
+    @classmethod
+    def of(cls, domain: Domain, d_ref: float) -> _Columns:
+        lx = float(domain.lengths[0])
+        if domain.kind == "pipe" and domain.diameter is not None:
+            r_pipe = 0.5 * domain.diameter
+            yc, zc = domain.centre
+            y_lo, y_hi, z_lo, z_hi = yc - r_pipe, yc + r_pipe, zc - r_pipe, zc + r_pipe
+        else:
+            y_lo, y_hi = 0.0, float(domain.lengths[1])
+            z_lo, z_hi = 0.0, float(domain.lengths[2])
+        bx, by, bz = SURFACE_BINS
+        nx = max(1, min(bx, int(round(lx / (2.0 * d_ref)))))
+        ny = max(1, min(by, int(round((y_hi - y_lo) / d_ref))))
+        dz = max(0.25 * d_ref, (z_hi - z_lo) / bz)
+        nz = max(1, int(math.ceil((z_hi - z_lo) / dz)))
+        return cls((nx, ny, nz), (lx / nx, (y_hi - y_lo) / ny, dz), y_lo, z_lo)
+
+    def centres(self, axis: int) -> FloatArray:
+        """The cell centres along y (1) or z (2)."""
+        lo = self.y_lo if axis == 1 else self.z_lo
+        return lo + (np.arange(self.n[axis]) + 0.5) * self.h[axis]
+
+
+def _concentration(positions: FloatArray, radii: FloatArray, domain: Domain,
+                   cols: _Columns) -> FloatArray:
+    """Solid volume over fluid volume of each (x, y, z) cell: each particle's volume goes to
+    the slabs it spans (sphere caps); a cell almost outside the fluid counts 0."""
+    (nx, ny, nz), (hx, hy, dz) = cols.n, cols.h
+    y_lo, z_lo = cols.y_lo, cols.z_lo
     # Fraction of each (y, z) cell inside the fluid, by sub-sampling.
     sub = (np.arange(6) + 0.5) / 6.0
     ys = y_lo + (np.arange(ny)[:, None] + sub[None, :]) * hy
     zs = z_lo + (np.arange(nz)[:, None] + sub[None, :]) * dz
     if domain.kind == "pipe" and domain.diameter is not None:
-        inside = (ys[:, None, :, None] - yc) ** 2 + (zs[None, :, None, :] - zc) ** 2 <= r_pipe**2
+        yc, zc = domain.centre
+        inside = ((ys[:, None, :, None] - yc) ** 2 + (zs[None, :, None, :] - zc) ** 2
+                  <= (0.5 * domain.diameter) ** 2)
         fluid_frac = inside.mean(axis=(2, 3))
     else:
         fluid_frac = np.ones((ny, nz))
@@ -93,6 +128,7 @@ def bed_surface(
 
     solid = np.zeros(nx * ny * nz)
     if len(positions):
+        lx = float(domain.lengths[0])
         ix = np.floor(np.mod(positions[:, 0], lx) / hx).astype(np.int64) % nx
         iy = np.clip(np.floor((positions[:, 1] - y_lo) / hy).astype(np.int64), 0, ny - 1)
         bottom = positions[:, 2] - radii
@@ -107,12 +143,15 @@ def bed_surface(
             solid += np.bincount(cell, weights=vol[ok], minlength=solid.size)
     solid = solid.reshape(nx, ny, nz)
     with np.errstate(invalid="ignore", divide="ignore"):
-        conc = np.where(fluid_vol > 0.05 * hx * hy * dz, solid / fluid_vol, 0.0)
-    # Moving average over four slabs (k - 2 ... k + 1).
-    padded = np.pad(conc, ((0, 0), (0, 0), (2, 2)))
-    csum = np.concatenate([np.zeros((nx, ny, 1)), np.cumsum(padded, axis=2)], axis=2)
-    dense = (csum[:, :, 4:] - csum[:, :, :-4])[:, :, :nz] / 4.0 >= threshold
+        return np.where(fluid_vol > 0.05 * hx * hy * dz, solid / fluid_vol, 0.0)
 
+
+def _top_of_bed(dense: npt.NDArray[np.bool_], domain: Domain, cols: _Columns,
+                d_ref: float) -> BedSurface:
+    """The top of the dense run that starts within one diameter of the bottom wall, per
+    column (the wall height, and ``has_bed`` False, where there is none)."""
+    nz = cols.n[2]
+    yb, zb = cols.centres(1), cols.centres(2)
     # top[..., k]: the highest slab of the dense run through slab k (k itself if not dense).
     top = np.broadcast_to(np.arange(nz), dense.shape).copy()
     for k in range(nz - 2, -1, -1):
@@ -127,8 +166,8 @@ def bed_surface(
     has_bed = hits.any(axis=2)
     first = np.argmax(hits, axis=2)
     k_top = np.take_along_axis(top, first[:, :, None], axis=2)[:, :, 0]
-    height = np.where(has_bed, zb[k_top] + 0.5 * dz, floor[None, :])
-    xb = (np.arange(nx) + 0.5) * hx
+    height = np.where(has_bed, zb[k_top] + 0.5 * cols.h[2], floor[None, :])
+    xb = (np.arange(cols.n[0]) + 0.5) * cols.h[0]
     return BedSurface(x=xb, y=yb, height=height, has_bed=has_bed)
 
 
