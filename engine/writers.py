@@ -301,9 +301,8 @@ class CheckpointWriter(Writer):
 
 
 class Output:
-    """A run's writers, in the order they write, and the store they write to (None with no
-    writers) and the run's wall time. ``write_due`` asks each distinct schedule once, lets the
-    due writers write, publishes the store once, then advances the schedules that fired."""
+    """A run's writers, in the order they write (the checkpoint last), the store they write to
+    (None with no writers) and the run's wall time; ``write_due`` is all the loop calls."""
 
     def __init__(self, store: ResultStore | None, writers: list[Writer],
                  wall: WallTime | None = None) -> None:
@@ -353,7 +352,8 @@ class Output:
         write in order, the store is published, and the checkpoint comes last."""
         asked: dict[int, bool] = {}
         for writer in self.writers:
-            asked.setdefault(id(writer.schedule), writer.schedule.due(sim, last))
+            if id(writer.schedule) not in asked:
+                asked[id(writer.schedule)] = writer.schedule.due(sim, last)
         fired = [w for w in self.writers if asked[id(w.schedule)]]
         for schedule in {id(w.schedule): w.schedule for w in fired}.values():
             schedule.advance(sim)
@@ -386,5 +386,9 @@ class Output:
         for writer in self.writers:
             if writer is not self.checkpointer:
                 prefix = f"output.{writer.name}."
+                if f"{prefix}schedule" not in state:
+                    raise ValueError(f"the checkpoint holds no state of the {writer.name} "
+                                     "writer (written by an older pipebed?): run it again "
+                                     "with --overwrite")
                 writer.load_state({k.removeprefix(prefix): v for k, v in state.items()
                                    if k.startswith(prefix)})

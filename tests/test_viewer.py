@@ -27,7 +27,7 @@ import pytest
 
 from pipebed.engine import Scene
 from pipebed.engine.grid import Grid
-from pipebed.engine.series import series_meta
+from pipebed.engine.series import MEAN_VELOCITY, series_meta, series_names
 from pipebed.engine.store import ResultStore
 from pipebed.server.views import Viewers
 from pipebed.viewer import (
@@ -69,15 +69,7 @@ SCENE: dict[str, Any] = {
     ],
     "run": {"steps": 100, "output_interval": 1.36e-2},
 }
-SERIES = [
-    "pressure_gradient",
-    "flow_rate",
-    "kinetic_energy",
-    "mean_velocity_large",
-    "mean_velocity_small",
-    "particle_flux",
-    "bed_height",
-]
+SERIES = series_names(["large", "small"], particles=True)
 
 
 def _place(rng: np.random.Generator, n_large: int, n_small: int) -> tuple[np.ndarray, ...]:
@@ -181,8 +173,8 @@ class SyntheticStore:
             }
             series = {name: 0.0 for name in SERIES}
             for s, name in enumerate(("large", "small")):
-                series[f"mean_velocity_{name}"] = float(vel[f, self.species == s, 0].mean())
-                series[f"mean_velocity_{name}"] *= 0.9 + 0.02 * f
+                key = MEAN_VELOCITY.format(species=name)
+                series[key] = float(vel[f, self.species == s, 0].mean()) * (0.9 + 0.02 * f)
             series["bed_height"] = 0.3 * D
             self.writer.append_frame(f * self.dt, f * self.dt * U_B / D, 100 * f, particles,
                                      series)

@@ -180,3 +180,14 @@ def test_the_loop_writes_nothing_itself(tmp_path):
     sim = Simulation(scene(steps=3))
     advance(sim, Output(None, []), progress=lambda p: None)
     assert sim.step_count == 3
+
+
+def test_a_checkpoint_without_a_writers_state_is_refused_by_name():
+    """A checkpoint of the code before the writers (``recorder.*`` keys) cannot be continued:
+    the resume says so instead of failing on a missing key."""
+    frames = StepInterval(2)
+    store = SimpleNamespace()
+    output = Output(store, [SeriesWriter(store, frames, [], None, 0.0),
+                            ParticleWriter(store, frames)])
+    with pytest.raises(ValueError, match="no state of the series writer.*--overwrite"):
+        output.load_state({"recorder.schedule": np.zeros(2), "step": np.array([3])})
