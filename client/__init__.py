@@ -20,7 +20,8 @@ from pipebed.client.errors import (
     ServerUnavailable,
     Unauthorized,
 )
-from pipebed.client.jobs import Client, Job, Sweep, SweepPoint, sweep
+from pipebed.client.jobs import Client, Job, sweep
+from pipebed.client.sweeps import Sweep, SweepPoint
 
 __all__ = [
     "Client",

@@ -1,16 +1,14 @@
-"""``Client`` (the server), ``Job`` (one job) and ``sweep`` (a cartesian batch of jobs)."""
+"""``Client`` (the server), ``Job`` (one job) and ``sweep`` (a cartesian batch of jobs; its
+points are ``sweeps.Sweep``)."""
 
 from __future__ import annotations
 
-import copy
 import html
 import itertools
 import json
 import math
 import time
-import tomllib
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,9 +18,10 @@ from httpx_sse import connect_sse
 from tqdm.auto import tqdm
 
 from pipebed.client.errors import JobFailed, NotFound, ServerUnavailable, raise_for
+from pipebed.client.scenes import SceneLike, scene_dict, with_values
+from pipebed.client.sweeps import Sweep, SweepPoint, html_cell
 
 if TYPE_CHECKING:
-    import pandas
     import xarray
 
 FINISHED = ("successful", "failed", "dismissed")
@@ -30,7 +29,6 @@ STATUSES = ("accepted", "running", *FINISHED)
 FIRST_CONTACT_S = 1.5
 """Before a server has answered once, refused connections are retried this long only."""
 CONNECT_TIMEOUT_S = 3.0
-SceneLike = Any  # engine.Scene, a dict, or the path of a TOML / JSON file
 
 
 class _Busy(Exception):
@@ -39,97 +37,6 @@ class _Busy(Exception):
     def __init__(self, response: httpx.Response) -> None:
         super().__init__(response.status_code)
         self.response = response
-
-
-def _scene_dict(scene: SceneLike) -> dict[str, Any]:
-    """Any scene form as a plain dict (an ``engine.Scene`` is dumped the way it is stored)."""
-    if hasattr(scene, "model_dump"):
-        return scene.model_dump(mode="json", exclude_none=True)
-    if isinstance(scene, Mapping):
-        return copy.deepcopy(dict(scene))
-    path = Path(scene)
-    if path.suffix.lower() == ".json":
-        return json.loads(path.read_text())
-    return tomllib.loads(path.read_text())
-
-
-def _with(data: dict[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
-    """A copy of ``data`` with ``key.path`` values set (integer parts index lists): the rule of
-    ``engine.scene.set_values`` (the CLI's ``--set``), restated so that the client does not
-    import the engine; tests/test_client.py checks that the two agree."""
-    out = copy.deepcopy(data)
-    for key, value in params.items():
-        *parents, last = key.split(".")
-        node: Any = out
-        for part in parents:
-            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-        if isinstance(node, list):
-            node[int(last)] = value
-        else:
-            node[last] = value
-    return out
-
-
-@dataclass
-class SweepPoint:
-    """One point of a sweep: its parameters, its job and (once gathered) its summary."""
-
-    params: dict[str, Any]
-    job: Job
-    result: dict[str, Any] | None = None
-    error: str | None = None
-
-
-def _flat(prefix: str, value: Any, out: dict[str, Any]) -> None:
-    if isinstance(value, Mapping):
-        for key, item in value.items():
-            _flat(f"{prefix}.{key}" if prefix else str(key), item, out)
-    else:
-        out[prefix] = value
-
-
-class Sweep(list[SweepPoint]):
-    """The points of a sweep (a list), with a table of them: ``to_dataframe()`` and, in
-    Jupyter, an HTML table."""
-
-    def rows(self) -> list[dict[str, Any]]:
-        """One flat dict per point: the parameters, the job, then the summary
-        (``mean.flow_rate``, ``darcy_friction_factor``, ...)."""
-        out = []
-        for point in self:
-            row: dict[str, Any] = dict(point.params)
-            info = point.job._info or {}
-            row.update(job=point.job.id, status=info.get("status"), error=point.error)
-            _flat("", point.result or {}, row)
-            out.append(row)
-        return out
-
-    def to_dataframe(self) -> pandas.DataFrame:
-        """The points as a pandas DataFrame, one row per point."""
-        import pandas
-
-        return pandas.DataFrame(self.rows())
-
-    def _repr_html_(self) -> str:
-        rows = self.rows()
-        columns = list(dict.fromkeys(key for row in rows for key in row))
-        head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
-        body = "".join(
-            "<tr>" + "".join(f"<td>{_cell(row.get(c))}</td>" for c in columns) + "</tr>"
-            for row in rows
-        )
-        return (
-            f"<div><b>sweep</b> of {len(self)} jobs"
-            f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table></div>"
-        )
-
-
-def _cell(value: Any) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return html.escape(str(value))
 
 
 def _duration(seconds: float | None) -> str:
@@ -214,14 +121,14 @@ class Client:
         ``set`` overrides keys by their path, like the CLI's ``--set``:
         ``submit("scenes/first.toml", set={"numerics.cells_per_diameter": 8})``."""
         if set:
-            body: dict[str, Any] = {"json": _with(_scene_dict(scene), set)}
+            body: dict[str, Any] = {"json": with_values(scene_dict(scene), set)}
         elif isinstance(scene, str | Path) and Path(scene).suffix.lower() != ".json":
             body = {
                 "content": Path(scene).read_bytes(),
                 "headers": {"Content-Type": "application/toml"},
             }
         else:
-            body = {"json": _scene_dict(scene)}
+            body = {"json": scene_dict(scene)}
         info = self.request("POST", "/jobs", idempotent=False, **body).json()
         return Job(self, info["id"], info)
 
@@ -257,12 +164,12 @@ class Client:
         """Submit every combination of ``grid`` ({"flow.bulk_velocity": [...], ...}) over the
         base scene; with ``wait``, gather the summaries (a failed point carries its error),
         following every job on one event stream."""
-        base = _scene_dict(base_scene)
+        base = scene_dict(base_scene)
         keys = list(grid)
         points = Sweep()
         for values in itertools.product(*(grid[k] for k in keys)):
             params = dict(zip(keys, values, strict=True))
-            points.append(SweepPoint(params, self.submit(_with(base, params))))
+            points.append(SweepPoint(params, self.submit(with_values(base, params))))
         if not wait:
             return points
         by_id = {point.job.id: point for point in points}
@@ -332,7 +239,7 @@ class Job:
                 f"{info.get('progress', 0)} %, step {info.get('step', 0):,} of "
                 f"{info.get('n_steps', 0):,}",
             ),
-            ("t*", _cell(info.get("t_star"))),
+            ("t*", html_cell(info.get("t_star"))),
             ("wall time", _duration(info.get("wall_s"))),
             ("ETA", _duration(info.get("eta_s")) if status == "running" else ""),
             ("message", html.escape(str(info.get("message", "")))),

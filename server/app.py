@@ -13,12 +13,14 @@ from fastapi import Depends, FastAPI
 from fastapi.concurrency import run_in_threadpool
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-from pipebed.server.attempts import AttemptService, load_key
 from pipebed.server.config import Settings
+from pipebed.server.db.jobstore import JobStore
 from pipebed.server.deps import require_token
-from pipebed.server.executors import DaskExecutor, Executor, LocalExecutor, Scheduler
-from pipebed.server.jobs import DataDirLock, JobStore
+from pipebed.server.files import DataDirLock
 from pipebed.server.routes import health, internal, jobs, processes, root, view
+from pipebed.server.runner.attempts import AttemptService, load_key
+from pipebed.server.runner.executors import DaskExecutor, Executor, LocalExecutor
+from pipebed.server.runner.scheduler import Scheduler
 from pipebed.server.views import Viewers
 
 log = logging.getLogger("pipebed.server")

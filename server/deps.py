@@ -9,7 +9,8 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from pipebed.server.config import Settings
-from pipebed.server.jobs import JobRecord, JobStore
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.db.records import JobRecord
 
 
 async def get_settings(request: Request) -> Settings:

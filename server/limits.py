@@ -23,7 +23,7 @@ from pipebed.engine.derived import (
 )
 from pipebed.engine.scene import Scene
 from pipebed.server.config import Settings
-from pipebed.server.jobs import DiskReserve
+from pipebed.server.files import DiskReserve
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """The public shapes of the job API. A job is created from a scene (``engine.Scene``, the create
-model) and shown as ``JobPublic``; ``server.jobs.JobRecord`` is the internal table row."""
+model) and shown as ``JobPublic``; ``server.db.records.JobRecord`` is the internal row."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 
 from pydantic import BaseModel, Field
 
-from pipebed.server.jobs import JobRecord, JobStatus
+from pipebed.server.db.records import JobRecord, JobStatus
 
 
 class Link(BaseModel):

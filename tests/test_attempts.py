@@ -16,10 +16,11 @@ from pydantic import ValidationError
 from pipebed.engine import Progress
 from pipebed.engine.run import STEPPING
 from pipebed.server.app import create_app
-from pipebed.server.attempts import Channel, attempt_secret
 from pipebed.server.config import Settings
-from pipebed.server.jobs import JobStatus, JobStore
-from pipebed.server.worker import Monitor, WorkerTask
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.db.records import JobStatus
+from pipebed.server.runner.attempts import Channel, attempt_secret
+from pipebed.server.runner.worker import Monitor, WorkerTask
 
 HOST = "http://127.0.0.1"
 PROGRESS = {"step": 3, "n_steps": 10, "t": 0.1, "t_star": 0.2, "wall_s": 1.0, "eta_s": 2.0,

@@ -25,7 +25,7 @@ from pipebed.client import (
     Unauthorized,
     sweep,
 )
-from pipebed.client.jobs import _with
+from pipebed.client.scenes import with_values
 from pipebed.engine.scene import set_values
 
 pytestmark = [
@@ -175,7 +175,7 @@ def test_scene_model_suggests_keys():
 def test_client_set_is_the_engine_setter(values: dict):
     """``Client.submit(set=...)`` and the sweep use the CLI's ``--set`` rule."""
     base = tiny_scene()
-    assert _with(base, values) == set_values(base, values)
+    assert with_values(base, values) == set_values(base, values)
     assert base == tiny_scene()  # not modified
 
 

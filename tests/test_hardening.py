@@ -21,7 +21,7 @@ from pipebed.engine import Scene
 from pipebed.engine.scene import MAX_SCENE_ERRORS
 from pipebed.server.app import create_app
 from pipebed.server.config import Settings
-from pipebed.server.jobs import DataDirLock
+from pipebed.server.files import DataDirLock
 
 HOST = "http://127.0.0.1"
 

@@ -12,9 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from pipebed.server.executors import Executor, Scheduler
-from pipebed.server.jobs import JobFiles, JobStatus, JobStore
-from pipebed.server.worker import WorkerTask
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.db.records import JobStatus
+from pipebed.server.files import JobFiles
+from pipebed.server.runner.executors import Executor
+from pipebed.server.runner.scheduler import Scheduler
+from pipebed.server.runner.worker import WorkerTask
 
 
 class FakeExecutor(Executor):
@@ -213,7 +216,7 @@ def test_a_restarted_server_takes_over_remote_attempts(store: JobStore, tmp_path
     """Remote attempts run on through a server restart: the new server adopts their jobs
     (before: re-queued, and the running attempt was thrown away), frees the slot once the job
     finishes, and a stop leaves them running."""
-    from pipebed.server.attempts import attempt_secret
+    from pipebed.server.runner.attempts import attempt_secret
 
     running, waiting = new_job(store, "running"), new_job(store, "waiting")
     store.claim_next()

@@ -19,8 +19,8 @@ from pipebed.engine import Progress, Scene, run
 from pipebed.engine.run import COMPILING, STEPPING
 from pipebed.engine.simulation import Simulation
 from pipebed.engine.warmup import WARMUP_SCENES
-from pipebed.server.jobs import JobStore
-from pipebed.server.worker import Monitor, WorkerTask
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.runner.worker import Monitor, WorkerTask
 
 REPO = Path(__file__).resolve().parents[1]
 

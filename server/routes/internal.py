@@ -1,8 +1,8 @@
 """``POST /internal/attempts/{job_id}/{attempt}/{operation}``: the attempt protocol over HTTP.
 
 Workers on other hosts (Dask) claim, beat and finish their attempt here instead of opening the
-job database (``server/attempts.py``). Each attempt authenticates with its own secret as a bearer
-token, not with the server's token: a worker holds the right to its own attempt only.
+job database (``server/runner/attempts.py``). Each attempt authenticates with its own secret as
+a bearer token, not with the server's token: a worker holds the right to its own attempt only.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Header, HTTPException, Request, status
 from fastapi.concurrency import run_in_threadpool
 
-from pipebed.server.attempts import OPERATIONS, AttemptService, attempt_secret
+from pipebed.server.runner.attempts import OPERATIONS, AttemptService, attempt_secret
 
 router = APIRouter(prefix="/internal/attempts", tags=["internal"], include_in_schema=False)
 

@@ -23,8 +23,10 @@ from pipebed.engine.derived import Derived
 from pipebed.engine.scene import parse_text
 from pipebed.server import limits
 from pipebed.server.config import Settings
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.db.records import FINISHED, JobRecord, JobStatus
 from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
-from pipebed.server.jobs import FINISHED, JobFiles, JobRecord, JobStatus, JobStore, disk_full
+from pipebed.server.files import JobFiles, disk_full
 from pipebed.server.models import JobList, JobPublic, Link
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])

@@ -20,8 +20,9 @@ from fastapi import APIRouter, FastAPI, HTTPException, Query, Request, Response,
 from fastapi.responses import RedirectResponse
 
 from pipebed.server.config import Settings
+from pipebed.server.db.records import JobRecord, JobStatus
 from pipebed.server.deps import StoreDep, get_job
-from pipebed.server.jobs import JobFiles, JobRecord, JobStatus
+from pipebed.server.files import JobFiles
 from pipebed.server.views import Viewers
 
 if TYPE_CHECKING:

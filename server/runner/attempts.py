@@ -9,8 +9,9 @@ that only the server process runs. Two channels carry them, with the same worker
 * ``HttpChannel``: ``POST /internal/attempts/{job}/{attempt}/{operation}`` on the server
   (``routes/internal.py``), for Dask workers on other hosts.
 
-Every operation is fenced by the attempt (``jobs.py``): an older attempt, or a second start of
-one attempt (Dask re-running a task whose worker vanished), is told that the job is not its own.
+Every operation is fenced by the attempt (``db/jobstore.py``): an older attempt, or a second
+start of one attempt (Dask re-running a task whose worker vanished), is told that the job is not
+its own.
 Over HTTP each attempt proves itself with a secret of its own: an HMAC of ``job:attempt`` under
 the server's key (``DATA_DIR/attempt.key``, kept across restarts so that a restarted server
 still knows the attempts that run).
@@ -31,7 +32,9 @@ from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any
 
-from pipebed.server.jobs import DiskReserve, JobStatus, JobStore, disk_full
+from pipebed.server.db.jobstore import JobStore
+from pipebed.server.db.records import JobStatus
+from pipebed.server.files import DiskReserve, disk_full
 
 log = logging.getLogger("pipebed.worker")
 

@@ -2,9 +2,9 @@
 
 The same function runs in a spawned local process and as a Dask task on any host. It needs the
 job's folder (under the results directory) and a channel of the attempt protocol
-(``server/attempts.py``): the database for a local worker, the server's internal HTTP routes for
-a Dask worker, which never opens the database. The engine is imported here, after the Numba
-thread count is set.
+(``server/runner/attempts.py``): the database for a local worker, the server's internal HTTP
+routes for a Dask worker, which never opens the database. The engine is imported here, after
+the Numba thread count is set.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipebed.server.attempts import Channel, DatabaseChannel, HttpChannel
-from pipebed.server.jobs import JobFiles, disk_full, exclusive
+from pipebed.server.files import JobFiles, disk_full, exclusive
+from pipebed.server.runner.attempts import Channel, DatabaseChannel, HttpChannel
 
 log = logging.getLogger("pipebed.worker")
 

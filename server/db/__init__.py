@@ -1,0 +1,1 @@
+"""The job database: job records and states (``records``), the SQLite store (``jobstore``)."""

@@ -1,0 +1,1 @@
+"""Where jobs run: executors, the scheduler thread, the worker and the attempt protocol."""
