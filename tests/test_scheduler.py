@@ -1,13 +1,16 @@
-"""The job store's state machine and the scheduler, in process, with a fake executor.
+"""The scheduler, in process, with fake executors (the job store alone: test_job_store.py).
 
 No worker process runs: the fake executor records launches, and each test says which attempts
-end, so claims, fencing, re-queues, stale heartbeats, failures on a full disk and retention are
-checked step by step."""
+end, so claims, capacity, re-queues, stale heartbeats, cancellation, failures on a full disk and
+retention are checked step by step. ``ThreadExecutor`` runs each attempt as a thread with a fake
+engine under the real worker monitor and database channel, for cancellation and shutdown."""
 
 from __future__ import annotations
 
 import sqlite3
+import threading
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -15,9 +18,9 @@ import pytest
 from pipebed.server.db.jobstore import JobStore
 from pipebed.server.db.records import JobStatus
 from pipebed.server.files import JobFiles
-from pipebed.server.runner.executors import Executor
+from pipebed.server.runner.executors import Executor, Unavailable
 from pipebed.server.runner.scheduler import Scheduler
-from pipebed.server.runner.worker import WorkerTask
+from pipebed.server.runner.worker import Monitor, WorkerTask
 
 
 class FakeExecutor(Executor):
@@ -255,3 +258,200 @@ def test_a_queued_remote_attempt_is_not_stale(store: JobStore, tmp_path: Path):
     sched.tick()
     job = store.get(job_id)
     assert job.attempt == 2 and job.restarts == 1
+
+
+def test_capacity_bounds_the_running_attempts(store: JobStore, tmp_path: Path):
+    """Never more attempts than slots; a finished job frees its slot for the oldest waiting job
+    and is not resumed."""
+    sched = scheduler(store, tmp_path, slots=2)
+    fake: FakeExecutor = sched.executor  # type: ignore[assignment]
+    ids = [new_job(store, f"j{i}") for i in range(5)]
+    for _ in range(3):
+        sched.tick()
+    assert [t.job_id for t in fake.launched] == ids[:2]
+    assert store.count(JobStatus.running) == 2 and store.count(JobStatus.accepted) == 3
+    assert store.succeed(ids[1], 1, {"steps": 10})
+    fake.end(ids[1])
+    sched.tick()
+    assert [t.job_id for t in fake.launched] == [*ids[:2], ids[2]]
+    finished = store.get(ids[1])
+    assert (finished.status, finished.attempt, finished.restarts) == (JobStatus.successful, 1, 0)
+    assert len(fake.active()) == 2
+
+
+def test_a_cancelled_job_is_not_resumed_and_its_files_wait_for_its_worker(
+    store: JobStore, tmp_path: Path
+):
+    sched = scheduler(store, tmp_path)
+    fake: FakeExecutor = sched.executor  # type: ignore[assignment]
+    job_id, waiting = new_job(store, "cancelled"), new_job(store, "waiting")
+    sched.tick()
+    files = JobFiles.at(tmp_path / "jobs", job_id)
+    files.store.mkdir(parents=True)
+    store.dismiss(job_id)
+    sched.tick()
+    assert files.root.exists()  # its worker still runs (it stops at its next heartbeat)
+    assert [t.job_id for t in fake.launched] == [job_id]  # and still holds the slot
+    fake.end(job_id)
+    sched.tick()
+    job = store.get(job_id)
+    assert (job.status, job.attempt, job.restarts) == (JobStatus.dismissed, 1, 0)
+    assert not files.root.exists() and store.to_purge() == []
+    assert [t.job_id for t in fake.launched] == [job_id, waiting]
+
+
+def test_a_restarted_server_requeues_local_attempts(store: JobStore, tmp_path: Path):
+    """Local workers die with their server: a new server re-queues the jobs left running, and
+    they resume under a new attempt (not counted as a crash)."""
+    left = new_job(store)
+    store.claim_next()
+    assert store.start_attempt(left, 1, 123) is not None
+    sched = scheduler(store, tmp_path)
+    sched.recover()
+    assert store.get(left).status == JobStatus.accepted
+    sched.tick()
+    fake: FakeExecutor = sched.executor  # type: ignore[assignment]
+    assert [(t.job_id, t.attempt) for t in fake.launched] == [(left, 2)]
+    assert store.get(left).restarts == 0
+    assert fake.launched[0].db_path == str(store.path) and fake.launched[0].server_url is None
+
+
+class UnavailableExecutor(FakeExecutor):
+    def __init__(self, slots: int, error: Exception) -> None:
+        super().__init__(slots)
+        self.error = error
+
+    def launch(self, task: WorkerTask) -> None:
+        raise self.error
+
+
+def test_an_unavailable_executor_leaves_the_job_waiting(store: JobStore, tmp_path: Path):
+    sched = Scheduler(store, UnavailableExecutor(2, Unavailable("cluster away")), tmp_path,
+                      threads=1, checkpoint_interval=None, max_restarts=2, poll_s=0.1,
+                      shutdown_s=1.0)
+    a, b = new_job(store, "a"), new_job(store, "b")
+    sched.tick()
+    for job_id in (a, b):
+        job = store.get(job_id)
+        assert (job.status, job.restarts) == (JobStatus.accepted, 0)
+    assert store.get(a).attempt == 1 and store.get(b).attempt == 0  # one try a tick
+    sched.executor.error = RuntimeError("no processes left")  # type: ignore[attr-defined]
+    sched.tick()
+    job = store.get(a)
+    assert job.status == JobStatus.failed and "could not start a worker" in job.message
+
+
+def test_a_cancelled_detached_attempt_frees_its_slot(store: JobStore, tmp_path: Path):
+    """An adopted attempt (no executor handle, only heartbeats) whose job is cancelled is
+    forgotten by the executor, and its slot goes to the next job."""
+    running_id, waiting = new_job(store, "running"), new_job(store, "waiting")
+    store.claim_next()
+    sched = remote_scheduler(store, tmp_path)
+    sched.recover()
+    fake: RemoteExecutor = sched.executor  # type: ignore[assignment]
+    sched.tick()
+    assert fake.launched == [] and set(fake.adopted) == {running_id}
+    store.dismiss(running_id)
+    sched.tick()
+    assert fake.adopted == {}
+    assert [t.job_id for t in fake.launched] == [waiting]
+
+
+@dataclass
+class FakeProgress:
+    step: int
+    n_steps: int = 100
+    t: float = 0.0
+    t_star: float = 0.0
+    wall_s: float = 0.0
+    eta_s: float | None = None
+    fraction: float = 0.0
+    phase: str = "stepping"
+
+
+class ThreadExecutor(FakeExecutor):
+    """Each attempt a thread running a fake engine under the real worker monitor, on the real
+    database channel: cancellation and shutdown reach it the way they reach a worker."""
+
+    def __init__(self, slots: int) -> None:
+        super().__init__(slots)
+        self.threads: dict[str, threading.Thread] = {}
+        self.outcomes: dict[str, str] = {}
+
+    def launch(self, task: WorkerTask) -> None:
+        task = replace(task, beat_s=0.05)
+        thread = threading.Thread(target=self._run, args=(task,))
+        self.running[task.job_id] = task
+        self.launched.append(task)
+        self.threads[task.job_id] = thread
+        thread.start()
+
+    def _run(self, task: WorkerTask) -> None:
+        channel = task.channel()
+        if channel.start(1.0) is None:
+            self.outcomes[task.job_id] = "refused"
+            return
+        stop = threading.Event()
+        monitor = Monitor(channel, task, stop)
+        monitor.start()
+        step = 0
+        while not stop.wait(0.01) and step < 10_000:
+            step += 1
+            monitor.report(FakeProgress(step))
+        monitor.close()
+        self.outcomes[task.job_id] = "stopped" if stop.is_set() else "ran out"
+
+    def reap(self) -> list[WorkerTask]:
+        for job_id, thread in list(self.threads.items()):
+            if not thread.is_alive():
+                del self.threads[job_id]
+                self.ended.append(self.running.pop(job_id))
+        return super().reap()
+
+    def close(self, timeout: float) -> None:
+        for thread in self.threads.values():
+            thread.join(timeout)
+        super().close(timeout)
+
+
+def wait_for(condition, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def test_cancellation_reaches_the_worker(store: JobStore, tmp_path: Path):
+    """Dismissing a running job: the worker's next heartbeat says so, it stops, the executor
+    reports it ended and the scheduler purges the job's files instead of resuming it."""
+    sched = Scheduler(store, ThreadExecutor(1), tmp_path, threads=1, checkpoint_interval=None,
+                      max_restarts=2, poll_s=0.1, shutdown_s=2.0)
+    fake: ThreadExecutor = sched.executor  # type: ignore[assignment]
+    job_id = new_job(store)
+    sched.tick()
+    JobFiles.at(tmp_path / "jobs", job_id).root.mkdir(parents=True)
+    wait_for(lambda: store.get(job_id).step > 0)  # progress arrives through the heartbeats
+    assert store.get(job_id).worker_pid is not None
+    store.dismiss(job_id)
+    wait_for(lambda: job_id in fake.outcomes)
+    assert fake.outcomes[job_id] == "stopped"
+    sched.tick()
+    assert store.get(job_id).status == JobStatus.dismissed
+    assert not JobFiles.at(tmp_path / "jobs", job_id).root.exists()
+    assert fake.active() == []
+
+
+def test_a_stopping_server_hands_its_running_jobs_back(store: JobStore, tmp_path: Path):
+    """``stop`` re-queues the running jobs (no crash counted); their workers see that the job
+    is no longer theirs and leave, and the next server resumes them."""
+    sched = Scheduler(store, ThreadExecutor(2), tmp_path, threads=1, checkpoint_interval=None,
+                      max_restarts=2, poll_s=0.05, shutdown_s=5.0)
+    fake: ThreadExecutor = sched.executor  # type: ignore[assignment]
+    ids = [new_job(store, f"j{i}") for i in range(2)]
+    sched.start()
+    wait_for(lambda: all(store.get(j).step > 0 for j in ids))
+    sched.stop()
+    assert fake.outcomes == {j: "stopped" for j in ids}
+    for job_id in ids:
+        job = store.get(job_id)
+        assert (job.status, job.attempt, job.restarts) == (JobStatus.accepted, 1, 0)
