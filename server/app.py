@@ -21,6 +21,7 @@ from pipebed.server.routes import health, internal, jobs, processes, root, view
 from pipebed.server.runner.attempts import AttemptService, load_key
 from pipebed.server.runner.executors import DaskExecutor, Executor, LocalExecutor
 from pipebed.server.runner.scheduler import Scheduler
+from pipebed.server.submission import scene_schemas
 from pipebed.server.views import Viewers
 
 log = logging.getLogger("pipebed.server")
@@ -109,7 +110,7 @@ def _with_scene_schema(app: FastAPI) -> None:
         if app.openapi_schema is None:
             schema = generate()
             schema.setdefault("components", {}).setdefault("schemas", {}).update(
-                jobs.scene_schemas()
+                scene_schemas()
             )
         return app.openapi_schema
 

@@ -1,4 +1,5 @@
-"""Dependencies shared by the routers: settings, job database, token, the job in the path."""
+"""Dependencies shared by the routers: settings, job database, token, the job in the path, and
+the job as the API shows it."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pipebed.server.config import Settings
 from pipebed.server.db.jobstore import JobStore
 from pipebed.server.db.records import JobRecord
+from pipebed.server.models import JobPublic
 
 
 async def get_settings(request: Request) -> Settings:
@@ -22,6 +24,7 @@ async def get_store(request: Request) -> JobStore:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[JobStore, Depends(get_store)]
 
 
 def base_url(request: Request) -> str:
@@ -29,7 +32,11 @@ def base_url(request: Request) -> str:
     else the request's own (its Host header has passed the allowed_hosts check)."""
     configured = request.app.state.settings.public_url
     return (configured or str(request.base_url)).rstrip("/") + "/"
-StoreDep = Annotated[JobStore, Depends(get_store)]
+
+
+def public_job(request: Request, job: JobRecord) -> JobPublic:
+    """A job as the API shows it, its links under ``base_url``."""
+    return JobPublic.from_record(job, base_url(request), viewer=request.app.state.viewers.available)
 
 _bearer = HTTPBearer(auto_error=False, description="the server's --token")
 

@@ -1,45 +1,34 @@
-"""The job routes of the contract (``shared/interface.md`` section 4)."""
+"""The job routes of the contract (``shared/interface.md`` section 4); what a submission goes
+through before it is queued is ``server/submission.py``."""
 
 from __future__ import annotations
 
 import asyncio
 import html
 import json
-import math
-import sqlite3
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
-from pydantic import ValidationError
 
-from pipebed.engine import Scene
-from pipebed.engine.derived import Derived
-from pipebed.engine.scene import parse_text
-from pipebed.server import limits
-from pipebed.server.config import Settings
 from pipebed.server.db.jobstore import JobStore
-from pipebed.server.db.records import FINISHED, JobRecord, JobStatus
-from pipebed.server.deps import JobDep, SettingsDep, StoreDep, base_url, require_token
-from pipebed.server.files import JobFiles, disk_full
+from pipebed.server.db.records import FINISHED, JobStatus
+from pipebed.server.deps import (
+    JobDep,
+    SettingsDep,
+    StoreDep,
+    base_url,
+    public_job,
+    require_token,
+)
+from pipebed.server.files import JobFiles
 from pipebed.server.models import JobList, JobPublic, Link
+from pipebed.server.submission import Submitted, admit, parse_body, validated_scene
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
-
-TOML_TYPES = ("application/toml", "text/toml")
-
-
-def scene_schemas() -> dict[str, Any]:
-    """The scene's JSON schema as OpenAPI components (``Scene`` and its parts)."""
-    schema = Scene.model_json_schema(ref_template="#/components/schemas/{model}")
-    parts = schema.pop("$defs", {})
-    return {**parts, "Scene": schema}
-
 
 SCENE_BODY = {
     "requestBody": {
@@ -53,91 +42,8 @@ SCENE_BODY = {
 }
 
 
-@dataclass(frozen=True)
-class Submitted:
-    data: dict[str, Any]
-    scene: Scene
-    derived: Derived
-
-    @property
-    def n_cells(self) -> int:
-        return self.derived.n_cells
-
-    @property
-    def n_steps(self) -> int:
-        return int(math.ceil(self.derived.n_steps))
-
-
-def _error(
-    loc: tuple[Any, ...], msg: str, kind: str, within: tuple[Any, ...] = ()
-) -> dict[str, Any]:
-    """One 422 entry: ``loc`` in the request body (the scene sits at ``within``), ``path`` the
-    scene's own key path."""
-    return {
-        "type": kind,
-        "loc": ["body", *within, *loc],
-        "path": ".".join(str(part) for part in loc),
-        "msg": msg,
-    }
-
-
-def _rejected(
-    loc: tuple[Any, ...], msg: str, kind: str = "scene", within: tuple[Any, ...] = ()
-) -> RequestValidationError:
-    return RequestValidationError([_error(loc, msg, kind, within)])
-
-
-DOMAIN_TAGS = ("pipe", "box", "periodic")
-
-
-def _validation_errors(
-    exc: ValidationError, within: tuple[Any, ...] = ()
-) -> list[dict[str, Any]]:
-    """pydantic's errors with scene key paths (the domain's union tag left out)."""
-    return [
-        _error(
-            tuple(p for p in err["loc"] if p not in DOMAIN_TAGS), err["msg"], err["type"], within
-        )
-        for err in exc.errors(include_url=False)
-    ]
-
-
-def _parse(raw: bytes, content_type: str) -> Any:
-    """The body as scene data. The media type must be given: a body without one (which any web
-    page may send across sites without a preflight) is refused, not read as JSON."""
-    media = content_type.split(";")[0].strip().lower()
-    if media in TOML_TYPES:
-        fmt = "toml"
-    elif media == "application/json" or media.endswith("+json"):
-        fmt = "json"
-    else:
-        raise HTTPException(
-            status.HTTP_415_UNSUPPORTED_MEDIA_TYPE,
-            f"send the scene as application/json or application/toml, not {media or 'untyped'!r}",
-        )
-    try:
-        return parse_text(raw.decode("utf-8"), fmt)
-    except (UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError, JSONDecodeError
-        raise _rejected((), f"unreadable scene: {exc}", "parse") from exc
-
-
 def _validated(raw: bytes, content_type: str) -> Submitted:
-    return validated_scene(_parse(raw, content_type))
-
-
-def validated_scene(data: Any, within: tuple[Any, ...] = ()) -> Submitted:
-    """Scene data as a validated scene with its derived numbers, or 422 naming the key paths
-    (the scene sits at ``within`` in the request body)."""
-    if not isinstance(data, dict):
-        raise _rejected((), "a scene is a JSON object or a TOML document", within=within)
-    try:
-        scene = Scene.model_validate(data)
-        derived = scene.derived()
-    except ValidationError as exc:
-        raise RequestValidationError(_validation_errors(exc, within)) from exc
-    except (ValueError, ArithmeticError, RecursionError) as exc:
-        raise _rejected((), f"the scene's numbers do not work out: {exc}", within=within) from exc
-    return Submitted(data, scene, derived)
+    return validated_scene(parse_body(raw, content_type))
 
 
 async def submitted_scene(request: Request) -> Submitted:
@@ -148,10 +54,6 @@ async def submitted_scene(request: Request) -> Submitted:
 
 
 SubmittedDep = Annotated[Submitted, Depends(submitted_scene)]
-
-
-def _public(request: Request, job: JobRecord) -> JobPublic:
-    return JobPublic.from_record(job, base_url(request), viewer=request.app.state.viewers.available)
 
 
 @router.post(
@@ -174,37 +76,9 @@ def create_job(
     """Queue a scene. Answers 201 with the job and its ``Location``."""
     job = admit(submitted, settings, store)
     response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
-    return _public(request, job)
+    return public_job(request, job)
 
 
-def admit(submitted: Submitted, settings: Settings, store: JobStore) -> JobRecord:
-    """Queue a validated scene within the server's limits (422, 429, 507 otherwise)."""
-    for excess in limits.exceeded(submitted.scene, submitted.derived, settings):
-        raise _rejected(excess.loc, excess.message, "limit")
-    shortfall = limits.disk_shortfall(submitted.derived, settings)
-    if shortfall:
-        raise HTTPException(status.HTTP_507_INSUFFICIENT_STORAGE, shortfall)
-    try:
-        job = store.create(
-            submitted.scene.name,
-            json.dumps(submitted.data),
-            submitted.n_cells,
-            submitted.n_steps,
-            max_queued=settings.max_queued,
-        )
-    except sqlite3.OperationalError as exc:
-        if not disk_full(exc):
-            raise
-        raise HTTPException(
-            status.HTTP_507_INSUFFICIENT_STORAGE, f"the data directory is full: {exc}"
-        ) from exc
-    if job is None:
-        raise HTTPException(
-            status.HTTP_429_TOO_MANY_REQUESTS,
-            f"{settings.max_queued} jobs are already waiting; try again later",
-            headers={"Retry-After": "60"},
-        )
-    return job
 
 
 @router.get("")
@@ -216,7 +90,7 @@ def list_jobs(
     offset: Annotated[int, Query(ge=0, le=1_000_000_000)] = 0,
 ) -> JobList:
     """The jobs, newest first; ``?status=running&status=accepted`` filters."""
-    jobs = [_public(request, job) for job in store.list(job_status, limit, offset)]
+    jobs = [public_job(request, job) for job in store.list(job_status, limit, offset)]
     href = f"{base_url(request)}jobs"
     return JobList(jobs=jobs, count=len(jobs),
                    links=[Link(href=href, rel="self", type="application/json", title="the jobs")])
@@ -235,7 +109,7 @@ async def _follow(
             if last.get(job.id) != job.updated:
                 last[job.id] = job.updated
                 yield ServerSentEvent(
-                    data=_public(request, job).model_dump(mode="json"),
+                    data=public_job(request, job).model_dump(mode="json"),
                     event=str(job.status),
                     id=f"{job.id}:{job.updated:.6f}",
                 )
@@ -274,7 +148,7 @@ async def jobs_events(
 @router.get("/{job_id}", responses={404: {"description": "no such job"}})
 async def read_job(job: JobDep, request: Request) -> JobPublic:
     """Status, progress (0-100), step, simulated time, t*, wall time, ETA and links."""
-    return _public(request, job)
+    return public_job(request, job)
 
 
 @router.delete("/{job_id}", responses={404: {"description": "no such job"}})
@@ -284,7 +158,7 @@ def dismiss_job(job: JobDep, request: Request, store: StoreDep) -> JobPublic:
     dismissed = store.dismiss(job.id)
     assert dismissed is not None
     request.app.state.viewers.close_job(job.id)
-    return _public(request, dismissed)
+    return public_job(request, dismissed)
 
 
 @router.get("/{job_id}/results", responses={404: {"description": "not (yet) successful"}})

@@ -16,9 +16,9 @@ from fastapi.concurrency import run_in_threadpool
 
 from pipebed.engine import Scene
 from pipebed.engine.scene import parse_text
-from pipebed.server.deps import SettingsDep, StoreDep, base_url, require_token
+from pipebed.server.deps import SettingsDep, StoreDep, base_url, public_job, require_token
 from pipebed.server.models import PROCESS_ID, JobPublic
-from pipebed.server.routes.jobs import Submitted, _public, _rejected, admit, validated_scene
+from pipebed.server.submission import Submitted, admit, rejected, validated_scene
 
 CONFORMANCE = [
     "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/core",
@@ -109,7 +109,7 @@ def _scene_input(body: Any) -> Any:
     """The scene of an execute request: an object, TOML text, or a qualified value of either."""
     inputs = body.get("inputs") if isinstance(body, dict) else None
     if not isinstance(inputs, dict) or "scene" not in inputs:
-        raise _rejected(("inputs", "scene"), 'an execute request is {"inputs": {"scene": ...}}',
+        raise rejected(("inputs", "scene"), 'an execute request is {"inputs": {"scene": ...}}',
                         "parse")
     scene = inputs["scene"]
     if isinstance(scene, dict) and "value" in scene:
@@ -126,7 +126,7 @@ def _toml(text: str) -> Any:
     try:
         return parse_text(text, "toml")
     except ValueError as exc:
-        raise _rejected((), f"unreadable scene: {exc}", "parse", ("inputs", "scene")) from exc
+        raise rejected((), f"unreadable scene: {exc}", "parse", ("inputs", "scene")) from exc
 
 
 def _execute_request(raw: bytes, content_type: str) -> Submitted:
@@ -139,7 +139,7 @@ def _execute_request(raw: bytes, content_type: str) -> Submitted:
     try:
         body = parse_text(raw.decode("utf-8"), "json")
     except (UnicodeDecodeError, ValueError) as exc:
-        raise _rejected((), f"unreadable execute request: {exc}", "parse") from exc
+        raise rejected((), f"unreadable execute request: {exc}", "parse") from exc
     return validated_scene(_scene_input(body), ("inputs", "scene"))
 
 
@@ -191,4 +191,4 @@ def execute(
     job = admit(submitted, settings, store)
     response.headers["Location"] = f"{base_url(request)}jobs/{job.id}"
     response.headers["Preference-Applied"] = "respond-async"
-    return _public(request, job)
+    return public_job(request, job)
