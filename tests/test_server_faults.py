@@ -3,6 +3,7 @@ second server on the same data directory. Same subprocess servers as ``test_serv
 
 from __future__ import annotations
 
+import errno
 import shutil
 import subprocess
 import time
@@ -34,14 +35,19 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
 
 
 def fill(disk: Path, leave: int) -> Path:
-    """Fill the disk to ``leave`` bytes free with one file."""
+    """Fill the disk to ``leave`` bytes free with one file. A running job writes to the same
+    disk meanwhile, so the disk may be full before the file has its planned size (before: that
+    ENOSPC failed the test in the helper)."""
     filler = disk / f"filler-{uuid.uuid4().hex}"
     free = shutil.disk_usage(disk).free - leave
-    with filler.open("wb") as f:
+    with filler.open("wb", buffering=0) as f:
         while free > 0:
-            chunk = min(free, 1 << 20)
-            f.write(b"\1" * chunk)
-            free -= chunk
+            try:
+                free -= f.write(b"\1" * min(free, 1 << 20))
+            except OSError as exc:
+                if exc.errno != errno.ENOSPC:
+                    raise
+                break
     return filler
 
 
