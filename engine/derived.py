@@ -134,7 +134,7 @@ def _contact_time_step(scene: Scene, g: float) -> float:
     return math.pi * CONTACT_OVERLAP * worst / scene.collisions.stretch_steps
 
 
-def _grid(scene: Scene) -> tuple[float, tuple[int, int, int], tuple[float, float, float]]:
+def grid_of(scene: Scene) -> tuple[float, tuple[int, int, int], tuple[float, float, float]]:
     """dx, the grid and its lengths. dx is set by the cross-section (y): the pipe box or the box
     side fits a whole number of cells; the other directions take the nearest whole number of
     cells of that dx."""
@@ -237,7 +237,7 @@ def derive(scene: Scene) -> Derived:
     num = scene.numerics
     preset = num.preset
     d_max = max((s.diameter for s in scene.species), default=None)
-    dx, grid, lengths = _grid(scene)
+    dx, grid, lengths = grid_of(scene)
     g = float(np.linalg.norm(scene.gravity))
     nu = scene.fluid.kinematic_viscosity
     u_b = scene.flow.bulk_velocity if scene.flow else 0.0

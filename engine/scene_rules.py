@@ -14,6 +14,9 @@ import numpy as np
 from pydantic import ValidationError
 from pydantic_core import PydanticCustomError
 
+from .contacts.laws import neighbour_distance
+from .rigid import ContactParams
+
 if TYPE_CHECKING:
     from .scene import Scene, Vector
 
@@ -82,14 +85,21 @@ def check_species(scene: Scene, errors: SceneErrors) -> None:
                                f"{s.volume_fraction} (= {implied:.1f} particles); give one"))
     n_total = sum(scene.random_counts()) + len(scene.particles)
     if scene.species and n_total > 1 and scene.collisions.enabled:
+        from .derived import grid_of  # derived imports scene, which runs these rules
+
         d_max = max(s.diameter for s in scene.species)
+        params = ContactParams(fluid_dt=1.0, grid_spacing=grid_of(scene)[0],
+                               lubrication=scene.collisions.lubrication)
+        shortest = 2.0 * neighbour_distance(params, 0.5 * d_max)
         for a, ax in enumerate("xyz"):
-            if scene.periodic[a] and scene.size[a] < 2.25 * d_max:
+            if scene.periodic[a] and scene.size[a] < shortest:
                 errors.append((("domain", "size") if scene.domain.kind != "pipe"
                                else ("domain", "length"),
                                f"the periodic length along {ax} ({scene.size[a]:.3e} m) must "
-                               f"be at least 2.25 largest diameters ({2.25 * d_max:.3e} m) "
-                               "for the contact search to see each pair once"))
+                               f"be at least twice the contact search distance "
+                               f"({shortest:.3e} m = {shortest / d_max:.2f} largest diameters: "
+                               "the spheres, their lubrication range and the list skin) for "
+                               "the search to see each pair once"))
     total = sum(n * sphere_volume(s.diameter)
                 for n, s in zip(scene.random_counts(), scene.species, strict=True)
                 ) / scene.domain.fluid_volume

@@ -177,7 +177,8 @@ def test_other_cross_field_rules():
     short = with_change(with_change(BOX, "domain.size", [2e-3, 1e-2, 1e-2]), "particles",
                         [{"species": "a", "position": [1e-3, 3e-3, 5e-3]},
                          {"species": "a", "position": [1e-3, 6e-3, 5e-3]}])
-    assert any(e.startswith("domain.size:") and "2.25" in e for e in errors_of(short))
+    assert any(e.startswith("domain.size:") and "contact search distance" in e
+               for e in errors_of(short))
     one_wall = with_change(BOX, "domain.walls", ["z-"])
     assert any(e.startswith("domain.walls:") for e in errors_of(one_wall))
     count = with_change(PIPE, "species.0.count", 10)
@@ -213,3 +214,39 @@ def test_check_command(scenes_dir, tmp_path):
                           str(scenes_dir / "case1.toml"), "--set", "numerics.dt=1e-2"],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "numerics.dt:" in bad.stderr
+
+
+@pytest.mark.parametrize("lubrication", [True, False])
+@pytest.mark.parametrize("cells", [4, 8, 16])
+def test_shortest_periodic_length_is_what_the_contact_search_needs(cells: int,
+                                                                   lubrication: bool) -> None:
+    """The scene refuses a periodic length below twice the contact search distance (with the
+    lubrication reach of (17'), 3 h_dx) and accepts one just above, which the contact solver then
+    takes: the rule said 2.25 diameters while the search needed 2.64 at 4 cells per diameter, so
+    a scene passed its check and failed in its first step with an engine error."""
+    from pipebed.engine.simulation import Simulation
+
+    d = 5e-4
+
+    def periodic(length: float) -> dict:
+        return {"name": "short", "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
+                "domain": {"kind": "periodic", "size": [length, 3 * d, 3 * d]},
+                "species": [{"name": "a", "diameter": d, "density": 2500.0}],
+                "particles": [{"species": "a", "position": [0.25 * length, 1.5 * d, 1.5 * d]},
+                              {"species": "a", "position": [0.75 * length, 1.5 * d, 1.2 * d]}],
+                "collisions": {"lubrication": lubrication},
+                "numerics": {"dx": d / cells, "dt": 1e-5, "particle_substeps": 2},
+                "run": {"steps": 1}}
+
+    def refused_length(length: float) -> bool:
+        try:
+            Scene.model_validate(periodic(length))
+        except ValidationError as exc:
+            return any(e.startswith("domain.size:") for e in format_errors(exc))
+        return False
+
+    lengths = [n * d / cells for n in range(2 * cells, 4 * cells)]
+    refused = [x for x in lengths if refused_length(x)]
+    accepted = [x for x in lengths if x not in refused]
+    assert refused and accepted and max(refused) < min(accepted)
+    Simulation(Scene.model_validate(periodic(min(accepted)))).step()

@@ -163,6 +163,18 @@ def lubrication_reach(params: ContactParams, r_max: float) -> float:
     return REACH * (gap if gap > 0.0 else params.eps_pp_dx * r_max)
 
 
+SKIN_FRACTION = 0.1
+"""The Verlet skin of the neighbour lists over the largest diameter."""
+
+
+def neighbour_distance(params: ContactParams, r_max: float,
+                       skin_fraction: float = SKIN_FRACTION) -> float:
+    """The centre distance (m) within which two spheres of radius at most ``r_max`` enter each
+    other's neighbour list: 2 R_max + ``lubrication_reach`` + the skin (2 R_max
+    ``skin_fraction``); a periodic length must be at least twice this."""
+    return 2.0 * r_max * (1.0 + skin_fraction) + lubrication_reach(params, r_max)
+
+
 def law_parameters(params: ContactParams, r_max: float) -> ContactLaw:
     """The kernels' record of ``params`` for particles of radius at most ``r_max``."""
     tc = params.contact_time

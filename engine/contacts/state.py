@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipebed.engine.contacts.laws import lubrication_reach
+from pipebed.engine.contacts.laws import SKIN_FRACTION, neighbour_distance
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 
@@ -25,7 +25,7 @@ class ContactState:
 
     _SAVED = ("force", "torque", "nb_index", "nb_count", "nb_disp", "wall_disp", "ref_position")
 
-    def __init__(self, skin_fraction: float = 0.1, capacity: int = 16) -> None:
+    def __init__(self, skin_fraction: float = SKIN_FRACTION, capacity: int = 16) -> None:
         self.skin_fraction = float(skin_fraction)
         self.skin = 0.0
         self.valid = False
@@ -89,7 +89,7 @@ class ContactState:
         if skin != self.skin:
             self.skin = skin
             self.valid = False
-        reach = 2.0 * r_max + lubrication_reach(params, r_max) + skin
+        reach = neighbour_distance(params, r_max, self.skin_fraction)
         ncell = np.maximum(1, np.floor(geometry.lengths / max(reach, 1e-300))).astype(np.int64)
         for a in range(3):
             if geometry.periodic[a] and n > 1 and geometry.lengths[a] < 2.0 * reach:
