@@ -77,7 +77,7 @@ def measure(cells: int, repeat: int) -> dict[str, float | str]:
     parallel = use_parallel(n)
     force_kernel = compute_forces if parallel else compute_forces_serial
     search_kernel = build_neighbours if parallel else build_neighbours_serial
-    walls, pipe = geometry.wall_array(), np.zeros(3)
+    walls = geometry.kernel_walls()
     xp, up, wp, um, wm, fnew, tnew = state.scratch
     h = ZETA[1] * params.fluid_dt / n_sub
 
@@ -85,7 +85,7 @@ def measure(cells: int, repeat: int) -> dict[str, float | str]:
         force_kernel(p.position, p.velocity, p.angular_velocity, p.velocity,
                      p.angular_velocity, p.radius, state.minv, state.nb_index,
                      state.nb_count, state.nb_disp, state.wall_disp, geometry.lengths,
-                     geometry.periodic, walls, pipe, law, h, fnew, tnew)  # fmt: skip
+                     geometry.periodic, walls, law, h, fnew, tnew)  # fmt: skip
 
     def search() -> None:
         search_kernel(p.position, p.radius, geometry.lengths, geometry.periodic, state.ncell,

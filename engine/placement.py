@@ -1,7 +1,7 @@
 """Initial particle configurations: random packing without overlap, and beds settled under gravity.
 
 ``random_positions`` is random sequential addition (larger spheres first) with a cell grid for
-the overlap checks (the cells of ``engine.contacts.neighbours``); ``settle`` lets the spheres
+the overlap checks (the search of ``engine.contacts.neighbours``); ``settle`` lets the spheres
 fall into a bed with the contact model of ``engine.contacts`` and a cheap drag law in place of
 the fluid solver.
 """
@@ -15,8 +15,8 @@ import numpy as np
 from numba import njit
 
 from pipebed.engine.contacts import ContactState, advance, max_overlaps
-from pipebed.engine.contacts.neighbours import cell_coord, min_image, neighbour_cell
-from pipebed.engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.contacts.neighbours import around, cell_coords, cell_index, distance2
+from pipebed.engine.rigid import ContactParams, Geometry, Particles, Walls
 
 
 @njit(cache=True)
@@ -32,34 +32,18 @@ def _fits(
     cell_count: np.ndarray,
     cell_items: np.ndarray,
 ) -> bool:
-    """Whether a sphere of radius r at c keeps |c - x_j| >= r + R_j + clearance from every placed
-    sphere j in the 27 cells around its own (``neighbours.neighbour_cell``, minimum image)."""
-    nx, ny, nz = ncell[0], ncell[1], ncell[2]
-    ci = cell_coord(c[0], lengths[0], nx)
-    cj = cell_coord(c[1], lengths[1], ny)
-    ck = cell_coord(c[2], lengths[2], nz)
-    for oi in range(-1, 2):
-        ii = neighbour_cell(ci, oi, nx, periodic[0])
-        if ii < 0:
+    """Whether a sphere of radius r at c[0] keeps |c - x_j| >= r + R_j + clearance from every
+    placed sphere j in the 27 cells around its own (``neighbours.around``, minimum image)."""
+    ci, cj, ck = cell_coords(cell_index(c, 0, lengths, ncell), ncell)
+    for t in range(27):
+        cc = around(ci, cj, ck, t, ncell, periodic)
+        if cc < 0:
             continue
-        for oj in range(-1, 2):
-            jj = neighbour_cell(cj, oj, ny, periodic[1])
-            if jj < 0:
-                continue
-            for ok in range(-1, 2):
-                kk = neighbour_cell(ck, ok, nz, periodic[2])
-                if kk < 0:
-                    continue
-                cc = (ii * ny + jj) * nz + kk
-                for p in range(cell_count[cc]):
-                    j = cell_items[cc, p]
-                    d2 = 0.0
-                    for a in range(3):
-                        d = min_image(c[a] - position[j, a], lengths[a], periodic[a])
-                        d2 += d * d
-                    lim = r + radius[j] + clearance
-                    if d2 < lim * lim:
-                        return False
+        for p in range(cell_count[cc]):
+            j = cell_items[cc, p]
+            lim = r + radius[j] + clearance
+            if distance2(position, j, c, 0, lengths, periodic) < lim * lim:
+                return False
     return True
 
 
@@ -68,8 +52,7 @@ def _sequential_addition(
     radius: np.ndarray,
     lengths: np.ndarray,
     periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     clearance: float,
     seed: int,
     max_attempts: int,
@@ -84,45 +67,44 @@ def _sequential_addition(
     (``_fits``: cell grid of cells at least 2 R_max + clearance wide).
     Returns the number placed (stops at the first sphere not placed in max_attempts draws)."""
     np.random.seed(seed)  # noqa: NPY002 (Numba has only the legacy generator in nopython code)
-    nx, ny, nz = ncell[0], ncell[1], ncell[2]
     cap = cell_items.shape[1]
+    pipe_r = walls.pipe_radius
     lo = np.zeros(3)
     hi = np.zeros(3)
-    c = np.zeros(3)
+    c = np.zeros((1, 3))
     for i in range(radius.shape[0]):
         r = radius[i]
         for a in range(3):
             lo[a], hi[a] = 0.0, lengths[a]
             if not periodic[a]:
                 lo[a], hi[a] = r + clearance, lengths[a] - r - clearance
-        for k in range(walls.shape[0]):
-            a = int(walls[k, 0])
-            if walls[k, 2] > 0.0:
-                lo[a] = max(lo[a], walls[k, 1] + r + clearance)
+        for k in range(walls.axis.size):
+            a = walls.axis[k]
+            if walls.sign[k] > 0.0:
+                lo[a] = max(lo[a], walls.position[k] + r + clearance)
             else:
-                hi[a] = min(hi[a], walls[k, 1] - r - clearance)
-        r_fit = pipe[0] - r - clearance
-        if (pipe[0] > 0.0 and r_fit < 0.0) or np.any(hi < lo):
+                hi[a] = min(hi[a], walls.position[k] - r - clearance)
+        r_fit = pipe_r - r - clearance
+        if (pipe_r > 0.0 and r_fit < 0.0) or np.any(hi < lo):
             return i
         placed = False
         for _ in range(max_attempts):
             for a in range(3):
-                c[a] = lo[a] + (hi[a] - lo[a]) * np.random.random()  # noqa: NPY002
-            if pipe[0] > 0.0:
+                c[0, a] = lo[a] + (hi[a] - lo[a]) * np.random.random()  # noqa: NPY002
+            if pipe_r > 0.0:
                 rr = r_fit * math.sqrt(np.random.random())  # noqa: NPY002
                 th = 2.0 * math.pi * np.random.random()  # noqa: NPY002
-                c[1] = pipe[1] + rr * math.cos(th)
-                c[2] = pipe[2] + rr * math.sin(th)
+                c[0, 1] = walls.pipe_centre_y + rr * math.cos(th)
+                c[0, 2] = walls.pipe_centre_z + rr * math.sin(th)
             if not _fits(c, r, radius, position, lengths, periodic, clearance, ncell, cell_count,
                          cell_items):  # fmt: skip
                 continue
-            cc = (cell_coord(c[0], lengths[0], nx) * ny + cell_coord(c[1], lengths[1], ny)) * nz
-            cc += cell_coord(c[2], lengths[2], nz)
+            cc = cell_index(c, 0, lengths, ncell)
             if cell_count[cc] >= cap:
                 continue
             cell_items[cc, cell_count[cc]] = i
             cell_count[cc] += 1
-            position[i, 0], position[i, 1], position[i, 2] = c[0], c[1], c[2]
+            position[i, 0], position[i, 1], position[i, 2] = c[0, 0], c[0, 1], c[0, 2]
             placed = True
             break
         if not placed:
@@ -164,9 +146,8 @@ def random_positions(
     cell_count = np.zeros(int(np.prod(ncell)), dtype=np.int64)
     cell_items = np.zeros((cell_count.size, cap), dtype=np.int64)
     placed_pos = np.zeros((n, 3))
-    pipe = np.array([geometry.pipe_radius, geometry.pipe_centre_y, geometry.pipe_centre_z])
     placed = _sequential_addition(
-        radius, geometry.lengths, geometry.periodic, geometry.wall_array(), pipe, clearance,
+        radius, geometry.lengths, geometry.periodic, geometry.kernel_walls(), clearance,
         int(seed), int(max_attempts), ncell, cell_count, cell_items, placed_pos,
     )  # fmt: skip
     if placed < n:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -118,6 +119,20 @@ class Particles:
         return float(e_t + e_r)
 
 
+class Walls(NamedTuple):
+    """The walls of a ``Geometry`` as the kernels read them (``Geometry.kernel_walls``): plane
+    wall k is x_axis[k] = position[k] with the particles on the side sign[k]; then the pipe along
+    x of radius ``pipe_radius`` (0: none) through (``pipe_centre_y``, ``pipe_centre_z``). Wall
+    object k < axis.size is a plane, object axis.size the pipe."""
+
+    axis: np.ndarray
+    position: np.ndarray
+    sign: np.ndarray
+    pipe_radius: float
+    pipe_centre_y: float
+    pipe_centre_z: float
+
+
 @dataclass(eq=False)
 class Geometry:
     """What bounds the particles, in numbers the kernels can take.
@@ -181,9 +196,16 @@ class Geometry:
         """Triply periodic box."""
         return cls(lengths=np.asarray(size, float), periodic=np.ones(3, dtype=bool))
 
-    def wall_array(self) -> np.ndarray:
-        """Plane walls as a (n_walls, 3) float64 array of [axis, position, sign] for the kernels."""
-        return np.array(self.walls, dtype=np.float64).reshape(len(self.walls), 3)
+    def kernel_walls(self) -> Walls:
+        """The plane walls and the pipe as the kernels' record (``Walls``)."""
+        return Walls(
+            axis=np.array([a for a, _, _ in self.walls], dtype=np.int64),
+            position=np.array([p for _, p, _ in self.walls], dtype=np.float64),
+            sign=np.array([s for _, _, s in self.walls], dtype=np.float64),
+            pipe_radius=float(self.pipe_radius),
+            pipe_centre_y=float(self.pipe_centre_y),
+            pipe_centre_z=float(self.pipe_centre_z),
+        )
 
     @property
     def n_walls(self) -> int:

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pipebed.engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
+from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
+from pipebed.engine.contacts.laws import law_parameters
+from pipebed.engine.contacts.neighbours import build_neighbours, build_neighbours_serial
 from pipebed.engine.placement import random_positions
 from pipebed.engine.reference import squeeze_approach
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
@@ -387,3 +395,80 @@ def test_resolved_squeeze_plus_lubrication_is_stokes(case: str) -> None:
     for hd in (0.1, 0.07, 0.05, 0.035, 0.025, 0.015, 0.01, 0.004, 0.0015, 0.0005):
         k = int(np.argmin(np.abs(np.log(r.gap / (hd * d)))))  # the step nearest that gap
         assert abs(ratio[k] - 1.0) < 0.15, (r.gap[k] / d, ratio[k])
+
+
+def test_serial_and_parallel_kernels_agree_bit_for_bit() -> None:
+    """Each kernel body compiled twice (``jit.parallel_and_serial``) gives the same numbers."""
+    geometry = Geometry.pipe(0.006, 0.006, 0.005)
+    pos, _ = random_positions(geometry, [1e-3], [40], seed=3)
+    velocity = np.random.default_rng(4).normal(0, 0.2, (40, 3))
+    runs = []
+    for parallel in (True, False):
+        p = Particles.create(pos, 5e-4, 2500.0, velocity=velocity)
+        state = ContactState()
+        state.prepare(p, geometry, ContactParams(fluid_dt=DT))
+        law = law_parameters(ContactParams(fluid_dt=DT), 5e-4)
+        build = build_neighbours if parallel else build_neighbours_serial
+        forces = compute_forces if parallel else compute_forces_serial
+        assert build(p.position, p.radius, geometry.lengths, geometry.periodic, state.ncell,
+                     law.reach, 1e-4, state.cell_of, state.cell_start, state.cell_order,
+                     state.nb_index, state.nb_count, state.nb_need)  # fmt: skip
+        state.nb_disp[:] = 1e-7
+        state.wall_disp[:] = 1e-7
+        forces(p.position, p.velocity, p.angular_velocity, p.velocity, p.angular_velocity,
+               p.radius, state.minv, state.nb_index, state.nb_count, state.nb_disp,
+               state.wall_disp, geometry.lengths, geometry.periodic, geometry.kernel_walls(), law,
+               1e-6, state.force, state.torque)  # fmt: skip
+        runs.append((state.nb_index.copy(), state.nb_count.copy(), state.force.copy(),
+                     state.torque.copy(), state.nb_disp.copy(), state.wall_disp.copy()))
+    assert np.count_nonzero(runs[0][2]) > 0
+    for a, b in zip(*runs, strict=True):
+        assert np.array_equal(a, b)
+
+
+_TWIN_MODULE = '''
+import numpy as np
+from numba import prange
+
+from pipebed.engine.contacts.jit import parallel_and_serial
+
+
+def total(x):
+    s = 0.0
+    for i in prange(x.shape[0]):
+        s += x[i]
+    return s
+
+
+total, total_serial = parallel_and_serial(total)
+'''
+
+_TWIN_RUN = '''
+import json, sys
+import numpy as np
+import twin_module
+x = np.ones(8)
+out = {}
+for d in (twin_module.total, twin_module.total_serial):
+    assert d(x) == 8.0
+    out[d.__name__] = [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values()),
+                       bool(d.targetoptions.get("parallel", False))]
+print(json.dumps(out))
+'''
+
+
+def test_twin_kernels_keep_their_own_cache_entries(tmp_path: Path) -> None:
+    """A second process loads both twins from Numba's disk cache, each from its own files: the
+    cache keys on the function's name and bytecode, not on the compile options, so one function
+    compiled twice would leave one entry, and the parallel kernel would load the serial code."""
+    (tmp_path / "twin_module.py").write_text(_TWIN_MODULE)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}  # fmt: skip
+    runs = []
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "-c", _TWIN_RUN], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    assert runs[0] == {"total": [0, 1, True], "total_serial": [0, 1, False]}
+    assert runs[1] == {"total": [1, 0, True], "total_serial": [1, 0, False]}
+    assert len(list((tmp_path / "cache").rglob("*.nbi"))) == 2

@@ -8,7 +8,7 @@ import numpy as np
 from pipebed.engine.contacts.forces import elastic_energy_kernel, max_overlaps_kernel
 from pipebed.engine.contacts.laws import law_parameters, lubrication_reach
 from pipebed.engine.contacts.neighbours import build_neighbours, carry_history
-from pipebed.engine.contacts.state import ContactState, pipe_array
+from pipebed.engine.contacts.state import ContactState
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 
@@ -44,8 +44,7 @@ def elastic_energy(
     energy = elastic_energy_kernel(
         particles.position, particles.radius, state.minv, state.nb_index, state.nb_count,
         state.nb_disp, state.wall_disp, geometry.lengths, geometry.periodic,
-        geometry.wall_array(), pipe_array(geometry),
-        law_parameters(params, float(particles.radius.max())),
+        geometry.kernel_walls(), law_parameters(params, float(particles.radius.max())),
     )  # fmt: skip
     return float(energy)
 
@@ -61,6 +60,6 @@ def max_overlaps(
     out = np.zeros((n, 2))
     ensure_neighbours(particles, state, geometry, params)
     max_overlaps_kernel(particles.position, particles.radius, state.nb_index, state.nb_count,
-                        geometry.lengths, geometry.periodic, geometry.wall_array(),
-                        pipe_array(geometry), geometry.n_walls, out)  # fmt: skip
+                        geometry.lengths, geometry.periodic, geometry.kernel_walls(),
+                        geometry.n_walls, out)  # fmt: skip
     return float(out[:, 0].max()), float(out[:, 1].max())

@@ -2,8 +2,7 @@
 eqs (17)-(29): the geometry and kinematics of a pair (``pair_force``) and of a wall
 (``wall_force``) around the one force law of ``laws`` (``contact_force``, ``lubrication_force``).
 
-Walls are the plane walls of ``Geometry.wall_array`` (rows [axis, position, sign]) followed by
-the pipe, ``pipe`` = [R_pipe, y_c, z_c] (R_pipe = 0: none); wall object k < n_walls is a plane.
+Walls are the record ``rigid.Walls`` (``Geometry.kernel_walls``): the plane walls, then the pipe.
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from pipebed.engine.contacts.jit import parallel_and_serial
 from pipebed.engine.contacts.laws import (
     ContactLaw,
     contact_force,
@@ -20,9 +20,30 @@ from pipebed.engine.contacts.laws import (
     lubrication_force,
     pipe_curvature,
 )
-from pipebed.engine.contacts.neighbours import SERIAL_KERNEL, min_image
+from pipebed.engine.contacts.neighbours import distance2, separation
+from pipebed.engine.rigid import Walls
 
 _Force = tuple[float, float, float, float, float, float, float, float, float]
+
+
+@njit(cache=True)
+def _pair_velocity(u: np.ndarray, w: np.ndarray, a: int, b: int, ra: float, rb: float, nx: float,
+                   ny: float, nz: float) -> tuple[float, float, float]:  # fmt: skip
+    """Velocity of a's contact point relative to b's: u_a - u_b + (R_a w_a + R_b w_b) x n."""
+    ox = ra * w[a, 0] + rb * w[b, 0]
+    oy = ra * w[a, 1] + rb * w[b, 1]
+    oz = ra * w[a, 2] + rb * w[b, 2]
+    return (u[a, 0] - u[b, 0] + oy * nz - oz * ny, u[a, 1] - u[b, 1] + oz * nx - ox * nz,
+            u[a, 2] - u[b, 2] + ox * ny - oy * nx)  # fmt: skip
+
+
+@njit(cache=True)
+def _wall_velocity(u: np.ndarray, w: np.ndarray, i: int, ri: float, nx: float, ny: float,
+                   nz: float) -> tuple[float, float, float]:  # fmt: skip
+    """Velocity of i's contact point against a wall at rest: u_i + R_i w_i x n."""
+    return (u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny),
+            u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz),
+            u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx))  # fmt: skip
 
 
 @njit(cache=True)
@@ -60,9 +81,7 @@ def pair_force(
     rm = 0.5 * (ra + rb)
     eps_dx = cutoff(law.eps_pp_dx, law.cdx_pp, law.q_pp, law.dx, rm)
     reach = ra + rb + (eps_dx * rm if law.lubrication else 0.0)
-    dx = min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
-    dy = min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
-    dz = min_image(x[b, 2] - x[a, 2], lengths[2], periodic[2])
+    dx, dy, dz = separation(x, a, x, b, lengths, periodic)
     d2 = dx * dx + dy * dy + dz * dz
     if d2 >= reach * reach or d2 == 0.0:
         return z, z, z, z, z, z, z, z, z
@@ -70,46 +89,35 @@ def pair_force(
     nx, ny, nz = dx / d, dy / d, dz / d
     gap = d - ra - rb
     # relative velocity of the contact point, at the predicted end of the sub-step
-    ox = ra * w[a, 0] + rb * w[b, 0]
-    oy = ra * w[a, 1] + rb * w[b, 1]
-    oz = ra * w[a, 2] + rb * w[b, 2]
-    vx = u[a, 0] - u[b, 0] + oy * nz - oz * ny
-    vy = u[a, 1] - u[b, 1] + oz * nx - ox * nz
-    vz = u[a, 2] - u[b, 2] + ox * ny - oy * nx
+    vx, vy, vz = _pair_velocity(u, w, a, b, ra, rb, nx, ny, nz)
     if gap >= 0.0:
         a1 = max(ra, rb)
         un = vx * nx + vy * ny + vz * nz
         c = lubrication_force(gap / rm, eps_dx, False, min(ra, rb) / a1, a1, un, law)
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
     # mid-step contact-point velocity, for the spring increment
-    ox = ra * wm[a, 0] + rb * wm[b, 0]
-    oy = ra * wm[a, 1] + rb * wm[b, 1]
-    oz = ra * wm[a, 2] + rb * wm[b, 2]
-    mx = um[a, 0] - um[b, 0] + oy * nz - oz * ny
-    my = um[a, 1] - um[b, 1] + oz * nx - ox * nz
-    mz = um[a, 2] - um[b, 2] + ox * ny - oy * nx
+    mx, my, mz = _pair_velocity(um, wm, a, b, ra, rb, nx, ny, nz)
     return contact_force(1.0 / sinv, gap, nx, ny, nz, vx, vy, vz, mx, my, mz, law, h, dox, doy,
                          doz)  # fmt: skip
 
 
 @njit(cache=True)
-def wall_gap(
-    i: int, k: int, x: np.ndarray, radius: np.ndarray, walls: np.ndarray, pipe: np.ndarray
-) -> tuple[float, float, float, float]:
+def wall_gap(i: int, k: int, x: np.ndarray, radius: np.ndarray, walls: Walls
+             ) -> tuple[float, float, float, float]:  # fmt: skip
     """Gap and unit normal (from the particle towards the wall) for wall object k: the plane
     walls first (gap = sign (x_axis - position) - R), then the pipe (gap = R_pipe - |r_c| - R)."""
-    if k < walls.shape[0]:
-        axis = int(walls[k, 0])
-        sign = walls[k, 2]
-        gap = sign * (x[i, axis] - walls[k, 1]) - radius[i]
+    if k < walls.axis.size:
+        axis = walls.axis[k]
+        sign = walls.sign[k]
+        gap = sign * (x[i, axis] - walls.position[k]) - radius[i]
         return (gap, -sign if axis == 0 else 0.0, -sign if axis == 1 else 0.0,
                 -sign if axis == 2 else 0.0)
-    ry = x[i, 1] - pipe[1]
-    rz = x[i, 2] - pipe[2]
+    ry = x[i, 1] - walls.pipe_centre_y
+    rz = x[i, 2] - walls.pipe_centre_z
     r = math.sqrt(ry * ry + rz * rz)
     if r == 0.0:
-        return pipe[0] - radius[i], 0.0, 0.0, 1.0
-    return pipe[0] - r - radius[i], 0.0, ry / r, rz / r
+        return walls.pipe_radius - radius[i], 0.0, 0.0, 1.0
+    return walls.pipe_radius - r - radius[i], 0.0, ry / r, rz / r
 
 
 @njit(cache=True)
@@ -123,8 +131,7 @@ def wall_force(
     wm: np.ndarray,
     radius: np.ndarray,
     minv: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     law: ContactLaw,
     h: float,
     dox: float,
@@ -141,85 +148,21 @@ def wall_force(
     if minv[i] == 0.0:
         return z, z, z, z, z, z, z, z, z
     ri = radius[i]
-    gap, nx, ny, nz = wall_gap(i, k, x, radius, walls, pipe)
+    gap, nx, ny, nz = wall_gap(i, k, x, radius, walls)
     eps_dx = cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri)
     if gap >= (eps_dx * ri if law.lubrication else 0.0):
         return z, z, z, z, z, z, z, z, z
-    vx = u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny)
-    vy = u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz)
-    vz = u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx)
+    vx, vy, vz = _wall_velocity(u, w, i, ri, nx, ny, nz)
     if gap >= 0.0:
-        kappa = 1.0 if k < walls.shape[0] else pipe_curvature(ri, pipe[0])
+        kappa = 1.0 if k < walls.axis.size else pipe_curvature(ri, walls.pipe_radius)
         un = vx * nx + vy * ny + vz * nz
         c = lubrication_force(gap / ri, eps_dx, True, kappa, ri, un, law)
         return c * nx, c * ny, c * nz, z, z, z, z, z, z
-    mx = um[i, 0] + ri * (wm[i, 1] * nz - wm[i, 2] * ny)
-    my = um[i, 1] + ri * (wm[i, 2] * nx - wm[i, 0] * nz)
-    mz = um[i, 2] + ri * (wm[i, 0] * ny - wm[i, 1] * nx)
+    mx, my, mz = _wall_velocity(um, wm, i, ri, nx, ny, nz)
     return contact_force(1.0 / minv[i], gap, nx, ny, nz, vx, vy, vz, mx, my, mz, law, h, dox,
                          doy, doz)  # fmt: skip
 
 
-@njit(cache=True)
-def _forces_on(
-    i: int,
-    x: np.ndarray,
-    u: np.ndarray,
-    w: np.ndarray,
-    um: np.ndarray,
-    wm: np.ndarray,
-    radius: np.ndarray,
-    minv: np.ndarray,
-    nb_index: np.ndarray,
-    nb_count: np.ndarray,
-    nb_disp: np.ndarray,
-    wall_disp: np.ndarray,
-    lengths: np.ndarray,
-    periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
-    law: ContactLaw,
-    h: float,
-    force: np.ndarray,
-    torque: np.ndarray,
-) -> None:
-    """Force and torque on particle i (``compute_forces``), and its new springs."""
-    fx = fy = fz = 0.0
-    tx = ty = tz = 0.0
-    ri = radius[i]
-    for s in range(nb_count[i]):
-        j = np.int64(nb_index[i, s])
-        a = min(np.int64(i), j)
-        b = max(np.int64(i), j)
-        sg = 1.0 if a == i else -1.0
-        r = pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h,
-                       nb_disp[i, s, 0], nb_disp[i, s, 1], nb_disp[i, s, 2])  # fmt: skip
-        fx += sg * r[0]
-        fy += sg * r[1]
-        fz += sg * r[2]
-        tx += ri * r[3]
-        ty += ri * r[4]
-        tz += ri * r[5]
-        nb_disp[i, s, 0] = r[6]
-        nb_disp[i, s, 1] = r[7]
-        nb_disp[i, s, 2] = r[8]
-    for k in range(wall_disp.shape[1]):
-        r = wall_force(i, k, x, u, w, um, wm, radius, minv, walls, pipe, law, h,
-                       wall_disp[i, k, 0], wall_disp[i, k, 1], wall_disp[i, k, 2])  # fmt: skip
-        fx += r[0]
-        fy += r[1]
-        fz += r[2]
-        tx += ri * r[3]
-        ty += ri * r[4]
-        tz += ri * r[5]
-        wall_disp[i, k, 0] = r[6]
-        wall_disp[i, k, 1] = r[7]
-        wall_disp[i, k, 2] = r[8]
-    force[i, 0], force[i, 1], force[i, 2] = fx, fy, fz
-    torque[i, 0], torque[i, 1], torque[i, 2] = tx, ty, tz
-
-
-@njit(parallel=True, cache=True)
 def compute_forces(
     x: np.ndarray,
     u: np.ndarray,
@@ -234,49 +177,63 @@ def compute_forces(
     wall_disp: np.ndarray,
     lengths: np.ndarray,
     periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     law: ContactLaw,
     h: float,
     force: np.ndarray,
     torque: np.ndarray,
 ) -> None:
-    """F_i = sum_j (F_n + F_t + dF_lub)_ij + walls,  T_i = sum_j R_i (n_ij x F_t,ij)  (26)-(29).
+    """F_i = sum_j (F_n + F_t + dF_lub)_ij + walls,  T_i = sum_j R_i (n_ij x F_t,ij)  (26)-(29),
+    and the new springs.
 
     Each particle sums over its own neighbour list (no scatter, no race); a pair is always
     evaluated with the lower index first, so both particles get bit-identical opposite forces
     and identical copies of the pair's delta_t (stored in the orientation of the lower index)."""
     for i in prange(x.shape[0]):
-        _forces_on(i, x, u, w, um, wm, radius, minv, nb_index, nb_count, nb_disp, wall_disp,
-                   lengths, periodic, walls, pipe, law, h, force, torque)  # fmt: skip
+        fx = fy = fz = 0.0
+        tx = ty = tz = 0.0
+        ri = radius[i]
+        for s in range(nb_count[i]):
+            j = np.int64(nb_index[i, s])
+            a = min(np.int64(i), j)
+            b = max(np.int64(i), j)
+            sg = 1.0 if a == i else -1.0
+            r = pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h,
+                           nb_disp[i, s, 0], nb_disp[i, s, 1], nb_disp[i, s, 2])  # fmt: skip
+            fx += sg * r[0]
+            fy += sg * r[1]
+            fz += sg * r[2]
+            tx += ri * r[3]
+            ty += ri * r[4]
+            tz += ri * r[5]
+            nb_disp[i, s, 0], nb_disp[i, s, 1], nb_disp[i, s, 2] = r[6], r[7], r[8]
+        for k in range(wall_disp.shape[1]):
+            r = wall_force(i, k, x, u, w, um, wm, radius, minv, walls, law, h,
+                           wall_disp[i, k, 0], wall_disp[i, k, 1], wall_disp[i, k, 2])  # fmt: skip
+            fx += r[0]
+            fy += r[1]
+            fz += r[2]
+            tx += ri * r[3]
+            ty += ri * r[4]
+            tz += ri * r[5]
+            wall_disp[i, k, 0], wall_disp[i, k, 1], wall_disp[i, k, 2] = r[6], r[7], r[8]
+        force[i, 0], force[i, 1], force[i, 2] = fx, fy, fz
+        torque[i, 0], torque[i, 1], torque[i, 2] = tx, ty, tz
 
 
-@njit(**SERIAL_KERNEL)
-def compute_forces_serial(
-    x: np.ndarray,
-    u: np.ndarray,
-    w: np.ndarray,
-    um: np.ndarray,
-    wm: np.ndarray,
-    radius: np.ndarray,
-    minv: np.ndarray,
-    nb_index: np.ndarray,
-    nb_count: np.ndarray,
-    nb_disp: np.ndarray,
-    wall_disp: np.ndarray,
-    lengths: np.ndarray,
-    periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
-    law: ContactLaw,
-    h: float,
-    force: np.ndarray,
-    torque: np.ndarray,
-) -> None:
-    """``compute_forces`` on one thread, for small systems (``integration.SERIAL_BELOW``)."""
-    for i in range(x.shape[0]):
-        _forces_on(i, x, u, w, um, wm, radius, minv, nb_index, nb_count, nb_disp, wall_disp,
-                   lengths, periodic, walls, pipe, law, h, force, torque)  # fmt: skip
+compute_forces, compute_forces_serial = parallel_and_serial(compute_forces)
+
+
+@njit(cache=True)
+def _spring_energy(sinv: float, gap: float, disp: np.ndarray, i: int, s: int,
+                   law: ContactLaw) -> float:  # fmt: skip
+    """(k_n delta_n^2 + k_t |delta_t|^2) / 2 of one contact (gap < 0) of reduced mass 1 / sinv,
+    delta_t = disp[i, s]; zero without contact."""
+    if gap >= 0.0:
+        return 0.0
+    kn, kt = law.kn / sinv, law.kt / sinv
+    t2 = disp[i, s, 0] ** 2 + disp[i, s, 1] ** 2 + disp[i, s, 2] ** 2
+    return 0.5 * (kn * gap * gap + kt * t2)
 
 
 @njit(parallel=True, cache=True)
@@ -290,8 +247,7 @@ def elastic_energy_kernel(
     wall_disp: np.ndarray,
     lengths: np.ndarray,
     periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     law: ContactLaw,
 ) -> float:
     """E_el = sum_contacts (k_n delta_n^2 + k_t |delta_t|^2) / 2, each pair once."""
@@ -303,22 +259,12 @@ def elastic_energy_kernel(
             sinv = minv[i] + minv[j]
             if j < i or sinv == 0.0:
                 continue
-            d2 = 0.0
-            for a in range(3):
-                d = min_image(x[j, a] - x[i, a], lengths[a], periodic[a])
-                d2 += d * d
-            gap = math.sqrt(d2) - radius[i] - radius[j]
-            if gap < 0.0:
-                kn, kt = law.kn / sinv, law.kt / sinv
-                t2 = nb_disp[i, s, 0] ** 2 + nb_disp[i, s, 1] ** 2 + nb_disp[i, s, 2] ** 2
-                ei += 0.5 * (kn * gap * gap + kt * t2)
+            gap = math.sqrt(distance2(x, i, x, j, lengths, periodic)) - radius[i] - radius[j]
+            ei += _spring_energy(sinv, gap, nb_disp, i, s, law)
         if minv[i] > 0.0:
             for k in range(wall_disp.shape[1]):
-                gap = wall_gap(i, k, x, radius, walls, pipe)[0]
-                if gap < 0.0:
-                    kn, kt = law.kn / minv[i], law.kt / minv[i]
-                    t2 = wall_disp[i, k, 0] ** 2 + wall_disp[i, k, 1] ** 2 + wall_disp[i, k, 2] ** 2
-                    ei += 0.5 * (kn * gap * gap + kt * t2)
+                gap = wall_gap(i, k, x, radius, walls)[0]
+                ei += _spring_energy(minv[i], gap, wall_disp, i, k, law)
         e += ei
     return e
 
@@ -331,8 +277,7 @@ def max_overlaps_kernel(
     nb_count: np.ndarray,
     lengths: np.ndarray,
     periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     n_obj: int,
     out: np.ndarray,
 ) -> None:
@@ -342,14 +287,10 @@ def max_overlaps_kernel(
         best = 0.0
         for s in range(nb_count[i]):
             j = nb_index[i, s]
-            d2 = 0.0
-            for a in range(3):
-                d = min_image(x[j, a] - x[i, a], lengths[a], periodic[a])
-                d2 += d * d
-            ov = radius[i] + radius[j] - math.sqrt(d2)
+            ov = radius[i] + radius[j] - math.sqrt(distance2(x, i, x, j, lengths, periodic))
             best = max(best, ov / (2.0 * min(radius[i], radius[j])))
         out[i, 0] = best
         best = 0.0
         for k in range(n_obj):
-            best = max(best, -wall_gap(i, k, x, radius, walls, pipe)[0] / (2.0 * radius[i]))
+            best = max(best, -wall_gap(i, k, x, radius, walls)[0] / (2.0 * radius[i]))
         out[i, 1] = best

@@ -15,17 +15,17 @@ import numpy as np
 from numba import njit, prange
 
 from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
+from pipebed.engine.contacts.jit import SERIAL_KERNEL, parallel_and_serial
 from pipebed.engine.contacts.laws import ContactLaw, law_parameters
 from pipebed.engine.contacts.neighbours import (
-    SERIAL_KERNEL,
     build_neighbours,
     build_neighbours_serial,
     carry_history,
     carry_history_serial,
     min_image,
 )
-from pipebed.engine.contacts.state import ContactState, pipe_array
-from pipebed.engine.rigid import ContactParams, Geometry, Particles
+from pipebed.engine.contacts.state import ContactState
+from pipebed.engine.rigid import ContactParams, Geometry, Particles, Walls
 
 SERIAL_BELOW = 4000
 """Particle count below which the sub-steps run the serial kernels: the switch point of the
@@ -116,7 +116,6 @@ def _correct(
     _wrap(x, i, lengths, periodic)
 
 
-@njit(parallel=True, cache=True)
 def correct_and_predict(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndarray,
                         dw: np.ndarray, force: np.ndarray, torque: np.ndarray,
                         scratch: np.ndarray, minv: np.ndarray, iinv: np.ndarray, h: float,
@@ -136,23 +135,7 @@ def correct_and_predict(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndar
                      lengths, periodic, lim2, moved)  # fmt: skip
 
 
-@njit(**SERIAL_KERNEL)
-def correct_and_predict_serial(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndarray,
-                               dw: np.ndarray, force: np.ndarray, torque: np.ndarray,
-                               scratch: np.ndarray, minv: np.ndarray, iinv: np.ndarray,
-                               h: float, x_ref: np.ndarray, lengths: np.ndarray,
-                               periodic: np.ndarray, lim2: float, moved: np.ndarray,
-                               correct: bool, predict: bool) -> None:  # fmt: skip
-    """``correct_and_predict`` on one thread, for small systems (``SERIAL_BELOW``)."""
-    xp, up, wp, um, wm, fnew, tnew = (scratch[0], scratch[1], scratch[2], scratch[3], scratch[4],
-                                      scratch[5], scratch[6])  # fmt: skip
-    for i in range(x.shape[0]):
-        if correct:
-            _correct(i, x, u, w, dv, dw, force, torque, fnew, tnew, minv, iinv, h, lengths,
-                     periodic)  # fmt: skip
-        if predict:
-            _predict(i, x, u, w, dv, dw, force, torque, minv, iinv, h, xp, up, wp, um, wm, x_ref,
-                     lengths, periodic, lim2, moved)  # fmt: skip
+correct_and_predict, correct_and_predict_serial = parallel_and_serial(correct_and_predict)
 
 
 @njit(cache=True)
@@ -238,8 +221,7 @@ def _substeps(
     ncell: np.ndarray,
     lengths: np.ndarray,
     periodic: np.ndarray,
-    walls: np.ndarray,
-    pipe: np.ndarray,
+    walls: Walls,
     law: ContactLaw,
     h: float,
     n_sub: int,
@@ -279,10 +261,10 @@ def _substeps(
                 rebuild = False
         if parallel:
             compute_forces(xp, up, wp, um, wm, radius, minv, nb_index, nb_count, nb_disp,
-                           wall_disp, lengths, periodic, walls, pipe, law, h, fnew, tnew)
+                           wall_disp, lengths, periodic, walls, law, h, fnew, tnew)
         else:
             compute_forces_serial(xp, up, wp, um, wm, radius, minv, nb_index, nb_count, nb_disp,
-                                  wall_disp, lengths, periodic, walls, pipe, law, h, fnew, tnew)
+                                  wall_disp, lengths, periodic, walls, law, h, fnew, tnew)
         _update(x, u, w, dv, dw, force, torque, scratch, minv, iinv, h, x_ref, lengths, periodic,
                 lim2, moved, True, q < n_sub - 1, parallel)  # fmt: skip
     return n_sub
@@ -357,7 +339,7 @@ def _run_substeps(particles: Particles, state: ContactState, geometry: Geometry,
     """Calls the compiled sub-step loop, growing the neighbour lists when they overflow."""
     pairs = len(particles) > 1
     parallel = use_parallel(len(particles))
-    walls, pipe = geometry.wall_array(), pipe_array(geometry)
+    walls = geometry.kernel_walls()
     done = 0
     while done < n_sub:
         rebuild = pairs and not state.valid
@@ -367,7 +349,7 @@ def _run_substeps(particles: Particles, state: ContactState, geometry: Geometry,
             state.moved, state.nb_index, state.nb_count, state.nb_disp, state.old_index,
             state.old_count, state.old_disp, state.nb_need, state.wall_disp, state.ref_position,
             state.cell_of, state.cell_start, state.cell_order, state.ncell, geometry.lengths,
-            geometry.periodic, walls, pipe, law, h, n_sub - done, state.skin,
+            geometry.periodic, walls, law, h, n_sub - done, state.skin,
             pairs, rebuild, parallel,
         )  # fmt: skip
         if pairs:

@@ -2,9 +2,9 @@
 placement of ``engine.placement``, and the Verlet lists of the contact solver.
 
 Cells are at least as wide as the largest interaction distance, so the neighbours of a point lie
-in the 27 cells around its own (``neighbour_cell``: fewer along a periodic axis of one or two
-cells, where the same cell would come up twice, and none beyond a wall). Distances use the
-minimum image along periodic axes (``min_image``).
+in the 27 cells around its own (``around``: fewer along a periodic axis of one or two cells,
+where the same cell would come up twice, and none beyond a wall). Distances use the minimum image
+along periodic axes (``min_image``, ``distance2``).
 """
 
 from __future__ import annotations
@@ -14,17 +14,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-SERIAL_KERNEL = {"cache": True, "_nrt": False, "nogil": True}
-"""Options of the serial twins of the parallel kernels (``*_serial``, for small systems) and of
-the sub-step loop that calls them: no reference counting (Numba's ``_nrt`` option; the helpers
-they call inherit it). They allocate nothing, and the reference counting of the arrays handed to
-a helper once per particle made a serial loop 1.5-2x slower than the same loop under ``prange``
-(measured with benchmarks/bench_contacts.py, docs/performance_contacts.md). They release the GIL
-(``nogil``): the sub-step loop runs all of a stage's sub-steps in one call, and the job worker's
-heartbeat thread must run meanwhile, or a cancelled job would not stop until the stage ends (a
-parallel region releases the GIL by itself; the serial loop held it, and
-``tests/test_server_faults.py::test_cancel_within_a_second_during_a_long_step`` failed)."""
-
+from pipebed.engine.contacts.jit import parallel_and_serial
 
 
 @njit(cache=True)
@@ -36,11 +26,36 @@ def min_image(d: float, length: float, periodic: bool) -> float:
 
 
 @njit(cache=True)
+def separation(x: np.ndarray, a: int, y: np.ndarray, b: int, lengths: np.ndarray,
+               periodic: np.ndarray) -> tuple[float, float, float]:  # fmt: skip
+    """y[b] - x[a] (rows of two (n, 3) arrays), minimum image along periodic axes."""
+    return (min_image(y[b, 0] - x[a, 0], lengths[0], periodic[0]),
+            min_image(y[b, 1] - x[a, 1], lengths[1], periodic[1]),
+            min_image(y[b, 2] - x[a, 2], lengths[2], periodic[2]))  # fmt: skip
+
+
+@njit(cache=True)
+def distance2(x: np.ndarray, a: int, y: np.ndarray, b: int, lengths: np.ndarray,
+              periodic: np.ndarray) -> float:  # fmt: skip
+    """|y[b] - x[a]|^2, minimum image (``separation``)."""
+    dx, dy, dz = separation(x, a, y, b, lengths, periodic)
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True)
 def cell_coord(xa: float, length: float, nc: int) -> int:
     """Index of the cell (of nc along an axis of ``length``) that holds coordinate ``xa``,
     clipped into 0..nc-1."""
     c = int(math.floor(xa / length * nc))
     return min(max(c, 0), nc - 1)
+
+
+@njit(cache=True)
+def cell_index(x: np.ndarray, i: int, lengths: np.ndarray, ncell: np.ndarray) -> int:
+    """Flat index (ci ny + cj) nz + ck of the cell that holds point x[i]."""
+    c = cell_coord(x[i, 0], lengths[0], ncell[0]) * ncell[1]
+    c = (c + cell_coord(x[i, 1], lengths[1], ncell[1])) * ncell[2]
+    return c + cell_coord(x[i, 2], lengths[2], ncell[2])
 
 
 @njit(cache=True)
@@ -51,32 +66,52 @@ def neighbour_cell(c: int, o: int, nc: int, periodic: bool) -> int:
     if periodic:
         if nc < 3 and (o == 1 or (nc == 1 and o == -1)):
             return -1
-        return cc % nc
+        if cc < 0:
+            return cc + nc
+        return cc - nc if cc >= nc else cc
     if cc < 0 or cc >= nc:
         return -1
     return cc
 
 
 @njit(cache=True)
+def cell_coords(c: int, ncell: np.ndarray) -> tuple[int, int, int]:
+    """(ci, cj, ck) of the flat cell index c = (ci ny + cj) nz + ck."""
+    return c // (ncell[1] * ncell[2]), (c // ncell[2]) % ncell[1], c % ncell[2]
+
+
+@njit(cache=True)
+def around(ci: int, cj: int, ck: int, t: int, ncell: np.ndarray, periodic: np.ndarray) -> int:
+    """The t-th (0..26) of the 27 cells around cell (ci, cj, ck), at the offsets
+    (t // 9 - 1, (t // 3) % 3 - 1, t % 3 - 1) (``neighbour_cell``), as a flat index; -1 when there
+    is none. Every neighbour search of the package is ``for t in range(27)`` over it."""
+    ii = neighbour_cell(ci, t // 9 - 1, ncell[0], periodic[0])
+    jj = neighbour_cell(cj, (t // 3) % 3 - 1, ncell[1], periodic[1])
+    kk = neighbour_cell(ck, t % 3 - 1, ncell[2], periodic[2])
+    if ii < 0 or jj < 0 or kk < 0:
+        return -1
+    return (ii * ncell[1] + jj) * ncell[2] + kk
+
+
+@njit(cache=True)
 def sort_into_cells(x: np.ndarray, lengths: np.ndarray, ncell: np.ndarray, cell_of: np.ndarray,
                     cell_start: np.ndarray, cell_order: np.ndarray) -> None:  # fmt: skip
-    """Counting sort of the points into cells: cell_of[i] = (ci ny + cj) nz + ck, and the points
+    """Counting sort of the points into cells: cell_of[i] = ``cell_index`` of x[i], and the points
     of cell c are cell_order[cell_start[c]:cell_start[c + 1]] (serial, O(n + cells))."""
     n = x.shape[0]
-    nx, ny, nz = ncell[0], ncell[1], ncell[2]
+    n_cells = ncell[0] * ncell[1] * ncell[2]
     cell_start[:] = 0
     for i in range(n):
-        c = (cell_coord(x[i, 0], lengths[0], nx) * ny + cell_coord(x[i, 1], lengths[1], ny)) * nz
-        c += cell_coord(x[i, 2], lengths[2], nz)
+        c = cell_index(x, i, lengths, ncell)
         cell_of[i] = c
         cell_start[c + 1] += 1
-    for c in range(nx * ny * nz):
+    for c in range(n_cells):
         cell_start[c + 1] += cell_start[c]
     for i in range(n):
         c = cell_of[i]
         cell_order[cell_start[c]] = i
         cell_start[c] += 1
-    for c in range(nx * ny * nz, 0, -1):
+    for c in range(n_cells, 0, -1):
         cell_start[c] = cell_start[c - 1]
     cell_start[0] = 0
 
@@ -88,49 +123,21 @@ def _scan(i: int, x: np.ndarray, radius: np.ndarray, lengths: np.ndarray, period
     """Verlet list of particle i: every j != i of the 27 cells around its own with
     |x_j - x_i| < R_i + R_j + reach_pp + skin, in cell order, written into nb_index[i] as far as
     it fits. Returns the list's full length."""
-    nx, ny, nz = ncell[0], ncell[1], ncell[2]
-    c = cell_of[i]
-    ci, cj, ck = c // (ny * nz), (c // nz) % ny, c % nz
+    ci, cj, ck = cell_coords(cell_of[i], ncell)
     cap = nb_index.shape[1]
     cnt = 0
-    ri = radius[i]
-    for oi in range(-1, 2):
-        ii = neighbour_cell(ci, oi, nx, periodic[0])
-        if ii < 0:
+    for t in range(27):
+        cc = around(ci, cj, ck, t, ncell, periodic)
+        if cc < 0:
             continue
-        for oj in range(-1, 2):
-            jj = neighbour_cell(cj, oj, ny, periodic[1])
-            if jj < 0:
-                continue
-            for ok in range(-1, 2):
-                kk = neighbour_cell(ck, ok, nz, periodic[2])
-                if kk < 0:
-                    continue
-                cc = (ii * ny + jj) * nz + kk
-                for p in range(cell_start[cc], cell_start[cc + 1]):
-                    j = cell_order[p]
-                    if j == i:
-                        continue
-                    cut = ri + radius[j] + reach_pp + skin
-                    dx = min_image(x[j, 0] - x[i, 0], lengths[0], periodic[0])
-                    dy = min_image(x[j, 1] - x[i, 1], lengths[1], periodic[1])
-                    dz = min_image(x[j, 2] - x[i, 2], lengths[2], periodic[2])
-                    if dx * dx + dy * dy + dz * dz < cut * cut:
-                        if cnt < cap:
-                            nb_index[i, cnt] = j
-                        cnt += 1
+        for p in range(cell_start[cc], cell_start[cc + 1]):
+            j = cell_order[p]
+            cut = radius[i] + radius[j] + reach_pp + skin
+            if j != i and distance2(x, i, x, j, lengths, periodic) < cut * cut:
+                if cnt < cap:
+                    nb_index[i, cnt] = j
+                cnt += 1
     return cnt
-
-
-@njit(cache=True)
-def _list_of(i: int, x: np.ndarray, radius: np.ndarray, lengths: np.ndarray,
-             periodic: np.ndarray, ncell: np.ndarray, reach_pp: float, skin: float,
-             cell_of: np.ndarray, cell_start: np.ndarray, cell_order: np.ndarray,
-             nb_index: np.ndarray, nb_count: np.ndarray, nb_need: np.ndarray) -> None:  # fmt: skip
-    cnt = _scan(i, x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,
-                cell_order, nb_index)  # fmt: skip
-    nb_need[i] = cnt
-    nb_count[i] = min(cnt, nb_index.shape[1])
 
 
 @njit(cache=True)
@@ -141,7 +148,6 @@ def _fits(nb_need: np.ndarray, cap: int) -> bool:
     return True
 
 
-@njit(parallel=True, cache=True)
 def build_neighbours(
     x: np.ndarray,
     radius: np.ndarray,
@@ -165,36 +171,16 @@ def build_neighbours(
     Returns False (and the needed lengths in nb_need) when a list does not fit nb_index."""
     sort_into_cells(x, lengths, ncell, cell_of, cell_start, cell_order)
     for i in prange(x.shape[0]):
-        _list_of(i, x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,
-                 cell_order, nb_index, nb_count, nb_need)  # fmt: skip
+        cnt = _scan(i, x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,
+                    cell_order, nb_index)  # fmt: skip
+        nb_need[i] = cnt
+        nb_count[i] = min(cnt, nb_index.shape[1])
     return _fits(nb_need, nb_index.shape[1])
 
 
-@njit(**SERIAL_KERNEL)
-def build_neighbours_serial(
-    x: np.ndarray,
-    radius: np.ndarray,
-    lengths: np.ndarray,
-    periodic: np.ndarray,
-    ncell: np.ndarray,
-    reach_pp: float,
-    skin: float,
-    cell_of: np.ndarray,
-    cell_start: np.ndarray,
-    cell_order: np.ndarray,
-    nb_index: np.ndarray,
-    nb_count: np.ndarray,
-    nb_need: np.ndarray,
-) -> bool:
-    """``build_neighbours`` on one thread, for small systems (``integration.SERIAL_BELOW``)."""
-    sort_into_cells(x, lengths, ncell, cell_of, cell_start, cell_order)
-    for i in range(x.shape[0]):
-        _list_of(i, x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,
-                 cell_order, nb_index, nb_count, nb_need)  # fmt: skip
-    return _fits(nb_need, nb_index.shape[1])
+build_neighbours, build_neighbours_serial = parallel_and_serial(build_neighbours)
 
 
-@njit(parallel=True, cache=True)
 def carry_history(
     old_index: np.ndarray,
     old_count: np.ndarray,
@@ -205,35 +191,17 @@ def carry_history(
 ) -> None:
     """Moves each contact's delta_t from its slot in the old list to the new list."""
     for i in prange(nb_index.shape[0]):
-        _carry_one(i, old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
+        for s in range(nb_count[i]):
+            nb_disp[i, s, 0] = nb_disp[i, s, 1] = nb_disp[i, s, 2] = 0.0
+        for s in range(old_count[i]):
+            d0, d1, d2 = old_disp[i, s, 0], old_disp[i, s, 1], old_disp[i, s, 2]
+            if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
+                continue
+            j = old_index[i, s]
+            for t in range(nb_count[i]):
+                if nb_index[i, t] == j:
+                    nb_disp[i, t, 0], nb_disp[i, t, 1], nb_disp[i, t, 2] = d0, d1, d2
+                    break
 
 
-@njit(**SERIAL_KERNEL)
-def carry_history_serial(
-    old_index: np.ndarray,
-    old_count: np.ndarray,
-    old_disp: np.ndarray,
-    nb_index: np.ndarray,
-    nb_count: np.ndarray,
-    nb_disp: np.ndarray,
-) -> None:
-    """``carry_history`` on one thread."""
-    for i in range(nb_index.shape[0]):
-        _carry_one(i, old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
-
-
-@njit(cache=True)
-def _carry_one(i: int, old_index: np.ndarray, old_count: np.ndarray, old_disp: np.ndarray,
-               nb_index: np.ndarray, nb_count: np.ndarray, nb_disp: np.ndarray
-               ) -> None:  # fmt: skip
-    for s in range(nb_count[i]):
-        nb_disp[i, s, 0] = nb_disp[i, s, 1] = nb_disp[i, s, 2] = 0.0
-    for s in range(old_count[i]):
-        d = old_disp[i, s]
-        if d[0] == 0.0 and d[1] == 0.0 and d[2] == 0.0:
-            continue
-        j = old_index[i, s]
-        for t in range(nb_count[i]):
-            if nb_index[i, t] == j:
-                nb_disp[i, t, 0], nb_disp[i, t, 1], nb_disp[i, t, 2] = d[0], d[1], d[2]
-                break
+carry_history, carry_history_serial = parallel_and_serial(carry_history)

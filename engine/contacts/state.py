@@ -125,11 +125,6 @@ class ContactState:
         return state
 
 
-def pipe_array(geometry: Geometry) -> np.ndarray:
-    """The pipe for the kernels: [R_pipe, y_c, z_c] (R_pipe = 0: no pipe)."""
-    return np.array([geometry.pipe_radius, geometry.pipe_centre_y, geometry.pipe_centre_z])
-
-
 @dataclass
 class ContactSetup:
     """What ``engine.contacts.advance`` needs besides the particles and the fluid increments:
