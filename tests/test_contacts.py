@@ -472,3 +472,28 @@ def test_twin_kernels_keep_their_own_cache_entries(tmp_path: Path) -> None:
     assert runs[0] == {"total": [0, 1, True], "total_serial": [0, 1, False]}
     assert runs[1] == {"total": [1, 0, True], "total_serial": [1, 0, False]}
     assert len(list((tmp_path / "cache").rglob("*.nbi"))) == 2
+
+
+def test_list_rebuild_that_overflows_keeps_the_springs() -> None:
+    """A neighbour list that outgrows its buffer while the diagnostics rebuild it keeps the
+    tangential springs of the contacts in it (the buffers grow, the history is carried over)."""
+    geometry = Geometry.periodic([0.01, 0.01, 0.01])
+    params = dry()
+    r = 5e-4
+    a = np.array([0.005, 0.005, 0.005])
+    far = [[0.001, 0.001, 0.001], [0.001, 0.004, 0.001], [0.001, 0.001, 0.004],
+           [0.001, 0.004, 0.004]]  # fmt: skip
+    x = np.array([a, a + [1.99 * r, 0.0, 0.0], *far])
+    p = Particles.create(x, r, 2500.0, velocity=[[0, 0, 0], [0, 1e-3, 0], *[[0, 0, 0]] * 4])
+    state = ContactState(capacity=2)
+    advance(p, state, geometry, params, None, None, 1e-5, 10)
+    assert np.any(state.nb_disp != 0.0)
+    spring = state.nb_disp[0, 0].copy()
+    before = elastic_energy(p, state, geometry, params)
+    p.position[2:] = a + 2.1 * r * np.array([[0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+    state.valid = False
+    after = elastic_energy(p, state, geometry, params)
+    assert state.capacity > 2
+    slot = list(state.nb_index[0, : state.nb_count[0]]).index(1)
+    assert np.array_equal(state.nb_disp[0, slot], spring)
+    assert after == pytest.approx(before, rel=1e-12, abs=0.0)

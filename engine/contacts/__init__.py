@@ -49,7 +49,9 @@ damping while h 6 pi mu a lambda(eps_sigma) / m_e < 2 (about 0.02 at the paper's
 Modules: ``laws`` (the force laws (17)-(25) and their parameter record ``ContactLaw``),
 ``neighbours`` (the cell-list search, shared with ``engine.placement``), ``forces`` (pairs and
 walls, (26)-(29)), ``integration`` (the sub-steps (34)-(36) and the contact-free update),
-``state`` (``ContactState``, ``ContactSetup``), ``diagnostics`` (spring energy, overlaps).
+``state`` (``ContactState``, ``ContactSetup``), ``diagnostics`` (spring energy, overlaps),
+``jit`` (each kernel body compiled as a parallel kernel and its serial twin). The walls reach
+the kernels as the named record ``rigid.Walls`` (``Geometry.kernel_walls``).
 """
 
 from __future__ import annotations

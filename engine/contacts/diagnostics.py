@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from pipebed.engine.contacts.forces import elastic_energy_kernel, max_overlaps_kernel
+from pipebed.engine.contacts.integration import use_parallel
 from pipebed.engine.contacts.laws import law_parameters, lubrication_reach
-from pipebed.engine.contacts.neighbours import build_neighbours, carry_history
+from pipebed.engine.contacts.neighbours import rebuild_lists
 from pipebed.engine.contacts.state import ContactState
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
@@ -15,22 +16,19 @@ from pipebed.engine.rigid import ContactParams, Geometry, Particles
 def ensure_neighbours(
     particles: Particles, state: ContactState, geometry: Geometry, params: ContactParams
 ) -> None:
-    """A valid Verlet list for the current positions (rebuilt if the state has none)."""
+    """A valid Verlet list for the current positions (rebuilt, with the contact history carried
+    over, if the state has none)."""
     state.prepare(particles, geometry, params)
     if state.valid:
         return
-    state.old_index[:] = state.nb_index
-    state.old_count[:] = state.nb_count
-    state.old_disp[:] = state.nb_disp
-    while not build_neighbours(
+    while not rebuild_lists(
         particles.position, particles.radius, geometry.lengths, geometry.periodic, state.ncell,
         lubrication_reach(params, float(particles.radius.max())), state.skin, state.cell_of,
-        state.cell_start, state.cell_order, state.nb_index, state.nb_count, state.nb_need,
+        state.cell_start, state.cell_order, state.nb_index, state.nb_count, state.nb_disp,
+        state.nb_need, state.old_index, state.old_count, state.old_disp, state.ref_position,
+        use_parallel(len(particles)),
     ):  # fmt: skip
         state.grow(int(state.nb_need.max()) + 8)
-    carry_history(state.old_index, state.old_count, state.old_disp, state.nb_index,
-                  state.nb_count, state.nb_disp)  # fmt: skip
-    state.ref_position[:] = particles.position
     state.valid = True
 
 

@@ -17,13 +17,7 @@ from numba import njit, prange
 from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
 from pipebed.engine.contacts.jit import SERIAL_KERNEL, parallel_and_serial
 from pipebed.engine.contacts.laws import ContactLaw, law_parameters
-from pipebed.engine.contacts.neighbours import (
-    build_neighbours,
-    build_neighbours_serial,
-    carry_history,
-    carry_history_serial,
-    min_image,
-)
+from pipebed.engine.contacts.neighbours import min_image, rebuild_lists
 from pipebed.engine.contacts.state import ContactState
 from pipebed.engine.rigid import ContactParams, Geometry, Particles, Walls
 
@@ -152,46 +146,6 @@ def _update(x: np.ndarray, u: np.ndarray, w: np.ndarray, dv: np.ndarray, dw: np.
                                    lengths, periodic, lim2, moved, correct, predict)  # fmt: skip
 
 
-@njit(cache=True)
-def _rebuild(x: np.ndarray, radius: np.ndarray, lengths: np.ndarray, periodic: np.ndarray,
-             ncell: np.ndarray, reach_pp: float, skin: float, cell_of: np.ndarray,
-             cell_start: np.ndarray, cell_order: np.ndarray, nb_index: np.ndarray,
-             nb_count: np.ndarray, nb_need: np.ndarray, old_index: np.ndarray,
-             old_count: np.ndarray, old_disp: np.ndarray, nb_disp: np.ndarray,
-             parallel: bool) -> bool:  # fmt: skip
-    """New Verlet lists at x with the contact history carried over (False: a list overflowed,
-    the new lists are incomplete)."""
-    if parallel:
-        ok = build_neighbours(x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of,
-                              cell_start, cell_order, nb_index, nb_count, nb_need)  # fmt: skip
-    else:
-        ok = build_neighbours_serial(x, radius, lengths, periodic, ncell, reach_pp, skin,
-                                     cell_of, cell_start, cell_order, nb_index, nb_count,
-                                     nb_need)  # fmt: skip
-    if not ok:
-        return False
-    if parallel:
-        carry_history(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
-    else:
-        carry_history_serial(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
-    return True
-
-
-@njit(cache=True, _nrt=True)
-def _copy_lists(index: np.ndarray, count: np.ndarray, disp: np.ndarray, to_index: np.ndarray,
-                to_count: np.ndarray, to_disp: np.ndarray) -> None:  # fmt: skip
-    """to_* <- the lists (an array copy may need a temporary: reference counting on, unlike
-    the ``SERIAL_KERNEL`` caller ``_substeps``)."""
-    to_index[:, :] = index
-    to_count[:] = count
-    to_disp[:, :, :] = disp
-
-
-@njit(cache=True, _nrt=True)
-def _copy_positions(x: np.ndarray, to: np.ndarray) -> None:
-    to[:, :] = x
-
-
 @njit(**SERIAL_KERNEL)
 def _substeps(
     x: np.ndarray,
@@ -251,13 +205,11 @@ def _substeps(
                         rebuild = True
                         break
             if rebuild:
-                _copy_lists(nb_index, nb_count, nb_disp, old_index, old_count, old_disp)
-                if not _rebuild(xp, radius, lengths, periodic, ncell, law.reach, skin, cell_of,
-                                cell_start, cell_order, nb_index, nb_count, nb_need, old_index,
-                                old_count, old_disp, nb_disp, parallel):  # fmt: skip
-                    _copy_lists(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
+                if not rebuild_lists(xp, radius, lengths, periodic, ncell, law.reach, skin,
+                                     cell_of, cell_start, cell_order, nb_index, nb_count,
+                                     nb_disp, nb_need, old_index, old_count, old_disp, x_ref,
+                                     parallel):  # fmt: skip
                     return q
-                _copy_positions(xp, x_ref)
                 rebuild = False
         if parallel:
             compute_forces(xp, up, wp, um, wm, radius, minv, nb_index, nb_count, nb_disp,

@@ -205,3 +205,48 @@ def carry_history(
 
 
 carry_history, carry_history_serial = parallel_and_serial(carry_history)
+
+
+@njit(cache=True, _nrt=True)
+def _copy_lists(index: np.ndarray, count: np.ndarray, disp: np.ndarray, to_index: np.ndarray,
+                to_count: np.ndarray, to_disp: np.ndarray) -> None:  # fmt: skip
+    """to_* <- the lists (an array copy may need a temporary: reference counting on, unlike
+    the ``SERIAL_KERNEL`` caller ``integration._substeps``)."""
+    to_index[:, :] = index
+    to_count[:] = count
+    to_disp[:, :, :] = disp
+
+
+@njit(cache=True, _nrt=True)
+def _copy_positions(x: np.ndarray, to: np.ndarray) -> None:
+    to[:, :] = x
+
+
+@njit(cache=True)
+def rebuild_lists(x: np.ndarray, radius: np.ndarray, lengths: np.ndarray, periodic: np.ndarray,
+                  ncell: np.ndarray, reach_pp: float, skin: float, cell_of: np.ndarray,
+                  cell_start: np.ndarray, cell_order: np.ndarray, nb_index: np.ndarray,
+                  nb_count: np.ndarray, nb_disp: np.ndarray, nb_need: np.ndarray,
+                  old_index: np.ndarray, old_count: np.ndarray, old_disp: np.ndarray,
+                  x_ref: np.ndarray, parallel: bool) -> bool:  # fmt: skip
+    """New Verlet lists at x (``build_neighbours``, or its serial twin) with the contact history
+    carried over from the current ones (``carry_history``), and x_ref <- x. False when a list
+    overflowed: the current lists and their history are then left as they were (and nb_need
+    says how long the lists must be), for ``ContactState.grow`` and a second call."""
+    _copy_lists(nb_index, nb_count, nb_disp, old_index, old_count, old_disp)
+    if parallel:
+        ok = build_neighbours(x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of,
+                              cell_start, cell_order, nb_index, nb_count, nb_need)  # fmt: skip
+    else:
+        ok = build_neighbours_serial(x, radius, lengths, periodic, ncell, reach_pp, skin,
+                                     cell_of, cell_start, cell_order, nb_index, nb_count,
+                                     nb_need)  # fmt: skip
+    if not ok:
+        _copy_lists(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
+        return False
+    if parallel:
+        carry_history(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
+    else:
+        carry_history_serial(old_index, old_count, old_disp, nb_index, nb_count, nb_disp)
+    _copy_positions(x, x_ref)
+    return True
