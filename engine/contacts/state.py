@@ -105,24 +105,31 @@ class ContactState:
         self.iinv[:] = np.where(free, 1.0 / np.where(free, particles.inertia, 1.0), 0.0)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """The state as plain numpy arrays (a checkpoint)."""
+        """The state as plain numpy arrays (a checkpoint): the ``_SAVED`` arrays, and the scalars
+        ``skin_fraction``, ``skin`` (m) and ``valid`` (1.0: the lists fit the positions) as
+        one-element arrays."""
         d = {k: getattr(self, k).copy() for k in self._SAVED}
-        d["meta"] = np.array([self.skin_fraction, self.skin, float(self.valid)])
+        d["skin_fraction"] = np.array([self.skin_fraction])
+        d["skin"] = np.array([self.skin])
+        d["valid"] = np.array([float(self.valid)])
         return d
 
     @classmethod
     def from_arrays(cls, d: dict[str, np.ndarray]) -> ContactState:
         """The state saved by ``to_arrays``."""
-        meta = np.asarray(d["meta"], dtype=np.float64)
         index = np.asarray(d["nb_index"], dtype=np.int32)
-        state = cls(skin_fraction=float(meta[0]), capacity=max(index.shape[1], 1))
+        state = cls(skin_fraction=_scalar(d["skin_fraction"]), capacity=max(index.shape[1], 1))
         n, n_obj = index.shape[0], np.asarray(d["wall_disp"]).shape[1]
         state._allocate(n, max(index.shape[1], 1), n_obj)
         for k in cls._SAVED:
             getattr(state, k)[...] = np.asarray(d[k])
-        state.skin = float(meta[1])
-        state.valid = bool(meta[2])
+        state.skin = _scalar(d["skin"])
+        state.valid = bool(_scalar(d["valid"]))
         return state
+
+
+def _scalar(a: np.ndarray) -> float:
+    return float(np.asarray(a, dtype=np.float64).ravel()[0])
 
 
 @dataclass
