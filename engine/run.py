@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pipebed import __version__
+from pipebed import __version__, storage
 
 from .scene import Scene
 from .series import series_meta, series_names, series_values
@@ -233,7 +233,8 @@ def continues(stored: Scene, scene: Scene) -> bool:
     return fixed(stored) == fixed(scene)
 
 
-def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool = False,
+def run(scene: Scene, out: str | Path | storage.Location, *, resume: bool = False,
+        overwrite: bool = False,
         progress: Callable[[Progress], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
         checkpoint_interval: float | None = None, progress_every: int = 10) -> dict[str, Any]:
@@ -246,7 +247,7 @@ def run(scene: Scene, out: str | Path, *, resume: bool = False, overwrite: bool 
     cancellation and on Ctrl-C. ``progress`` hears of the compiling phase (set-up and first step)
     at once, then every ``progress_every`` steps.
     """
-    out = Path(out)
+    out = storage.location(out)  # a local path or an fsspec URL (pipebed/storage.py)
     start = time.monotonic()
     state: dict[str, np.ndarray] = {}
     meta: dict[str, Any] = {"step": 0, "t": 0.0}

@@ -25,7 +25,8 @@ state readable; a resumed run truncates the torn tail and publishes again.
 The restart checkpoint is not part of the zarr hierarchy (``xr.open_datatree`` does not show it):
 one ``checkpoint/state.npz`` file (the state arrays and their metadata as JSON), written to a
 temporary name and renamed over the previous one, so a kill during a write leaves the previous
-checkpoint whole.
+checkpoint whole. A store at an fsspec URL (object storage) keeps the same rules with whole-object
+writes instead of renames: ``pipebed/storage.py``.
 """
 
 from __future__ import annotations
@@ -33,8 +34,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
-import shutil
 import warnings
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -43,6 +42,8 @@ from typing import Any
 import numpy as np
 import xarray as xr
 import zarr
+
+from pipebed import storage
 
 from .grid import Grid
 from .series import COORDINATES, FRAME, VARIABLES, Meta
@@ -95,9 +96,9 @@ def read_attrs(group: zarr.Group | xr.Dataset | Mapping[str, Any]) -> dict[str, 
     return attrs
 
 
-def has_checkpoint(path: str | Path) -> bool:
+def has_checkpoint(path: str | Path | storage.Location) -> bool:
     """Whether the store at ``path`` holds a complete checkpoint to resume from."""
-    return (Path(path) / CHECKPOINT).is_file()
+    return (storage.location(path) / CHECKPOINT).is_file()
 
 
 def _coords(dim: str, n: int = 0) -> dict[str, tuple[str, np.ndarray, dict[str, str]]]:
@@ -115,7 +116,7 @@ def _attrs(path: str) -> dict[str, str]:
 class ResultStore:
     """Writes one run's results into a zarr v3 store."""
 
-    def __init__(self, root: zarr.Group, path: Path) -> None:
+    def __init__(self, root: zarr.Group, path: storage.Place) -> None:
         self.root = root
         self.path = path
         self._opened: dict[str, zarr.Array] = {}
@@ -137,21 +138,20 @@ class ResultStore:
 
     # ---- creation --------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: str | Path, attrs: dict[str, Any], grid: Grid,
+    def create(cls, path: str | Path | storage.Location, attrs: dict[str, Any], grid: Grid,
                series: dict[str, tuple[Meta, str]], species: list[str],
                particles: dict[str, np.ndarray], fields: bool,
                overwrite: bool = False) -> ResultStore:
         """A new store: root attributes, the (empty) frame arrays of ``series`` (name: its
         metadata and species), the particles' ``diameter`` and ``species``, and, with
         ``fields``, the (empty) fluid snapshots on ``grid``. It is made in a folder beside
-        ``path`` and renamed into place once published, so no reader meets it half-made."""
-        path = Path(path)
+        ``path`` and put in place once published (``storage.commit``), so no reader meets it
+        half-made."""
+        path = storage.location(path)
         if path.exists() and not overwrite:
             raise StoreExists(f"{path} exists: pass --resume to continue it or "
                               "--overwrite to replace it")
-        for stale in path.parent.glob(f".{path.name}.*.partial"):  # a creation killed earlier
-            shutil.rmtree(stale, ignore_errors=True)
-        final, path = path, path.with_name(f".{path.name}.{os.getpid()}.partial")
+        final, path = path, storage.staging(path)
         n_p = len(particles["diameter"])
         units = _units({name: meta for name, (meta, _) in series.items()})
         root = xr.Dataset(coords=_coords("frame"), attrs=encode_attrs(
@@ -188,20 +188,20 @@ class ResultStore:
             _to_zarr(xr.Dataset(), path, "fields")
         with _quiet():
             zarr.consolidate_metadata(str(path))
-        if final.exists():
-            shutil.rmtree(final)
-        path.rename(final)
-        return cls(zarr.open_group(str(final), mode="r+", zarr_format=3,
+        storage.commit(path, final)
+        return cls(zarr.open_group(storage.zarr_store(final), mode="r+", zarr_format=3,
                                    use_consolidated=False), final)
 
     @classmethod
-    def open(cls, path: str | Path) -> ResultStore:
+    def open(cls, path: str | Path | storage.Location) -> ResultStore:
         """The store to continue writing: opened from the arrays' own metadata (the truth on
         disk, which may run ahead of the published state after a kill)."""
-        if not Path(path).exists():
+        path = storage.location(path)
+        if not path.exists():
             raise FileNotFoundError(f"no store at {path}")
-        root = zarr.open_group(str(path), mode="r+", zarr_format=3, use_consolidated=False)
-        return cls(root, Path(path))
+        root = zarr.open_group(storage.zarr_store(path), mode="r+", zarr_format=3,
+                               use_consolidated=False)
+        return cls(root, path)
 
     def publish(self) -> None:
         """Make everything written so far visible to readers at once: the hierarchy's metadata,
@@ -265,28 +265,23 @@ class ResultStore:
 
     # ---- checkpoints ------------------------------------------------------------------------
     def write_checkpoint(self, state: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
-        """The state arrays and ``meta`` in one file, renamed over the previous checkpoint."""
-        target = self.path / CHECKPOINT
-        target.parent.mkdir(exist_ok=True)
-        partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
+        """The state arrays and ``meta`` in one file, put whole over the previous checkpoint."""
         arrays = {name: np.ascontiguousarray(value) for name, value in state.items()}
-        with partial.open("wb") as f:
-            np.savez(f, __meta__=np.array(json.dumps(meta, default=_jsonable)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(partial, target)
+        storage.write_whole(self.path / CHECKPOINT, lambda f: np.savez(
+            f, __meta__=np.array(json.dumps(meta, default=_jsonable)), **arrays))
 
     def read_checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         if not has_checkpoint(self.path):
             raise FileNotFoundError("the store holds no checkpoint to resume from")
-        with np.load(self.path / CHECKPOINT, allow_pickle=False) as data:
+        with (self.path / CHECKPOINT).open("rb") as f, np.load(f, allow_pickle=False) as data:
             state = {name: data[name] for name in data.files}
         return state, json.loads(str(state.pop("__meta__")))
 
     def set_attrs(self, **attrs: Any) -> None:
         """Update root attributes. The root is opened with its consolidated metadata, so the
         rewritten ``zarr.json`` keeps it, and readers never meet a root without it."""
-        root = zarr.open_group(str(self.path), mode="r+", zarr_format=3, use_consolidated=True)
+        root = zarr.open_group(storage.zarr_store(self.path), mode="r+", zarr_format=3,
+                               use_consolidated=True)
         current = str(root.attrs.get(JSON_ATTRIBUTES, "")).split()
         update = encode_attrs(attrs)
         encoded = str(update.pop(JSON_ATTRIBUTES, "")).split()
@@ -313,7 +308,7 @@ def _faces(grid: Grid) -> dict[str, tuple[str, np.ndarray, dict[str, str]]]:
             for i, a in enumerate("xyz")}
 
 
-def _to_zarr(ds: xr.Dataset, path: Path, group: str | None, mode: str = "a",
+def _to_zarr(ds: xr.Dataset, path: storage.Place, group: str | None, mode: str = "a",
              chunk: int = FRAME_CHUNK) -> None:
     """Write ``ds`` into ``group`` (not yet published); arrays along a growing dimension are
     chunked ``chunk`` frames at a time (``FRAME_CHUNK`` where they hold one value a frame),
@@ -323,8 +318,8 @@ def _to_zarr(ds: xr.Dataset, path: Path, group: str | None, mode: str = "a",
                                        for d, n in zip(var.dims, var.shape, strict=True))}
                 for name, var in ds.variables.items() if set(var.dims) & set(FRAME_DIMS)}
     with _quiet():
-        ds.to_zarr(str(path), group=group, mode=mode, consolidated=False, zarr_format=3,
-                   encoding=encoding)
+        ds.to_zarr(storage.zarr_store(path), group=group, mode=mode, consolidated=False,
+                   zarr_format=3, encoding=encoding)
 
 
 def _strings(values: list[str]) -> np.ndarray:

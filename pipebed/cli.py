@@ -197,7 +197,8 @@ def parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help="run a scene into a zarr store")
     with_scene(sp)
-    sp.add_argument("--out", required=True, help="the result store (a directory STORE.zarr)")
+    sp.add_argument("--out", required=True, help="the result store: a directory STORE.zarr, or "
+                    "an fsspec URL such as s3://bucket/STORE.zarr")
     mode = sp.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true",
                       help="continue from the store's checkpoint; with --set run.t_end, "

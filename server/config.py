@@ -7,8 +7,11 @@ import socket
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import fsspec
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from pipebed import storage
 
 
 class Settings(BaseSettings):
@@ -28,7 +31,8 @@ class Settings(BaseSettings):
     results: str | None = Field(
         None,
         description="where job stores are written and served from: a directory (or file:// URL) "
-        "that every worker mounts at the same path; default DATA_DIR/jobs",
+        "that every worker mounts at the same path, or an fsspec URL (s3://bucket/prefix; "
+        "credentials from fsspec's configuration on each host); default DATA_DIR/jobs",
     )
     worker_url: str | None = Field(
         None,
@@ -81,18 +85,16 @@ class Settings(BaseSettings):
 
     @field_validator("results")
     @classmethod
-    def _posix_results(cls, value: str | None) -> str | None:
-        """A POSIX path only: the engine writes stores with POSIX file operations (atomic
-        rename of the consolidated metadata, file locks), which object stores lack."""
-        if value is None:
-            return None
-        scheme, sep, rest = value.partition("://")
-        if sep and scheme != "file":
-            raise ValueError(
-                f"results {value!r}: only a directory or a file:// URL is supported; mount "
-                "object storage as a file system or use a shared POSIX file system"
-            )
-        return rest if sep else value
+    def _results_url(cls, value: str | None) -> str | None:
+        """A path, or a URL of a file system that fsspec knows and can load here (s3:// needs
+        s3fs): refused at start rather than at the first job."""
+        if value is None or "://" not in value:
+            return value
+        try:
+            fsspec.get_filesystem_class(value.partition("://")[0])
+        except (ImportError, ValueError) as exc:
+            raise ValueError(f"results {value!r}: {exc}") from exc
+        return value
 
     @model_validator(mode="after")
     def _token_from_file(self) -> Settings:
@@ -112,8 +114,9 @@ class Settings(BaseSettings):
                 *([internal] if internal else [])]
 
     @property
-    def results_dir(self) -> Path:
-        return Path(self.results) if self.results else self.data_dir / "jobs"
+    def results_dir(self) -> storage.Place:
+        """A local folder (``Path``) or an object-storage ``Location`` (pipebed/storage.py)."""
+        return storage.location(self.results) if self.results else self.data_dir / "jobs"
 
     @property
     def internal_url(self) -> str:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-import shutil
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -24,6 +23,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
+from pipebed import storage
 from pipebed.server.attempts import attempt_secret
 from pipebed.server.jobs import (
     DiskReserve,
@@ -231,7 +231,7 @@ class Scheduler:
         executor: Executor,
         data_dir: Path,
         *,
-        results_dir: Path | None = None,
+        results_dir: storage.Place | None = None,
         attempt_key: bytes = b"",
         server_url: str | None = None,
         threads: int,
@@ -244,7 +244,7 @@ class Scheduler:
         max_history: int = 10_000,
     ) -> None:
         self.store, self.executor, self.data_dir = store, executor, Path(data_dir)
-        self.results_dir = Path(results_dir) if results_dir else self.data_dir / "jobs"
+        self.results_dir = storage.location(results_dir or self.data_dir / "jobs")
         self.attempt_key, self.server_url = attempt_key, server_url
         if executor.remote and server_url is None:
             raise ValueError(f"the {executor.name} executor needs the URL workers reach")
@@ -401,5 +401,5 @@ class Scheduler:
             with exclusive(files.lock) as locked:
                 if not locked:
                     return False
-                shutil.rmtree(files.root)
+                storage.remove(files.root)
         return True

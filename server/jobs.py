@@ -28,6 +28,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from pipebed import storage
+
 
 class JobStatus(StrEnum):
     accepted = "accepted"
@@ -109,22 +111,23 @@ class JobFiles:
     """Where a job keeps its files: ``RESULTS/ID/{store.zarr,lock,worker.log}``, the results
     directory being ``DATA_DIR/jobs`` unless configured (``Settings.results``)."""
 
-    root: Path
+    root: storage.Place
+    """A local folder, or a prefix in object storage (pipebed/storage.py)."""
 
     @classmethod
-    def at(cls, results_dir: Path, job_id: str) -> JobFiles:
-        return cls(Path(results_dir) / job_id)
+    def at(cls, results_dir: storage.Place, job_id: str) -> JobFiles:
+        return cls(storage.location(results_dir) / job_id)
 
     @property
-    def store(self) -> Path:
+    def store(self) -> storage.Place:
         return self.root / "store.zarr"
 
     @property
     def lock(self) -> Path:
-        return self.root / "lock"
+        return storage.lock_path(self.root)
 
     @property
-    def log(self) -> Path:
+    def log(self) -> storage.Place:
         return self.root / "worker.log"
 
 

@@ -92,6 +92,8 @@ def disk_shortfall(d: Derived, settings: Settings) -> str | None:
         return (f"the data directory {settings.data_dir} is full: not even the "
                 f"{_human(DiskReserve.SIZE)} kept to record failures fit")
     for name, folder in (("data", settings.data_dir), ("results", settings.results_dir)):
+        if not isinstance(folder, Path):  # object storage: no free space to measure
+            continue
         free = shutil.disk_usage(_existing(folder)).free - settings.disk_reserve_bytes
         if free <= 0:
             return (f"the {name} directory {folder} is full ({_human(max(free, 0))} free "

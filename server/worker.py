@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipebed import storage
 from pipebed.server.attempts import Channel, DatabaseChannel, HttpChannel
 from pipebed.server.jobs import JobFiles, disk_full, exclusive
 
@@ -146,7 +147,7 @@ def run_job(task: WorkerTask) -> str:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
     channel = task.channel()
-    files = JobFiles(Path(task.job_dir))
+    files = JobFiles(storage.location(task.job_dir))
 
     def still_ours() -> bool:
         # An older attempt may still be writing its checkpoint: wait while the job is ours.

@@ -87,11 +87,12 @@ def test_results_are_served_from_the_configured_directory(tmp_path: Path):
     assert got.status_code == 200 and got.json() == {"zarr_format": 3}
 
 
-def test_results_must_be_a_posix_path():
+def test_results_are_a_path_or_a_known_fsspec_url():
     assert Settings(data_dir=Path("d")).results_dir == Path("d") / "jobs"
     assert Settings(results="/mnt/nfs/pipebed").results_dir == Path("/mnt/nfs/pipebed")
-    with pytest.raises(ValidationError, match="file://"):
-        Settings(results="s3://bucket/pipebed")
+    assert str(Settings(results="memory://bucket/pipebed").results_dir) == "memory://bucket/pipebed"
+    with pytest.raises(ValidationError, match="nosuchfs"):
+        Settings(results="nosuchfs://bucket/pipebed")
 
 
 def test_the_workers_url_is_an_allowed_host():

@@ -135,9 +135,9 @@ def shields_numbers(
 def _open_store(store: str | Path, token: str | None) -> zarr.abc.store.Store:
     """A read-only zarr store for a local path or an HTTP(S) URL (bearer token as a header)."""
     text = str(store)
-    if text.startswith(("http://", "https://")):
+    if "://" in text:  # HTTP(S), or object storage (credentials from fsspec's configuration)
         options: dict[str, Any] = {}
-        if token:
+        if token and text.startswith(("http://", "https://")):
             options["headers"] = {"Authorization": f"Bearer {token}"}
         return zarr.storage.FsspecStore.from_url(
             text.rstrip("/"), storage_options=options, read_only=True
@@ -155,7 +155,7 @@ class StoreReader:
 
     def __init__(self, store: str | Path, token: str | None = None) -> None:
         self.location = str(store)
-        if not self.location.startswith(("http://", "https://")) and not Path(store).is_dir():
+        if "://" not in self.location and not Path(store).is_dir():
             raise FileNotFoundError(f"no result store at {self.location}")
         self._store = _open_store(store, token)
         self._lock = threading.RLock()
@@ -167,7 +167,7 @@ class StoreReader:
         self._arrays: dict[str, zarr.Array | None] = {}
         self._block: tuple[int, int, np.ndarray, np.ndarray] | None = None
         self.refresh()
-        if not self.attrs and self.location.startswith(("http://", "https://")):
+        if not self.attrs and "://" in self.location:
             raise FileNotFoundError(f"no result store at {self.location} (not there yet?)")
 
     def _array(self, path: str) -> zarr.Array | None:

@@ -18,6 +18,7 @@ from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import ValidationError
 
+from pipebed import storage
 from pipebed.engine import Scene
 from pipebed.engine.derived import Derived
 from pipebed.engine.scene import parse_text
@@ -318,6 +319,8 @@ def read_store(job: JobDep, request: Request, settings: SettingsDep, key: str) -
     root = JobFiles.at(settings.results_dir, job.id).store
     if job.status == JobStatus.dismissed or not root.is_dir():
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job.id} has no store")
+    if isinstance(root, storage.Location):
+        return _remote_key(root, key, request.url.path)
     root = root.resolve()
     try:
         target = (root / key).resolve()
@@ -332,6 +335,20 @@ def read_store(job: JobDep, request: Request, settings: SettingsDep, key: str) -
     if is_dir:
         return _listing(request.url.path, sorted(p.name for p in target.iterdir()))
     raise HTTPException(status.HTTP_404_NOT_FOUND, f"no key {key!r} in the store")
+
+
+def _remote_key(root: storage.Location, key: str, url_path: str) -> Response:
+    """A key of a store in object storage, answered as ``read_store`` answers a local one."""
+    try:
+        found = storage.read_key(root, key)
+    except PermissionError as exc:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "the path leaves the store") from exc
+    if found is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no key {key!r} in the store")
+    if isinstance(found, list):
+        return _listing(url_path, found)
+    media = "application/json" if key.endswith(".json") else "application/octet-stream"
+    return Response(found, media_type=media)
 
 
 @router.api_route("/{job_id}/store", methods=["GET", "HEAD"], include_in_schema=False)

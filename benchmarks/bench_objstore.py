@@ -1,0 +1,106 @@
+"""A run into object storage against the same run on local disk (docs/scale-out.md).
+
+One scene (the 10^3-cell periodic box with two spheres of the server tests, a frame every
+1e-3 s, a field snapshot every 5e-3 s) runs into a local store and into ``s3://`` on a moto S3
+server on 127.0.0.1 (s3fs through fsspec's configuration), ``--repeat`` times each after one
+warm-up run (the Numba cache loaded). It prints the wall time of each, the store's objects and
+bytes, and whether the two stores hold the same arrays bit for bit. Nothing leaves the loopback
+interface; the S3 figure is therefore the cost of the S3 protocol (HTTP requests, one a chunk and
+one a metadata object) without a network's latency:
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_objstore.py [--steps 200] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import fsspec
+import numpy as np
+import zarr
+
+from pipebed import storage
+from pipebed.engine import Scene, run
+
+
+def scene(steps: int) -> Scene:
+    return Scene.model_validate({
+        "name": "bench-objstore",
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
+        "domain": {"kind": "periodic", "size": [1.25e-3, 1.25e-3, 1.25e-3]},
+        "flow": {"bulk_velocity": 0.01},
+        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
+        "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
+                      {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
+        "numerics": {"dx": 1.25e-4, "cfl": 0.5, "particle_substeps": 5},
+        "run": {"steps": steps, "output_interval": 1e-3, "field_interval": 5e-3},
+    })
+
+
+def arrays(source: Any) -> dict[str, np.ndarray]:
+    root = zarr.open_group(source, mode="r")
+    out = {path: arr[...] for path, arr in root.arrays()}
+    for name, group in root.groups():
+        out |= {f"{name}/{path}": arr[...] for path, arr in group.arrays()}
+    return out
+
+
+def timed(sc: Scene, out: str | Path) -> float:
+    start = time.perf_counter()
+    run(sc, out, overwrite=True)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    os.environ.setdefault("AWS_DEFAULT_REGION", "us-east-1")
+    fsspec.config.conf["s3"] = {"endpoint_url": f"http://{host}:{port}",
+                                "key": "bench", "secret": "bench"}
+    fsspec.filesystem("s3").mkdir("bench-results")
+    sc = scene(args.steps)
+    url = "s3://bench-results/run.zarr"
+    with tempfile.TemporaryDirectory() as tmp:
+        local = Path(tmp) / "run.zarr"
+        timed(sc, local)  # warm-up: the kernels loaded from the cache
+        local_s = [timed(sc, local) for _ in range(args.repeat)]
+        s3_s = [timed(sc, url) for _ in range(args.repeat)]
+        same = arrays(str(local)).keys() == arrays(storage.zarr_store(url)).keys() and all(
+            np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+            for a, b in zip(arrays(str(local)).values(), arrays(storage.zarr_store(url)).values(),
+                            strict=True))
+        files = [p for p in local.rglob("*") if p.is_file()]
+        place = storage.location(url)
+        assert isinstance(place, storage.Location)
+        objects = place.fs.find(place.path, detail=True)
+        frames = zarr.open_group(str(local), mode="r")["time"].shape[0]
+        print(f"scene: 10^3 cells, 2 spheres, {args.steps} steps, {frames} frames")
+        print(f"| store | wall s (median of {args.repeat}) | runs | files/objects | bytes |")
+        print("| --- | --- | --- | --- | --- |")
+        print(f"| local disk | {statistics.median(local_s):.2f} | "
+              f"{', '.join(f'{s:.2f}' for s in local_s)} | {len(files)} | "
+              f"{sum(p.stat().st_size for p in files)} |")
+        print(f"| s3 (moto, 127.0.0.1) | {statistics.median(s3_s):.2f} | "
+              f"{', '.join(f'{s:.2f}' for s in s3_s)} | {len(objects)} | "
+              f"{sum(o['size'] for o in objects.values())} |")
+        print(f"bit-identical arrays: {same}")
+    server.stop()
+
+
+if __name__ == "__main__":
+    main()
