@@ -133,7 +133,8 @@ def wait_for_frames(url: str, proc: subprocess.Popen[bytes], n: int) -> None:
     while True:
         assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
         try:
-            if xr.open_zarr(storage.zarr_store(url, read_only=True)).sizes["frame"] >= n:
+            if xr.open_zarr(storage.zarr_store(url, read_only=True),
+                            consolidated=True).sizes["frame"] >= n:
                 return
         except (OSError, KeyError, ValueError):
             pass
