@@ -9,11 +9,15 @@ interface; the S3 figure is therefore the cost of the S3 protocol (HTTP requests
 one a metadata object) without a network's latency:
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/bench_objstore.py [--steps 200] [--repeat 3]
+
+With ``--requests`` it counts instead the requests that the moto server logs while five frames
+are appended to the finished store of a 40-step run, and while it is published once more.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import os
 import statistics
@@ -28,6 +32,9 @@ import zarr
 
 from pipebed import storage
 from pipebed.engine import Scene, run
+from pipebed.engine.store import ResultStore
+
+COORDINATES = ("frame", "time", "t_star", "step")
 
 
 def scene(steps: int) -> Scene:
@@ -58,15 +65,58 @@ def timed(sc: Scene, out: str | Path) -> float:
     return time.perf_counter() - start
 
 
+class RequestCount(logging.Handler):
+    """Counts the requests in the moto server's log (werkzeug's), by kind."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: collections.Counter[str] = collections.Counter()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = record.getMessage()
+        for method in ("GET", "PUT", "HEAD", "DELETE", "POST"):
+            if f'"{method} ' in message:
+                listing = method == "GET" and "list-type" in message
+                self.counts["LIST" if listing else method] += 1
+
+
+def count_requests(url: str, log: RequestCount, n: int = 5) -> None:
+    run(scene(40), url, overwrite=True)
+    store = ResultStore.open(url)
+    series = [name for name, _ in store.root["series"].arrays() if name not in COORDINATES]
+    particles = {name: np.zeros((2, 3)) for name in
+                 ("position", "velocity", "angular_velocity", "hydrodynamic_force")}
+    log.counts.clear()
+    start = time.perf_counter()
+    for i in range(n):
+        store.append_frame(1.0 + i, 0.0, 100 + i, particles, dict.fromkeys(series, 0.0))
+    per_frame = (time.perf_counter() - start) / n
+    print(f"a frame appended and published: {sum(log.counts.values()) / n:.1f} requests "
+          f"({', '.join(f'{k} {v / n:.1f}' for k, v in sorted(log.counts.items()))}), "
+          f"{per_frame:.2f} s")
+    log.counts.clear()
+    start = time.perf_counter()
+    store.publish()
+    print(f"publish alone: {sum(log.counts.values())} requests "
+          f"({', '.join(f'{k} {v}' for k, v in sorted(log.counts.items()))}), "
+          f"{time.perf_counter() - start:.2f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--requests", action="store_true",
+                        help="count the requests of a frame instead of timing runs")
     args = parser.parse_args()
     from moto.server import ThreadedMotoServer
 
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    log = RequestCount()
+    werkzeug = logging.getLogger("werkzeug")
+    werkzeug.setLevel(logging.INFO if args.requests else logging.ERROR)
+    werkzeug.addHandler(log)
+    werkzeug.propagate = False
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=args.requests)
     server.start()
     host, port = server.get_host_and_port()
     os.environ.setdefault("AWS_DEFAULT_REGION", "us-east-1")
@@ -75,6 +125,10 @@ def main() -> None:
     fsspec.filesystem("s3").mkdir("bench-results")
     sc = scene(args.steps)
     url = "s3://bench-results/run.zarr"
+    if args.requests:
+        count_requests(url, log)
+        server.stop()
+        return
     with tempfile.TemporaryDirectory() as tmp:
         local = Path(tmp) / "run.zarr"
         timed(sc, local)  # warm-up: the kernels loaded from the cache
