@@ -9,11 +9,11 @@ the queue, oldest first.
 from __future__ import annotations
 
 import logging
-import shutil
 import threading
 import time
 from pathlib import Path
 
+from pipebed import storage
 from pipebed.server.db.jobstore import JobStore
 from pipebed.server.db.records import JobRecord, JobStatus
 from pipebed.server.files import DiskReserve, JobFiles, disk_full, exclusive
@@ -33,7 +33,7 @@ class Scheduler:
         executor: Executor,
         data_dir: Path,
         *,
-        results_dir: Path | None = None,
+        results_dir: storage.Place | None = None,
         attempt_key: bytes = b"",
         server_url: str | None = None,
         threads: int,
@@ -46,7 +46,7 @@ class Scheduler:
         max_history: int = 10_000,
     ) -> None:
         self.store, self.executor, self.data_dir = store, executor, Path(data_dir)
-        self.results_dir = Path(results_dir) if results_dir else self.data_dir / "jobs"
+        self.results_dir = storage.location(results_dir or self.data_dir / "jobs")
         self.attempt_key, self.server_url = attempt_key, server_url
         if executor.remote and server_url is None:
             raise ValueError(f"the {executor.name} executor needs the URL workers reach")
@@ -203,5 +203,5 @@ class Scheduler:
             with exclusive(files.lock) as locked:
                 if not locked:
                     return False
-                shutil.rmtree(files.root)
+                storage.remove(files.root)
         return True
