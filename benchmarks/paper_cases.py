@@ -22,7 +22,7 @@ import zarr
 
 from pipebed.engine import Scene, run
 from pipebed.engine.plots import plot_store
-from pipebed.engine.store import read_attrs
+from pipebed.engine.store import has_checkpoint, read_attrs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "scenes"
@@ -55,6 +55,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "runs")
     ap.add_argument("--cases", default="case1,case2,case3",
                     help="the cases to run now (the others are read from their stores)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the cases to run from their stores' checkpoints")
     ap.add_argument("--partial", action="store_true",
                     help="also report stores still running (averages up to their last frame)")
     args = ap.parse_args()
@@ -72,7 +74,8 @@ def main() -> None:
         scenes[case] = scene
         store = args.out / f"{case}.zarr"
         if case in to_run:
-            run(scene, store, overwrite=True)
+            resume = args.resume and has_checkpoint(store)
+            run(scene, store, resume=resume, overwrite=not resume)
         if not store.exists():
             print(f"{case}: no store at {store}; skipped")
             continue
