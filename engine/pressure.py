@@ -17,9 +17,18 @@ tridiagonal system (the CaNS way)
 cyclic when x is periodic (Sherman-Morrison), with phi_0 = phi_1 and phi_{n+1} = phi_n when x is
 walled, solved directly (Thomas) with the elimination factors computed once. The pair (0, 0),
 singular, is solved by a transform along x with its mean set to zero.
+
+The transforms are pyFFTW's (FFTW plans built once per solver, on aligned buffers the solver
+keeps, with Numba's thread count): REDFT10 (DCT-II) along walled axes in place, r2c along
+periodic ones, and back with c2r and REDFT01 (DCT-III). FFTW does not normalise; the factor
+1 / prod(2 n_walled n_periodic) is folded into the lines (their h^2) or the eigenvalues, so the
+result is scipy.fft's (``norm="backward"``) to round-off. Without pyfftw installed, or with
+``backend="scipy"``, scipy.fft does the same transforms.
 """
 
 from __future__ import annotations
+
+from typing import Literal
 
 import numpy as np
 import scipy.fft as sfft
@@ -27,6 +36,15 @@ from numba import get_num_threads, njit, prange
 
 from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
 from .grid import Grid
+
+try:
+    import pyfftw
+except ImportError:  # the scipy.fft transforms do the work
+    pyfftw = None
+
+PLANNER = "FFTW_MEASURE"
+"""FFTW's planner flag: MEASURE plans a 320 x 96 x 96 grid's transforms in about a second, once
+per solver (FFTW keeps the wisdom in the process, so a second solver on that grid plans at once)."""
 
 
 @njit(parallel=True, cache=True)
@@ -45,18 +63,30 @@ def divergence(u: np.ndarray, v: np.ndarray, w: np.ndarray, dx: float, scale: fl
 
 @njit(parallel=True, cache=True)
 def correct(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray, phi: np.ndarray,
-            dx: float, zeta_dt: float) -> None:
-    """(10) and (11) on the interior; phi is padded with filled ghosts."""
-    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+            walled: np.ndarray, dx: float, zeta_dt: float) -> None:
+    """(10) and (11) on the interior, reading phi unpadded (the solver's own array): the
+    neighbour past the last cell is phi's ghost, cell 0 along a periodic axis, the last cell
+    itself along a walled one (even mirror, the Neumann condition of (9)); so phi needs no
+    padded copy and no ghost fill."""
+    nx, ny, nz = phi.shape
     f = zeta_dt / dx
-    for i in prange(1, nx + 1):
-        for j in range(1, ny + 1):
-            for k in range(1, nz + 1):
+    for i in prange(nx):
+        ip = i + 1 if i + 1 < nx else (nx - 1 if walled[0] else 0)
+        for j in range(ny):
+            jp = j + 1 if j + 1 < ny else (ny - 1 if walled[1] else 0)
+            for k in range(nz - 1):
                 c = phi[i, j, k]
-                u[i, j, k] -= f * (phi[i + 1, j, k] - c)
-                v[i, j, k] -= f * (phi[i, j + 1, k] - c)
-                w[i, j, k] -= f * (phi[i, j, k + 1] - c)
-                p[i, j, k] += c
+                u[i + 1, j + 1, k + 1] -= f * (phi[ip, j, k] - c)
+                v[i + 1, j + 1, k + 1] -= f * (phi[i, jp, k] - c)
+                w[i + 1, j + 1, k + 1] -= f * (phi[i, j, k + 1] - c)
+                p[i + 1, j + 1, k + 1] += c
+            k = nz - 1
+            kp = nz - 1 if walled[2] else 0
+            c = phi[i, j, k]
+            u[i + 1, j + 1, k + 1] -= f * (phi[ip, j, k] - c)
+            v[i + 1, j + 1, k + 1] -= f * (phi[i, jp, k] - c)
+            w[i + 1, j + 1, k + 1] -= f * (phi[i, j, kp] - c)
+            p[i + 1, j + 1, k + 1] += c
 
 
 @njit(parallel=True, cache=True)
@@ -66,14 +96,6 @@ def _divide(hat: np.ndarray, eig: np.ndarray) -> None:
             for k in range(hat.shape[2]):
                 e = eig[i, j, k]
                 hat[i, j, k] = hat[i, j, k] / e if e != 0.0 else 0.0
-
-
-@njit(parallel=True, cache=True)
-def _to_padded(src: np.ndarray, dst: np.ndarray) -> None:
-    for i in prange(src.shape[0]):
-        for j in range(src.shape[1]):
-            for k in range(src.shape[2]):
-                dst[i + 1, j + 1, k + 1] = src[i, j, k]
 
 
 @njit(parallel=True, cache=True)
@@ -105,22 +127,87 @@ def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarra
                     d[i, j, k] -= s[j, k] * z[i, j, k]
 
 
+class PlannedTransforms:
+    """pyFFTW plans over ``axes`` of one real aligned buffer ``real`` (the solver's right-hand
+    side and its result): ``forward`` is REDFT10 along ``walled`` (in place), then r2c along
+    ``periodic`` into ``hat`` (``real`` itself when no axis is periodic); ``inverse`` undoes it
+    up to the factor ``scale`` = 1 / prod(2 n_walled n_periodic), left to the caller."""
+
+    def __init__(self, shape: tuple[int, ...], walled: tuple[int, ...],
+                 periodic: tuple[int, ...], threads: int) -> None:
+        flags = (PLANNER, "FFTW_DESTROY_INPUT")
+        self.real = pyfftw.zeros_aligned(shape, dtype=np.float64)
+        self.hat = self.real
+        self.scale = 1.0 / float(np.prod([2 * shape[a] for a in walled] +
+                                         [shape[a] for a in periodic]))
+        self._forward: list = []
+        self._inverse: list = []
+        if walled:
+            self._forward.append(pyfftw.FFTW(
+                self.real, self.real, axes=walled, direction=["FFTW_REDFT10"] * len(walled),
+                flags=flags, threads=threads))
+            self._inverse.append(pyfftw.FFTW(
+                self.real, self.real, axes=walled, direction=["FFTW_REDFT01"] * len(walled),
+                flags=flags, threads=threads))
+        if periodic:
+            spectral = list(shape)
+            spectral[periodic[-1]] = shape[periodic[-1]] // 2 + 1
+            self.hat = pyfftw.zeros_aligned(tuple(spectral), dtype=np.complex128)
+            self._forward.append(pyfftw.FFTW(self.real, self.hat, axes=periodic, flags=flags,
+                                             threads=threads))
+            self._inverse.insert(0, pyfftw.FFTW(self.hat, self.real, axes=periodic,
+                                                direction="FFTW_BACKWARD", flags=flags,
+                                                threads=threads))
+        self.real[...] = 0.0  # the planner (MEASURE) wrote into the buffers
+        self.hat[...] = 0.0
+
+    def forward(self) -> np.ndarray:
+        for plan in self._forward:
+            plan.execute()
+        return self.hat
+
+    def inverse(self) -> np.ndarray:
+        for plan in self._inverse:
+            plan.execute()
+        return self.real
+
+
 class PoissonSolver:
     """Exact solver of the discrete Poisson equation on the grid: transforms along y and z and
-    tridiagonal lines along x, or (``lines=False``) transforms along every axis."""
+    tridiagonal lines along x, or (``lines=False``) transforms along every axis. ``backend``
+    "fftw" (planned pyFFTW transforms, the default when pyfftw is installed) or "scipy"."""
 
-    def __init__(self, grid: Grid, lines: bool | None = None) -> None:
+    def __init__(self, grid: Grid, lines: bool | None = None,
+                 backend: Literal["fftw", "scipy"] | None = None) -> None:
         self.grid = grid
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
         self.periodic_axes = tuple(a for a in range(3) if grid.periodic[a])
         self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
-        self.rhs = np.zeros(grid.shape)
-        self.phi = grid.zeros()
         self.lines = grid.shape[0] > 2 and (lines is None or lines)
         if self.lines:
             self._factor_lines()
         else:
             self._eigenvalues()
+        self.backend = backend or ("fftw" if pyfftw is not None else "scipy")
+        if self.backend == "fftw" and pyfftw is None:
+            raise ImportError("backend 'fftw' needs pyfftw (pip install pyfftw)")
+        self.plans: PlannedTransforms | None = None
+        if self.backend == "fftw":
+            self.plans = PlannedTransforms(grid.shape, *self._axes(), get_num_threads())
+            self.rhs = self.plans.real
+        else:
+            self.rhs = np.zeros(grid.shape)
+        scale = self.plans.scale if self.plans is not None else 1.0
+        self._h2 = grid.dx**2 * scale
+        self._scale = scale
+        if not self.lines:
+            self.eig = self.eig / scale
+
+    def _axes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(walled, periodic) axes the transforms run along."""
+        if self.lines:
+            return self.cross_walled, self.cross_periodic
+        return self.wall_axes, self.periodic_axes
 
     def _eigenvalues(self) -> None:
         """The modified wavenumbers summed over the three axes, on the spectral grid."""
@@ -218,30 +305,38 @@ class PoissonSolver:
 
     def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
         """Return phi (unpadded) with lap phi = rhs; the mean of phi is zero. With
-        ``overwrite`` the transforms may work in rhs's memory (rhs is lost, phi may share it):
-        no arrays of grid size are allocated along the way."""
+        ``overwrite`` the transforms may work in rhs's memory and phi may be the solver's own
+        buffer (valid until the next solve): no arrays of grid size are allocated along the
+        way; rhs = ``self.rhs`` spares the copy into the planned buffer."""
+        walled, periodic = self._axes()
         workers = get_num_threads()
-        if self.lines:
-            walled, periodic = self.cross_walled, self.cross_periodic
+        if self.plans is not None:
+            if rhs is not self.plans.real:
+                np.copyto(self.plans.real, rhs)
+            hat = self.plans.forward()
+        else:
             hat = self._forward(rhs, walled, periodic, workers, overwrite)
-            line = self._x_line(hat[:, 0, 0])
-            _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self.grid.dx**2,
-                         self.cyclic, self._s)
+        if self.lines:
+            line = self._x_line(hat[:, 0, 0] * self._scale)
+            _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self._h2, self.cyclic,
+                         self._s)
             hat[:, 0, 0] = line
         else:
-            walled, periodic = self.wall_axes, self.periodic_axes
-            hat = np.ascontiguousarray(self._forward(rhs, walled, periodic, workers, overwrite))
+            hat = np.ascontiguousarray(hat)
             _divide(hat, self.eig)
+        if self.plans is not None:
+            phi = self.plans.inverse()
+            return phi if overwrite else phi.copy()
         return self._inverse(hat, walled, periodic, workers)
 
     def project(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 zeta_dt: float) -> None:
         """Make (u, v, w) discretely divergence-free, (9)-(11). The ghosts of u, v, w must be
-        filled on entry (the divergence reads them); those of u, v, w and p are on exit."""
+        filled on entry (the divergence reads them); those of u, v, w and p are on exit. The
+        divergence is written into the transforms' own buffer, the correction reads phi where
+        the inverse transform left it."""
         divergence(u, v, w, self.grid.dx, 1.0 / zeta_dt, self.rhs)
         phi = self.solve(self.rhs, overwrite=True)
-        _to_padded(np.ascontiguousarray(phi), self.phi)
-        fill_ghosts(self.phi, PRESSURE, self.walled)
-        correct(u, v, w, p, self.phi, self.grid.dx, zeta_dt)
+        correct(u, v, w, p, np.ascontiguousarray(phi), self.walled, self.grid.dx, zeta_dt)
         fill_velocity_ghosts(u, v, w, self.walled)
         fill_ghosts(p, PRESSURE, self.walled)

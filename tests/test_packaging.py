@@ -15,7 +15,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("numba", "numpy", "scipy", "viser", "dask", "distributed", "matplotlib", "zarr",
-         "xarray", "fastapi", "uvicorn")
+         "xarray", "fastapi", "uvicorn", "pyfftw")
 
 
 def test_no_module_imports_the_bare_folder_names() -> None:

@@ -1,0 +1,200 @@
+"""Pressure solve and fluid step cost, before/after, side by side in one run (issue 15).
+
+    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_pressure.py \
+        [--grids 320x96x96,160x48x48] [--steps 5] [--repeat 9]
+
+Every figure is also given in field copies: the median time of ``np.copyto`` of one float64
+field of the grid's cells, taken in the same run (the yardstick of issue 15), so a loaded
+machine inflates numerator and denominator alike. Per grid (nx x ny x nz) it prints:
+
+1. the particle-free pipe's step (three RK3 stages, seamless wall, flow-rate control) with the
+   pressure solver on scipy.fft (before) and on planned pyFFTW transforms (after), the two
+   simulations stepped in turn, by part (``Simulation.timers``), median over ``--steps``
+   rounds of one step each;
+2. one projection (9)-(11) split into its passes, for both backends and for the pipe's box as it
+   is (periodic in y and z: complex transforms) and as walled in y and z (real DCTs and real
+   lines, lever 1), rounds alternated, medians over ``--repeat``;
+3. what fusing the correction with phi's ghosts removed: the padded copy of phi and its ghost
+   fill that the correction read before, timed alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+from bench_fluid import scene_for
+from numba import get_num_threads
+
+from pipebed.engine.boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from pipebed.engine.grid import Grid
+from pipebed.engine.pressure import PoissonSolver, _solve_lines, correct, divergence
+from pipebed.engine.simulation import Simulation
+
+BACKENDS = ("scipy", "fftw")
+BOXES = {"periodic y-z": (), "walled y-z": ("y-", "y+", "z-", "z+")}
+
+
+def copy_time(shape: tuple[int, int, int], repeat: int) -> float:
+    """Median seconds of copying one float64 field of ``shape`` (the yardstick)."""
+    src = np.random.default_rng(0).standard_normal(shape)
+    dst = np.empty_like(src)
+    times = []
+    for _ in range(repeat + 1):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        times.append(time.perf_counter() - start)
+    return float(np.median(times[1:]))
+
+
+def step_parts(shape: tuple[int, int, int], steps: int) -> dict[str, dict[str, float]]:
+    """Seconds per step by part of the pipe, per backend, the simulations stepped in turn."""
+    nx, ny, _ = shape
+    sims = {}
+    for backend in BACKENDS:
+        sim = Simulation(scene_for(ny, nx, True))
+        sim.pressure = PoissonSolver(sim.grid, backend=backend)
+        sim.run_steps(2)  # compile, plan and warm up
+        sims[backend] = sim
+    rounds: dict[str, list[dict[str, float]]] = {b: [] for b in BACKENDS}
+    for _ in range(steps):
+        for backend, sim in sims.items():
+            sim.timers.clear()
+            start = time.perf_counter()
+            sim.step()
+            parts = dict(sim.timers)
+            parts["step"] = time.perf_counter() - start
+            rounds[backend].append(parts)
+    return {b: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for b, rs in rounds.items()}
+
+
+def projection_parts(solver: PoissonSolver, repeat: int,
+                     rng: np.random.Generator) -> list[dict[str, float]]:
+    """Seconds of each pass of ``solver.project`` (the same calls in the same order), once per
+    round, on a random field with filled ghosts."""
+    grid = solver.grid
+    walled = solver.walled
+    u, v, w, p = (grid.zeros() for _ in range(4))
+    for f in (u, v, w):
+        f[1:-1, 1:-1, 1:-1] = rng.standard_normal(grid.shape)
+    for a, f in enumerate((u, v, w)):
+        if walled[a]:
+            np.moveaxis(f, a, 0)[grid.shape[a]] = 0.0
+    fill_velocity_ghosts(u, v, w, walled)
+    zeta_dt = 1e-3
+    out = []
+    for _ in range(repeat):
+        t = [time.perf_counter()]
+        divergence(u, v, w, grid.dx, 1.0 / zeta_dt, solver.rhs)
+        t.append(time.perf_counter())
+        phi = solver.solve(solver.rhs, overwrite=True)
+        t.append(time.perf_counter())
+        correct(u, v, w, p, np.ascontiguousarray(phi), walled, grid.dx, zeta_dt)
+        t.append(time.perf_counter())
+        fill_velocity_ghosts(u, v, w, walled)
+        fill_ghosts(p, PRESSURE, walled)
+        t.append(time.perf_counter())
+        out.append(dict(zip(("divergence", "solve", "correction", "ghosts"), np.diff(t),
+                            strict=True)))
+    return out
+
+
+def solve_split(solver: PoissonSolver, repeat: int) -> list[dict[str, float]]:
+    """Seconds of the forward transforms, the lines and the inverse transforms of one solve."""
+    walled, periodic = solver._axes()
+    rhs = np.random.default_rng(1).standard_normal(solver.grid.shape)
+    out = []
+    for _ in range(repeat):
+        np.copyto(solver.rhs, rhs)
+        workers = get_num_threads()
+        t0 = time.perf_counter()
+        if solver.plans is not None:
+            hat = solver.plans.forward()
+        else:
+            hat = solver._forward(solver.rhs, walled, periodic, workers, True)
+        t1 = time.perf_counter()
+        line = solver._x_line(hat[:, 0, 0] * solver._scale)
+        _solve_lines(hat, solver.inv, solver.z, solver.gamma, solver.fact, solver._h2,
+                     solver.cyclic, solver._s)
+        hat[:, 0, 0] = line
+        t2 = time.perf_counter()
+        if solver.plans is not None:
+            solver.plans.inverse()
+        else:
+            solver._inverse(hat, walled, periodic, workers)
+        t3 = time.perf_counter()
+        out.append({"forward": t1 - t0, "lines": t2 - t1, "inverse": t3 - t2})
+    return out
+
+
+def medians(rounds: list[dict[str, float]]) -> dict[str, float]:
+    return {k: float(np.median([r[k] for r in rounds])) for k in rounds[0]}
+
+
+def alternate(variants: dict[str, Callable[[], list[dict[str, float]]]],
+              repeat: int) -> dict[str, dict[str, float]]:
+    """Run each variant one round at a time, in turn, ``repeat`` rounds; medians per part."""
+    rounds: dict[str, list[dict[str, float]]] = {k: [] for k in variants}
+    for _ in range(repeat):
+        for name, run in variants.items():
+            rounds[name] += run()
+    return {k: medians(v) for k, v in rounds.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--grids", default="320x96x96,160x48x48", help="nx x ny x nz list")
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=9)
+    args = ap.parse_args()
+    print(f"threads: {get_num_threads()}")
+    for spec in args.grids.split(","):
+        shape = tuple(int(x) for x in spec.split("x"))
+        n = int(np.prod(shape))
+        copy = copy_time(shape, 4 * args.repeat)
+        per_cell = 1e9 / n
+        print(f"\n{spec} = {n:,} cells; one field copy {copy * 1e3:.2f} ms "
+              f"= {copy * per_cell:.2f} ns/cell")
+
+        def show(seconds: float, per_cell: float = per_cell, copy: float = copy) -> str:
+            return f"{seconds * per_cell:6.1f} ns/cell {seconds / copy:6.1f} copies"
+
+        steps = step_parts(shape, args.steps)  # type: ignore[arg-type]
+        print("  pipe step (3 stages), median of rounds of one step:  scipy | fftw | ratio")
+        for part in steps["scipy"]:
+            a, b = steps["scipy"][part], steps["fftw"][part]
+            print(f"    {part:20s} {show(a)} | {show(b)} | {b / a:.2f}")
+
+        rng = np.random.default_rng(2)
+        solvers = {(box, backend): PoissonSolver(Grid(shape, 1.0, walls), backend=backend)
+                   for box, walls in BOXES.items() for backend in BACKENDS}
+        for s in solvers.values():  # compile the kernels on each dtype and warm up
+            projection_parts(s, 1, rng)
+        proj = alternate({f"{box}, {backend}": (lambda s=s: projection_parts(s, 1, rng))  # noqa: B023
+                          for (box, backend), s in solvers.items()}, args.repeat)
+        split = alternate({f"{box}, {backend}": (lambda s=s: solve_split(s, 1))
+                           for (box, backend), s in solvers.items()}, args.repeat)
+        print("  one projection by pass (ns/cell, field copies in brackets), median:")
+        for name, parts in proj.items():
+            total = sum(parts.values())
+            cells = "  ".join(f"{k} {v * per_cell:5.1f} ({v / copy:4.1f})"
+                              for k, v in (parts | split[name]).items())
+            print(f"    {name:22s} total {total * per_cell:5.1f} ({total / copy:4.1f})  {cells}")
+
+        phi = np.random.default_rng(3).standard_normal(shape)
+        padded = Grid(shape, 1.0).zeros()
+        walled = np.zeros(3, dtype=np.int64)
+        removed = []
+        for _ in range(args.repeat + 1):
+            start = time.perf_counter()
+            padded[1:-1, 1:-1, 1:-1] = phi
+            fill_ghosts(padded, PRESSURE, walled)
+            removed.append(time.perf_counter() - start)
+        print(f"  removed by the fused correction (padded copy of phi + its ghost fill, once "
+              f"per stage): {show(float(np.median(removed[1:])))}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""The pressure solver's transforms: planned pyFFTW against scipy.fft, the fallback without pyfftw,
+and the correction that reads phi unpadded (engine/pressure.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipebed.engine import pressure
+from pipebed.engine.boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from pipebed.engine.grid import Grid
+from pipebed.engine.pressure import PoissonSolver, correct, divergence
+
+WALLS = [(), ("y-", "y+"), ("z-", "z+"), ("y-", "y+", "z-", "z+"), ("x-", "x+"),
+         ("x-", "x+", "y-", "y+", "z-", "z+")]
+
+
+def random_rhs(grid: Grid, seed: int = 5) -> np.ndarray:
+    rhs = np.random.default_rng(seed).standard_normal(grid.shape)
+    return rhs - rhs.mean()
+
+
+def random_velocity(grid: Grid, walled: np.ndarray, seed: int = 7) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    fields = [grid.zeros() for _ in range(3)]
+    for a, f in enumerate(fields):
+        f[1:-1, 1:-1, 1:-1] = rng.standard_normal(grid.shape)
+        if walled[a]:  # no flow through the walls
+            np.moveaxis(f, a, 0)[grid.shape[a]] = 0.0
+    fill_velocity_ghosts(*fields, walled)
+    return fields
+
+
+@pytest.mark.parametrize("walls", WALLS)
+@pytest.mark.parametrize("lines", [True, False])
+def test_planned_fftw_transforms_give_the_scipy_solution(walls, lines):
+    """REDFT10/REDFT01 on walled axes and r2c/c2r on periodic ones, with FFTW's missing
+    normalisation folded into the lines or the eigenvalues: scipy.fft's phi to 1e-12."""
+    pytest.importorskip("pyfftw")
+    grid = Grid((24, 18, 14), 0.1, walls)
+    rhs = random_rhs(grid)
+    fftw = PoissonSolver(grid, lines, backend="fftw")
+    ref = PoissonSolver(grid, lines, backend="scipy").solve(rhs)
+    for _ in range(2):  # the plans and buffers are reused
+        phi = fftw.solve(rhs)
+        np.testing.assert_allclose(phi, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_array_equal(rhs, random_rhs(grid))  # without overwrite rhs is kept
+    assert fftw.rhs is fftw.plans.real
+
+
+@pytest.mark.parametrize("walls", [(), ("y-", "y+", "z-", "z+")])
+def test_projection_is_the_same_on_both_backends(walls):
+    pytest.importorskip("pyfftw")
+    grid = Grid((20, 16, 12), 0.1, walls)
+    walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+    out = {}
+    for backend in ("fftw", "scipy"):
+        u, v, w = random_velocity(grid, walled)
+        p = grid.zeros()
+        PoissonSolver(grid, backend=backend).project(u, v, w, p, 1e-3)
+        out[backend] = (u, v, w, p)
+    for a, b in zip(out["fftw"], out["scipy"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+
+
+def test_without_pyfftw_the_solver_falls_back_to_scipy(monkeypatch):
+    grid = Grid((16, 12, 10), 0.1, ("z-", "z+"))
+    rhs = random_rhs(grid)
+    monkeypatch.setattr(pressure, "pyfftw", None)
+    solver = PoissonSolver(grid)
+    assert solver.backend == "scipy" and solver.plans is None
+    with pytest.raises(ImportError, match="pyfftw"):
+        PoissonSolver(grid, backend="fftw")
+    phi = solver.solve(rhs)
+    reference = PoissonSolver(grid, lines=False).solve(rhs)
+    np.testing.assert_allclose(phi, reference, rtol=0, atol=1e-13 * np.abs(phi).max())
+    walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+    u, v, w = random_velocity(grid, walled)
+    solver.project(u, v, w, grid.zeros(), 1e-3)
+    div = np.empty(grid.shape)
+    divergence(u, v, w, grid.dx, 1.0, div)
+    assert np.abs(div).max() * grid.dx < 1e-12
+
+
+@pytest.mark.parametrize("walls", WALLS)
+def test_the_correction_reads_phi_unpadded_as_its_ghosts_would_be_filled(walls):
+    """(10)-(11) with phi's neighbour past the last cell taken as the ghost fill would set it
+    (periodic image or even mirror) equals the correction on phi padded and filled."""
+    grid = Grid((9, 7, 6), 0.5, walls)
+    walled = np.array([not p for p in grid.periodic], dtype=np.int64)
+    phi = np.random.default_rng(3).standard_normal(grid.shape)
+    padded = grid.zeros()
+    padded[1:-1, 1:-1, 1:-1] = phi
+    fill_ghosts(padded, PRESSURE, walled)
+    fields = random_velocity(grid, walled)
+    expected = [f.copy() for f in fields]
+    p = grid.zeros()
+    zeta_dt = 0.3
+    inner = (slice(1, -1),) * 3
+    for a, f in enumerate(expected):
+        ahead = [slice(1, -1)] * 3
+        ahead[a] = slice(2, None)
+        f[inner] -= zeta_dt / grid.dx * (padded[tuple(ahead)] - padded[inner])
+    correct(*fields, p, phi, walled, grid.dx, zeta_dt)
+    for f, e in zip(fields, expected, strict=True):
+        np.testing.assert_allclose(f, e, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(p[inner], phi)
