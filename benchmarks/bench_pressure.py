@@ -14,8 +14,9 @@ machine inflates numerator and denominator alike. Per grid (nx x ny x nz) it pri
 2. one projection (9)-(11) split into its passes, for both backends and for the pipe's box as it
    is (periodic in y and z: complex transforms) and as walled in y and z (real DCTs and real
    lines, lever 1), rounds alternated, medians over ``--repeat``;
-3. what fusing the correction with phi's ghosts removed: the padded copy of phi and its ghost
-   fill that the correction read before, timed alone.
+3. the passes that fusing the correction took out, timed alone: the padded copy of phi and its
+   ghost fill that the correction read before, and the ghost fills of u, v, w, p that now run
+   inside the correction's pass.
 """
 
 from __future__ import annotations
@@ -93,10 +94,7 @@ def projection_parts(solver: PoissonSolver, repeat: int,
         t.append(time.perf_counter())
         correct(u, v, w, p, np.ascontiguousarray(phi), walled, grid.dx, zeta_dt)
         t.append(time.perf_counter())
-        fill_velocity_ghosts(u, v, w, walled)
-        fill_ghosts(p, PRESSURE, walled)
-        t.append(time.perf_counter())
-        out.append(dict(zip(("divergence", "solve", "correction", "ghosts"), np.diff(t),
+        out.append(dict(zip(("divergence", "solve", "correction+ghosts"), np.diff(t),
                             strict=True)))
     return out
 
@@ -184,17 +182,22 @@ def main() -> None:
             print(f"    {name:22s} total {total * per_cell:5.1f} ({total / copy:4.1f})  {cells}")
 
         phi = np.random.default_rng(3).standard_normal(shape)
-        padded = Grid(shape, 1.0).zeros()
+        fields = [Grid(shape, 1.0).zeros() for _ in range(4)]
         walled = np.zeros(3, dtype=np.int64)
-        removed = []
+        removed: dict[str, list[float]] = {"phi": [], "ghosts": []}
         for _ in range(args.repeat + 1):
             start = time.perf_counter()
-            padded[1:-1, 1:-1, 1:-1] = phi
-            fill_ghosts(padded, PRESSURE, walled)
-            removed.append(time.perf_counter() - start)
-        print(f"  removed by the fused correction (padded copy of phi + its ghost fill, once "
-              f"per stage): {show(float(np.median(removed[1:])))}")
-
+            fields[3][1:-1, 1:-1, 1:-1] = phi
+            fill_ghosts(fields[3], PRESSURE, walled)
+            middle = time.perf_counter()
+            fill_velocity_ghosts(*fields[:3], walled)
+            fill_ghosts(fields[3], PRESSURE, walled)
+            removed["phi"].append(middle - start)
+            removed["ghosts"].append(time.perf_counter() - middle)
+        print("  passes the fused correction took out, timed alone (once per stage; periodic):")
+        for name, label in (("phi", "padded copy of phi + its ghost fill"),
+                            ("ghosts", "ghost fill of u, v, w, p (4 calls)")):
+            print(f"    {label:36s} {show(float(np.median(removed[name][1:])))}")
 
 if __name__ == "__main__":
     main()

@@ -34,7 +34,7 @@ import numpy as np
 import scipy.fft as sfft
 from numba import get_num_threads, njit, prange
 
-from .boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
+from .boundary import PRESSURE, ghost_x, ghost_y, ghost_z
 from .grid import Grid
 
 try:
@@ -64,10 +64,13 @@ def divergence(u: np.ndarray, v: np.ndarray, w: np.ndarray, dx: float, scale: fl
 @njit(parallel=True, cache=True)
 def correct(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray, phi: np.ndarray,
             walled: np.ndarray, dx: float, zeta_dt: float) -> None:
-    """(10) and (11) on the interior, reading phi unpadded (the solver's own array): the
-    neighbour past the last cell is phi's ghost, cell 0 along a periodic axis, the last cell
-    itself along a walled one (even mirror, the Neumann condition of (9)); so phi needs no
-    padded copy and no ghost fill."""
+    """(10) and (11) on the interior, and the ghosts of u, v, w and p filled in the same pass
+    (``boundary.fill_ghosts``'s rules and values: z on each line while it is in cache, y on each
+    x-plane after its lines, x last over whole planes).
+
+    phi is read unpadded (the solver's own array): its neighbour past the last cell is its
+    ghost, cell 0 along a periodic axis, the last cell itself along a walled one (the even
+    mirror, the Neumann condition of (9)); so phi needs no padded copy and no ghost fill."""
     nx, ny, nz = phi.shape
     f = zeta_dt / dx
     for i in prange(nx):
@@ -87,6 +90,21 @@ def correct(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray, phi: np.
             v[i + 1, j + 1, k + 1] -= f * (phi[i, jp, k] - c)
             w[i + 1, j + 1, k + 1] -= f * (phi[i, j, kp] - c)
             p[i + 1, j + 1, k + 1] += c
+            ghost_z(u, i + 1, j + 1, 0, walled[2])
+            ghost_z(v, i + 1, j + 1, 1, walled[2])
+            ghost_z(w, i + 1, j + 1, 2, walled[2])
+            ghost_z(p, i + 1, j + 1, PRESSURE, walled[2])
+        for k in range(nz + 2):
+            ghost_y(u, i + 1, k, 0, walled[1])
+            ghost_y(v, i + 1, k, 1, walled[1])
+            ghost_y(w, i + 1, k, 2, walled[1])
+            ghost_y(p, i + 1, k, PRESSURE, walled[1])
+    for j in prange(ny + 2):
+        for k in range(nz + 2):
+            ghost_x(u, j, k, 0, walled[0])
+            ghost_x(v, j, k, 1, walled[0])
+            ghost_x(w, j, k, 2, walled[0])
+            ghost_x(p, j, k, PRESSURE, walled[0])
 
 
 @njit(parallel=True, cache=True)
@@ -334,9 +352,7 @@ class PoissonSolver:
         """Make (u, v, w) discretely divergence-free, (9)-(11). The ghosts of u, v, w must be
         filled on entry (the divergence reads them); those of u, v, w and p are on exit. The
         divergence is written into the transforms' own buffer, the correction reads phi where
-        the inverse transform left it."""
+        the inverse transform left it and fills the ghosts in its pass."""
         divergence(u, v, w, self.grid.dx, 1.0 / zeta_dt, self.rhs)
         phi = self.solve(self.rhs, overwrite=True)
         correct(u, v, w, p, np.ascontiguousarray(phi), self.walled, self.grid.dx, zeta_dt)
-        fill_velocity_ghosts(u, v, w, self.walled)
-        fill_ghosts(p, PRESSURE, self.walled)

@@ -83,9 +83,10 @@ def test_without_pyfftw_the_solver_falls_back_to_scipy(monkeypatch):
 
 
 @pytest.mark.parametrize("walls", WALLS)
-def test_the_correction_reads_phi_unpadded_as_its_ghosts_would_be_filled(walls):
-    """(10)-(11) with phi's neighbour past the last cell taken as the ghost fill would set it
-    (periodic image or even mirror) equals the correction on phi padded and filled."""
+def test_the_correction_reads_phi_unpadded_and_fills_the_ghosts_as_fill_ghosts_does(walls):
+    """(10)-(11) with phi's neighbour past the last cell taken as its ghost fill would set it
+    (periodic image or even mirror), and the ghosts of u, v, w, p filled in the same pass, equal
+    the correction on phi padded and filled followed by ``fill_ghosts`` of every field."""
     grid = Grid((9, 7, 6), 0.5, walls)
     walled = np.array([not p for p in grid.periodic], dtype=np.int64)
     phi = np.random.default_rng(3).standard_normal(grid.shape)
@@ -93,15 +94,21 @@ def test_the_correction_reads_phi_unpadded_as_its_ghosts_would_be_filled(walls):
     padded[1:-1, 1:-1, 1:-1] = phi
     fill_ghosts(padded, PRESSURE, walled)
     fields = random_velocity(grid, walled)
-    expected = [f.copy() for f in fields]
     p = grid.zeros()
+    p[1:-1, 1:-1, 1:-1] = np.random.default_rng(4).standard_normal(grid.shape)
+    fill_ghosts(p, PRESSURE, walled)
+    expected = [f.copy() for f in (*fields, p)]
     zeta_dt = 0.3
     inner = (slice(1, -1),) * 3
-    for a, f in enumerate(expected):
+    for a in range(3):
         ahead = [slice(1, -1)] * 3
         ahead[a] = slice(2, None)
-        f[inner] -= zeta_dt / grid.dx * (padded[tuple(ahead)] - padded[inner])
+        expected[a][inner] -= zeta_dt / grid.dx * (padded[tuple(ahead)] - padded[inner])
+    expected[3][inner] += phi
+    fill_velocity_ghosts(*expected[:3], walled)
+    fill_ghosts(expected[3], PRESSURE, walled)
+    for f in (*fields, p):  # stale ghosts on entry: the correction must write every one
+        f[0], f[-1], f[:, 0], f[:, -1], f[:, :, 0], f[:, :, -1] = (np.nan,) * 6
     correct(*fields, p, phi, walled, grid.dx, zeta_dt)
-    for f, e in zip(fields, expected, strict=True):
+    for f, e in zip((*fields, p), expected, strict=True):
         np.testing.assert_allclose(f, e, rtol=0, atol=1e-14)
-    np.testing.assert_array_equal(p[inner], phi)
