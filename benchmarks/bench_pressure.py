@@ -1,19 +1,19 @@
 """Pressure solve and fluid step cost, before/after, side by side in one run (issue 15).
 
     NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_pressure.py \
-        [--grids 320x96x96,160x48x48] [--steps 5] [--repeat 9]
+        [--grids 320x96x96,160x48x48] [--steps 7] [--repeat 9] [--stat median|min]
 
-Every figure is also given in field copies: the median time of ``np.copyto`` of one float64
-field of the grid's cells, taken in the same run (the yardstick of issue 15), so a loaded
-machine inflates numerator and denominator alike. Per grid (nx x ny x nz) it prints:
+Every figure is also given in field copies: the time (same statistic) of ``np.copyto`` of one
+float64 field of the grid's cells, taken in the same run (the yardstick of issue 15), so a
+loaded machine inflates numerator and denominator alike. Per grid (nx x ny x nz) it prints:
 
 1. the particle-free pipe's step (three RK3 stages, seamless wall, flow-rate control) with the
    pressure solver on scipy.fft (before) and on planned pyFFTW transforms (after), the two
-   simulations stepped in turn, by part (``Simulation.timers``), median over ``--steps``
+   simulations stepped in turn, by part (``Simulation.timers``), ``--stat`` over ``--steps``
    rounds of one step each;
 2. one projection (9)-(11) split into its passes, for both backends and for the pipe's box as it
    is (periodic in y and z: complex transforms) and as walled in y and z (real DCTs and real
-   lines, lever 1), rounds alternated, medians over ``--repeat``;
+   lines, lever 1), rounds alternated, ``--stat`` over ``--repeat``;
 3. the passes that fusing the correction took out, timed alone: the padded copy of phi and its
    ghost fill that the correction read before, and the ghost fills of u, v, w, p that now run
    inside the correction's pass.
@@ -36,6 +36,7 @@ from pipebed.engine.simulation import Simulation
 
 BACKENDS = ("scipy", "fftw")
 BOXES = {"periodic y-z": (), "walled y-z": ("y-", "y+", "z-", "z+")}
+STATISTIC: Callable[[list[float]], float] = np.median
 
 
 def copy_time(shape: tuple[int, int, int], repeat: int) -> float:
@@ -47,7 +48,7 @@ def copy_time(shape: tuple[int, int, int], repeat: int) -> float:
         start = time.perf_counter()
         np.copyto(dst, src)
         times.append(time.perf_counter() - start)
-    return float(np.median(times[1:]))
+    return summary(times[1:])
 
 
 def step_parts(shape: tuple[int, int, int], steps: int) -> dict[str, dict[str, float]]:
@@ -60,43 +61,47 @@ def step_parts(shape: tuple[int, int, int], steps: int) -> dict[str, dict[str, f
         sim.run_steps(2)  # compile, plan and warm up
         sims[backend] = sim
     rounds: dict[str, list[dict[str, float]]] = {b: [] for b in BACKENDS}
-    for _ in range(steps):
-        for backend, sim in sims.items():
+    for r in range(steps):
+        for backend in BACKENDS[:: 1 if r % 2 == 0 else -1]:  # either one first, in turn
+            sim = sims[backend]
             sim.timers.clear()
             start = time.perf_counter()
             sim.step()
             parts = dict(sim.timers)
             parts["step"] = time.perf_counter() - start
             rounds[backend].append(parts)
-    return {b: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for b, rs in rounds.items()}
+    return {b: summaries(rs) for b, rs in rounds.items()}
 
 
-def projection_parts(solver: PoissonSolver, repeat: int,
+def velocity_fields(grid: Grid) -> list[np.ndarray]:
+    """u, v, w, p of ``grid``, every page written once (no first touch inside a timing)."""
+    fields = [grid.zeros() for _ in range(4)]
+    for f in fields:
+        f.fill(0.0)
+    return fields
+
+
+def projection_parts(solver: PoissonSolver, fields: list[np.ndarray],
                      rng: np.random.Generator) -> list[dict[str, float]]:
-    """Seconds of each pass of ``solver.project`` (the same calls in the same order), once per
-    round, on a random field with filled ghosts."""
+    """Seconds of each pass of ``solver.project`` (the same calls in the same order), one round
+    on a new random velocity with filled ghosts (written into ``fields`` before the clock)."""
     grid = solver.grid
     walled = solver.walled
-    u, v, w, p = (grid.zeros() for _ in range(4))
-    for f in (u, v, w):
-        f[1:-1, 1:-1, 1:-1] = rng.standard_normal(grid.shape)
+    u, v, w, p = fields
     for a, f in enumerate((u, v, w)):
+        f[1:-1, 1:-1, 1:-1] = rng.standard_normal(grid.shape)
         if walled[a]:
             np.moveaxis(f, a, 0)[grid.shape[a]] = 0.0
     fill_velocity_ghosts(u, v, w, walled)
     zeta_dt = 1e-3
-    out = []
-    for _ in range(repeat):
-        t = [time.perf_counter()]
-        divergence(u, v, w, grid.dx, 1.0 / zeta_dt, solver.rhs)
-        t.append(time.perf_counter())
-        phi = solver.solve(solver.rhs, overwrite=True)
-        t.append(time.perf_counter())
-        correct(u, v, w, p, np.ascontiguousarray(phi), walled, grid.dx, zeta_dt)
-        t.append(time.perf_counter())
-        out.append(dict(zip(("divergence", "solve", "correction+ghosts"), np.diff(t),
-                            strict=True)))
-    return out
+    t = [time.perf_counter()]
+    divergence(u, v, w, grid.dx, 1.0 / zeta_dt, solver.rhs)
+    t.append(time.perf_counter())
+    phi = solver.solve(solver.rhs, overwrite=True)
+    t.append(time.perf_counter())
+    correct(u, v, w, p, np.ascontiguousarray(phi), walled, grid.dx, zeta_dt)
+    t.append(time.perf_counter())
+    return [dict(zip(("divergence", "solve", "correction+ghosts"), np.diff(t), strict=True))]
 
 
 def solve_split(solver: PoissonSolver, repeat: int) -> list[dict[str, float]]:
@@ -127,27 +132,37 @@ def solve_split(solver: PoissonSolver, repeat: int) -> list[dict[str, float]]:
     return out
 
 
-def medians(rounds: list[dict[str, float]]) -> dict[str, float]:
-    return {k: float(np.median([r[k] for r in rounds])) for k in rounds[0]}
+def summary(times: list[float]) -> float:
+    """The statistic of ``--stat`` over rounds: the median, or the minimum (the least disturbed
+    round, when other processes share the cores)."""
+    return float(STATISTIC(times))
+
+
+def summaries(rounds: list[dict[str, float]]) -> dict[str, float]:
+    return {k: summary([r[k] for r in rounds]) for k in rounds[0]}
 
 
 def alternate(variants: dict[str, Callable[[], list[dict[str, float]]]],
               repeat: int) -> dict[str, dict[str, float]]:
-    """Run each variant one round at a time, in turn, ``repeat`` rounds; medians per part."""
+    """Run each variant one round at a time, in turn, ``repeat`` rounds; ``summary`` per part."""
     rounds: dict[str, list[dict[str, float]]] = {k: [] for k in variants}
-    for _ in range(repeat):
-        for name, run in variants.items():
-            rounds[name] += run()
-    return {k: medians(v) for k, v in rounds.items()}
+    names = list(variants)
+    for r in range(repeat):
+        for name in names[:: 1 if r % 2 == 0 else -1]:  # the order reversed every other round
+            rounds[name] += variants[name]()
+    return {k: summaries(v) for k, v in rounds.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--grids", default="320x96x96,160x48x48", help="nx x ny x nz list")
-    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=7)
     ap.add_argument("--repeat", type=int, default=9)
+    ap.add_argument("--stat", choices=("median", "min"), default="median")
     args = ap.parse_args()
-    print(f"threads: {get_num_threads()}")
+    global STATISTIC
+    STATISTIC = np.median if args.stat == "median" else np.min
+    print(f"threads: {get_num_threads()}; {args.stat} over rounds")
     for spec in args.grids.split(","):
         shape = tuple(int(x) for x in spec.split("x"))
         n = int(np.prod(shape))
@@ -160,7 +175,7 @@ def main() -> None:
             return f"{seconds * per_cell:6.1f} ns/cell {seconds / copy:6.1f} copies"
 
         steps = step_parts(shape, args.steps)  # type: ignore[arg-type]
-        print("  pipe step (3 stages), median of rounds of one step:  scipy | fftw | ratio")
+        print("  pipe step (3 stages), rounds of one step:  scipy | fftw | ratio")
         for part in steps["scipy"]:
             a, b = steps["scipy"][part], steps["fftw"][part]
             print(f"    {part:20s} {show(a)} | {show(b)} | {b / a:.2f}")
@@ -168,13 +183,15 @@ def main() -> None:
         rng = np.random.default_rng(2)
         solvers = {(box, backend): PoissonSolver(Grid(shape, 1.0, walls), backend=backend)
                    for box, walls in BOXES.items() for backend in BACKENDS}
-        for s in solvers.values():  # compile the kernels on each dtype and warm up
-            projection_parts(s, 1, rng)
-        proj = alternate({f"{box}, {backend}": (lambda s=s: projection_parts(s, 1, rng))  # noqa: B023
+        fields = {box: velocity_fields(Grid(shape, 1.0, walls)) for box, walls in BOXES.items()}
+        for (box, _), s in solvers.items():  # compile the kernels on each dtype and warm up
+            projection_parts(s, fields[box], rng)
+        proj = alternate({f"{box}, {backend}": (lambda s=s, f=fields[box]:
+                                                projection_parts(s, f, rng))  # noqa: B023
                           for (box, backend), s in solvers.items()}, args.repeat)
         split = alternate({f"{box}, {backend}": (lambda s=s: solve_split(s, 1))
                            for (box, backend), s in solvers.items()}, args.repeat)
-        print("  one projection by pass (ns/cell, field copies in brackets), median:")
+        print("  one projection by pass (ns/cell, field copies in brackets):")
         for name, parts in proj.items():
             total = sum(parts.values())
             cells = "  ".join(f"{k} {v * per_cell:5.1f} ({v / copy:4.1f})"
@@ -197,7 +214,7 @@ def main() -> None:
         print("  passes the fused correction took out, timed alone (once per stage; periodic):")
         for name, label in (("phi", "padded copy of phi + its ghost fill"),
                             ("ghosts", "ghost fill of u, v, w, p (4 calls)")):
-            print(f"    {label:36s} {show(float(np.median(removed[name][1:])))}")
+            print(f"    {label:36s} {show(summary(removed[name][1:]))}")
 
 if __name__ == "__main__":
     main()
