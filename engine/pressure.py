@@ -43,8 +43,9 @@ except ImportError:  # the scipy.fft transforms do the work
     pyfftw = None
 
 PLANNER = "FFTW_MEASURE"
-"""FFTW's planner flag: MEASURE plans a 320 x 96 x 96 grid's transforms in about a second, once
-per solver (FFTW keeps the wisdom in the process, so a second solver on that grid plans at once)."""
+"""FFTW's planner flag: MEASURE planned a 320 x 96 x 96 grid's transforms in 0.2-5 s on the shared
+2-core machine, once per solver (FFTW keeps its wisdom in the process: a second solver on the
+same grid plans at once). ESTIMATE plans at once; its transforms ran 1.0-1.5x slower in a probe."""
 
 
 @njit(parallel=True, cache=True)
@@ -158,8 +159,8 @@ class PlannedTransforms:
         self.hat = self.real
         self.scale = 1.0 / float(np.prod([2 * shape[a] for a in walled] +
                                          [shape[a] for a in periodic]))
-        self._forward: list = []
-        self._inverse: list = []
+        self._forward: list[pyfftw.FFTW] = []
+        self._inverse: list[pyfftw.FFTW] = []
         if walled:
             self._forward.append(pyfftw.FFTW(
                 self.real, self.real, axes=walled, direction=["FFTW_REDFT10"] * len(walled),
