@@ -19,11 +19,11 @@ walled, solved directly (Thomas) with the elimination factors computed once. The
 singular, is solved by a transform along x with its mean set to zero.
 
 The transforms are pyFFTW's (FFTW plans built once per solver, on aligned buffers the solver
-keeps, with Numba's thread count): REDFT10 (DCT-II) along walled axes in place, r2c along
-periodic ones, and back with c2r and REDFT01 (DCT-III). FFTW does not normalise; the factor
-1 / prod(2 n_walled n_periodic) is folded into the lines (their h^2) or the eigenvalues, so the
-result is scipy.fft's (``norm="backward"``) to round-off. Without pyfftw installed, or with
-``backend="scipy"``, scipy.fft does the same transforms.
+keeps, with Numba's thread count on large grids, ``CELLS_PER_FFTW_THREAD``): REDFT10 (DCT-II)
+along walled axes in place, r2c along periodic ones, and back with c2r and REDFT01 (DCT-III).
+FFTW does not normalise; the factor 1 / prod(2 n_walled n_periodic) is folded into the lines
+(their h^2) or the eigenvalues, so the result is scipy.fft's (``norm="backward"``) to round-off.
+Without pyfftw installed, or with ``backend="scipy"``, scipy.fft does the same transforms.
 """
 
 from __future__ import annotations
@@ -46,6 +46,11 @@ PLANNER = "FFTW_MEASURE"
 """FFTW's planner flag: MEASURE planned a 320 x 96 x 96 grid's transforms in 0.2-5 s on the shared
 2-core machine, once per solver (FFTW keeps its wisdom in the process: a second solver on the
 same grid plans at once). ESTIMATE plans at once; its transforms ran 1.0-1.5x slower in a probe."""
+
+CELLS_PER_FFTW_THREAD = 2**19
+"""FFTW gets one thread per this many cells, up to Numba's count: on the shared 2-core machine a
+160 x 48 x 48 solve took 32-35 ns/cell with one FFTW thread against 93-120 with two (its OpenMP
+threads wait on transforms too short to share); docs/performance.md."""
 
 
 @njit(parallel=True, cache=True)
@@ -212,7 +217,8 @@ class PoissonSolver:
             raise ImportError("backend 'fftw' needs pyfftw (pip install pyfftw)")
         self.plans: PlannedTransforms | None = None
         if self.backend == "fftw":
-            self.plans = PlannedTransforms(grid.shape, *self._axes(), get_num_threads())
+            threads = min(get_num_threads(), max(1, grid.n_cells // CELLS_PER_FFTW_THREAD))
+            self.plans = PlannedTransforms(grid.shape, *self._axes(), threads)
             self.rhs = self.plans.real
         else:
             self.rhs = np.zeros(grid.shape)
