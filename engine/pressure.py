@@ -42,10 +42,12 @@ try:
 except ImportError:  # the scipy.fft transforms do the work
     pyfftw = None
 
-PLANNER = "FFTW_MEASURE"
-"""FFTW's planner flag: MEASURE planned a 320 x 96 x 96 grid's transforms in 0.2-5 s on the shared
-2-core machine, once per solver (FFTW keeps its wisdom in the process: a second solver on the
-same grid plans at once). ESTIMATE plans at once; its transforms ran 1.0-1.5x slower in a probe."""
+PLANNER = "FFTW_ESTIMATE"
+"""FFTW's planner flag. ESTIMATE picks the same plan in every process, so a run resumed from its
+checkpoint repeats the interrupted one bit for bit. MEASURE times candidate plans and so picks by
+the machine's load: the same r2c transform of 160 x 96 x 96 gave different round-off in one of
+three fresh processes (tests/test_pressure.py); its transforms were up to 1.0-1.5x faster in a
+probe (planning 0.2-5 s). Plans from saved wisdom would give both: not done."""
 
 CELLS_PER_FFTW_THREAD = 2**19
 """FFTW gets one thread per this many cells, up to Numba's count: on the shared 2-core machine a
@@ -182,7 +184,7 @@ class PlannedTransforms:
             self._inverse.insert(0, pyfftw.FFTW(self.hat, self.real, axes=periodic,
                                                 direction="FFTW_BACKWARD", flags=flags,
                                                 threads=threads))
-        self.real[...] = 0.0  # the planner (MEASURE) wrote into the buffers
+        self.real[...] = 0.0  # a measuring planner writes into the buffers
         self.hat[...] = 0.0
 
     def forward(self) -> np.ndarray:

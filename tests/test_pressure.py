@@ -3,6 +3,10 @@ and the correction that reads phi unpadded (engine/pressure.py)."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -112,3 +116,25 @@ def test_the_correction_reads_phi_unpadded_and_fills_the_ghosts_as_fill_ghosts_d
     correct(*fields, p, phi, walled, grid.dx, zeta_dt)
     for f, e in zip((*fields, p), expected, strict=True):
         np.testing.assert_allclose(f, e, rtol=0, atol=1e-14)
+
+
+PLANNED = """
+import hashlib
+import numpy as np
+from pipebed.engine.pressure import PlannedTransforms
+plans = PlannedTransforms((160, 96, 96), (), (1, 2), 1)
+plans.real[...] = np.random.default_rng(0).standard_normal(plans.real.shape)
+print(hashlib.sha1(plans.forward().tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
+def test_planned_transforms_give_the_same_bits_in_every_process():
+    """A resumed run repeats the interrupted one bit for bit only if its transforms round off the
+    same way: the plans are chosen without timing (FFTW_ESTIMATE). With FFTW_MEASURE the same
+    transform gave different round-off in one of three fresh processes on the loaded machine,
+    none of eight when it was quieter: this catches a timed planner only sometimes."""
+    runs = [subprocess.run([sys.executable, "-c", PLANNED], check=True, capture_output=True,
+                           text=True, env={**os.environ, "NUMBA_NUM_THREADS": "1"}).stdout
+            for _ in range(4)]
+    assert len(set(runs)) == 1, runs
