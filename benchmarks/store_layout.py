@@ -19,7 +19,7 @@ from pipebed.engine import Scene, run
 SCENE = {
     "name": "layout",
     "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-    "domain": {"kind": "periodic", "size": [1.25e-3, 1.25e-3, 1.25e-3]},
+    "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
     "flow": {"bulk_velocity": 0.01},
     "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
     "particles": [

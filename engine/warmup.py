@@ -29,7 +29,7 @@ WARMUP_SCENES: dict[str, dict[str, Any]] = {
     "pipe_settled_bed": {
         "name": "warmup_pipe", "gravity": [0.0, 0.0, -9.81],
         "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
-        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 2.5e-3, "box_width": 3.5e-3},
+        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 3e-3, "box_width": 3.5e-3},
         "flow": {"bulk_velocity": 0.05}, "species": _SPHERES,
         "collisions": {"lubrication": True},
         "numerics": {"cells_per_diameter": 8, "dt": 5e-5, "particle_substeps": 4},
@@ -38,7 +38,7 @@ WARMUP_SCENES: dict[str, dict[str, Any]] = {
     "pipe_random_cfl": {
         "name": "warmup_pipe_random", "gravity": [0.0, 0.0, -9.81],
         "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
-        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 2.5e-3, "box_width": 3.5e-3},
+        "domain": {"kind": "pipe", "diameter": 3e-3, "length": 3e-3, "box_width": 3.5e-3},
         "flow": {"bulk_velocity": 0.05}, "species": _SPHERES,
         "numerics": {"cells_per_diameter": 8, "cfl": 0.5, "particle_substeps": 4},
         "run": _RUN,

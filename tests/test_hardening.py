@@ -30,7 +30,7 @@ def small_scene(**run: Any) -> dict[str, Any]:
     return {
         "name": "small",
         "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-        "domain": {"kind": "periodic", "size": [1.25e-3, 1.25e-3, 1.25e-3]},
+        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
         "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
         "particles": [{"species": "grain", "position": [6e-4, 6e-4, 6e-4]}],
         "numerics": {"dx": 1.25e-4, "cfl": 0.5},

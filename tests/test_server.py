@@ -47,11 +47,11 @@ SERVER_ENV = {
 
 
 def tiny_scene(steps: int = 200, name: str = "tiny", **flow: float) -> dict[str, Any]:
-    """A triply periodic box of 10^3 cells with two settling spheres and a bulk flow."""
+    """A triply periodic box of 12^3 cells with two settling spheres and a bulk flow."""
     return {
         "name": name,
         "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-        "domain": {"kind": "periodic", "size": [1.25e-3, 1.25e-3, 1.25e-3]},
+        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
         "flow": {"bulk_velocity": 0.01, **flow},
         "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
         "particles": [

@@ -170,4 +170,4 @@ def test_a_series_is_one_entry_of_the_registry(tmp_path: Path, monkeypatch: pyte
     run(small_scene(particles=False), out)
     values = xr.open_zarr(out, group="series")["domain_length"]
     assert values.attrs == {"units": "m", "long_name": "the domain length along x"}
-    assert np.allclose(values.values, 1.25e-3) and not math.isnan(values.values[-1])
+    assert np.allclose(values.values, 1.5e-3) and not math.isnan(values.values[-1])
