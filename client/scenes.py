@@ -9,6 +9,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from pipebed.keypaths import set_values
+
 SceneLike = Any  # engine.Scene, a dict, or the path of a TOML / JSON file
 
 
@@ -26,16 +28,5 @@ def scene_dict(scene: SceneLike) -> dict[str, Any]:
 
 def with_values(data: dict[str, Any], params: Mapping[str, Any]) -> dict[str, Any]:
     """A copy of ``data`` with ``key.path`` values set (integer parts index lists): the rule of
-    ``engine.scene.set_values`` (the CLI's ``--set``), restated so that the client does not
-    import the engine; tests/test_client.py checks that the two agree."""
-    out = copy.deepcopy(data)
-    for key, value in params.items():
-        *parents, last = key.split(".")
-        node: Any = out
-        for part in parents:
-            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-        if isinstance(node, list):
-            node[int(last)] = value
-        else:
-            node[last] = value
-    return out
+    the CLI's ``--set`` (``pipebed.keypaths``, which the client shares without the engine)."""
+    return set_values(data, params)

@@ -9,6 +9,8 @@ from typing import Any, Literal
 
 from pydantic import ValidationError
 
+from pipebed.keypaths import set_values
+
 
 def parse_text(text: str, fmt: Literal["toml", "json"]) -> Any:
     """A scene document's data; a nesting too deep to parse is a ValueError like bad syntax.
@@ -24,22 +26,6 @@ def parse_text(text: str, fmt: Literal["toml", "json"]) -> Any:
 
 def _not_a_number(name: str) -> float:
     raise ValueError(f"{name} is not a number a scene may hold")
-
-
-def set_values(data: dict[str, Any], values: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``data`` with ``key.path`` entries set; integer parts index lists
-    (``species.0.diameter``)."""
-    out = json.loads(json.dumps(data))
-    for key, value in values.items():
-        *parents, last = key.strip().split(".")
-        node: Any = out
-        for part in parents:
-            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-        if isinstance(node, list):
-            node[int(last)] = value
-        else:
-            node[last] = value
-    return out
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

@@ -36,10 +36,10 @@ SCENES = {
     },
     "channel": {"domain": {"kind": "box", "size": [2e-3, 2e-3, 2e-3], "walls": ["z-", "z+"]}},
     "duct_spheres": {
-        "domain": {"kind": "box", "size": [2.5e-3, 2e-3, 2e-3],
+        "domain": {"kind": "box", "size": [3e-3, 2e-3, 2e-3],
                    "walls": ["y-", "y+", "z-", "z+"]},
         "species": [SPHERE],
-        "particles": [{"species": "sphere", "position": [2.4e-3, 0.62e-3, 0.6e-3],
+        "particles": [{"species": "sphere", "position": [2.9e-3, 0.62e-3, 0.6e-3],
                        "velocity": [0.05, 0.02, -0.03]},
                       {"species": "sphere", "position": [0.6e-3, 1.4e-3, 1.45e-3],
                        "velocity": [0.0, -0.04, 0.02]}],
