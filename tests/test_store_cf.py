@@ -92,9 +92,9 @@ def test_species_and_vector_components_are_labelled(store: Path):
     assert stats["concentration"].sel(species="grain").dims == ("y", "z")
     for axis, name in (("Y", "y"), ("Z", "z")):
         assert stats.cf.axes[axis] == [name] and stats[name].attrs["units"] == "m"
-    np.testing.assert_allclose(stats["y"].values, (np.arange(10) + 0.5) * 1.25e-4)
+    np.testing.assert_allclose(stats["y"].values, (np.arange(12) + 0.5) * 1.25e-4)
     fields = xr.open_zarr(store, group="fields")
-    np.testing.assert_allclose(fields["x_face"].values, (np.arange(10) + 1) * 1.25e-4)
+    np.testing.assert_allclose(fields["x_face"].values, (np.arange(12) + 1) * 1.25e-4)
 
 
 def test_the_statistics_carry_their_averaging_window(store: Path):

@@ -118,7 +118,7 @@ def test_step_and_time_schedules_write_exactly_their_frames(tmp_path):
                                sim.particles.velocity[:, 0].mean(), rtol=1e-14)
     fields = xr.open_zarr(store.path, group="fields")
     np.testing.assert_array_equal(fields["step"].values, [0, 3, 5, 8, 10, 11])
-    assert fields["u"].shape == (6, 10, 10, 10)
+    assert fields["u"].shape == (6, 12, 12, 12)
 
 
 def test_wall_clock_schedule_writes_checkpoints(tmp_path):
