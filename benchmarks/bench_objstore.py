@@ -32,23 +32,15 @@ import zarr
 
 from pipebed import storage
 from pipebed.engine import Scene, run
+from pipebed.engine.reference import two_grains
 from pipebed.engine.store import ResultStore
 
 COORDINATES = ("frame", "time", "t_star", "step")
 
 
 def scene(steps: int) -> Scene:
-    return Scene.model_validate({
-        "name": "bench-objstore",
-        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
-        "flow": {"bulk_velocity": 0.01},
-        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-        "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-                      {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
-        "numerics": {"dx": 1.25e-4, "cfl": 0.5, "particle_substeps": 5},
-        "run": {"steps": steps, "output_interval": 1e-3, "field_interval": 5e-3},
-    })
+    return Scene.model_validate(two_grains("bench-objstore", run={
+        "steps": steps, "output_interval": 1e-3, "field_interval": 5e-3}))
 
 
 def arrays(source: Any) -> dict[str, np.ndarray]:

@@ -21,18 +21,10 @@ from pathlib import Path
 import httpx
 from owslib.ogcapi.processes import Processes
 
+from pipebed.engine.reference import two_grains
+
 REPO = Path(__file__).resolve().parents[1]
-SCENE = {
-    "name": "ogc-demo",
-    "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-    "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
-    "flow": {"bulk_velocity": 0.01},
-    "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-    "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-                  {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
-    "numerics": {"dx": 1.25e-4, "cfl": 0.5, "particle_substeps": 5},
-    "run": {"steps": 20},
-}
+SCENE = two_grains("ogc-demo", run={"steps": 20})
 
 
 def abridged(doc: object, keys: tuple[str, ...]) -> str:

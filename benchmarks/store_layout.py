@@ -15,20 +15,10 @@ from pathlib import Path
 import xarray as xr
 
 from pipebed.engine import Scene, run
+from pipebed.engine.reference import two_grains
 
-SCENE = {
-    "name": "layout",
-    "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-    "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
-    "flow": {"bulk_velocity": 0.01},
-    "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-    "particles": [
-        {"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-        {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]},
-    ],
-    "numerics": {"dx": 1.25e-4, "dt": 5e-4, "particle_substeps": 5},
-    "run": {"steps": 20, "output_interval": 2e-3, "field_interval": 5e-3},
-}
+SCENE = two_grains("layout", numerics={"dt": 5e-4},
+                  run={"steps": 20, "output_interval": 2e-3, "field_interval": 5e-3})
 
 
 def main() -> None:

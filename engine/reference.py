@@ -16,6 +16,27 @@ from .scene import Scene
 from .simulation import Simulation
 
 
+def two_grains(name: str = "two-grains", *, run: dict | None = None,
+               numerics: dict | None = None, flow: dict | None = None) -> dict:
+    """The smallest scene with particles, contacts and a flow (a scene document, for smoke
+    tests, the store and service benchmarks): a triply periodic box of 12^3 cells (1.5 mm,
+    twice the contact search distance of two 0.5 mm grains at dx = 0.125 mm), two sand grains
+    and a bulk flow of 1 cm/s; ``run``, ``numerics``, ``flow`` entries replace the defaults (a
+    fixed ``dt`` replaces the CFL number)."""
+    return {
+        "name": name,
+        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
+        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
+        "flow": {"bulk_velocity": 0.01} | (flow or {}),
+        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
+        "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
+                      {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
+        "numerics": {"dx": 1.25e-4, "particle_substeps": 5}
+        | ({} if "dt" in (numerics or {}) else {"cfl": 0.5}) | (numerics or {}),
+        "run": {"steps": 200} | (run or {}),
+    }
+
+
 def fitted_order(h: list[float], err: list[float]) -> float:
     """Least-squares slope of log(err) against log(h)."""
     return float(np.polyfit(np.log(h), np.log(err), 1)[0])

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 import zarr
 
+from pipebed.engine.reference import two_grains
 from pipebed.engine.store import has_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,20 +48,9 @@ SERVER_ENV = {
 
 
 def tiny_scene(steps: int = 200, name: str = "tiny", **flow: float) -> dict[str, Any]:
-    """A triply periodic box of 12^3 cells with two settling spheres and a bulk flow."""
-    return {
-        "name": name,
-        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
-        "flow": {"bulk_velocity": 0.01, **flow},
-        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-        "particles": [
-            {"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-            {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]},
-        ],
-        "numerics": {"dx": 1.25e-4, "cfl": 0.5, "particle_substeps": 5},
-        "run": {"steps": steps, "output_interval": 0.02, "field_interval": 0.1},
-    }
+    """``reference.two_grains``: a triply periodic box of 12^3 cells, two spheres, a bulk flow."""
+    return two_grains(name, flow=flow, run={"steps": steps, "output_interval": 0.02,
+                                            "field_interval": 0.1})
 
 
 def free_port() -> int:

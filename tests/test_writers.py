@@ -12,6 +12,7 @@ import pytest
 import xarray as xr
 
 from pipebed.engine import Scene, Simulation
+from pipebed.engine.reference import two_grains
 from pipebed.engine.run import _create, advance
 from pipebed.engine.stats import ParticleStatistics
 from pipebed.engine.store import ResultStore
@@ -34,17 +35,8 @@ STEPS = 11
 
 def scene(steps: int = STEPS) -> Scene:
     """A periodic box of 12^3 cells with two spheres and a bulk flow, on a fixed time step."""
-    return Scene.model_validate({
-        "name": "writers",
-        "fluid": {"density": 1000.0, "kinematic_viscosity": 1.0e-6},
-        "domain": {"kind": "periodic", "size": [1.5e-3, 1.5e-3, 1.5e-3]},
-        "flow": {"bulk_velocity": 0.01},
-        "species": [{"name": "grain", "diameter": 5.0e-4, "density": 2500.0}],
-        "particles": [{"species": "grain", "position": [2.5e-4, 5.0e-4, 5.0e-4]},
-                      {"species": "grain", "position": [7.5e-4, 5.0e-4, 4.0e-4]}],
-        "numerics": {"dx": 1.25e-4, "dt": DT, "particle_substeps": 5},
-        "run": {"steps": steps, "field_interval": 1.0},
-    })
+    return Scene.model_validate(two_grains("writers", numerics={"dt": DT},
+                                           run={"steps": steps, "field_interval": 1.0}))
 
 
 def fired(schedule, times: list[float]) -> list[int]:
