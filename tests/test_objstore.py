@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -26,8 +23,8 @@ import pytest
 import xarray as xr
 import zarr
 from pydantic import ValidationError
-from test_server import REPO, SERVER_ENV, ServerProcess, submit, tiny_scene, wait_for
-from test_store_consistency import frame_counts
+from test_server import ServerProcess, submit, tiny_scene, wait_for
+from test_store_consistency import frame_counts, start_writer, wait_for_frames
 
 from pipebed import storage
 from pipebed.engine import Cancelled, Scene, run
@@ -115,31 +112,6 @@ def test_resume_from_a_checkpoint_on_s3_is_bit_identical(s3, tmp_path: Path):
     assert read_attrs(zarr.open_group(storage.zarr_store(url), mode="r"))["status"] == "cancelled"
     run(scene, url, resume=True)
     assert_same(read_all(str(tmp_path / "whole.zarr")), read_all(storage.zarr_store(url)))
-
-
-def start_writer(url: str) -> subprocess.Popen[bytes]:
-    """A run in a subprocess appending a frame every step to the store at ``url``."""
-    scene = tiny_scene(steps=5000, name="appending")
-    scene["run"].update(output_interval=1e-9, checkpoint_interval=0.5)
-    code = ("from pipebed import engine\n"
-            f"engine.run(engine.Scene.model_validate({scene!r}), {url!r})\n")
-    env = {**os.environ, **SERVER_ENV}
-    return subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-def wait_for_frames(url: str, proc: subprocess.Popen[bytes], n: int) -> None:
-    deadline = time.monotonic() + 600
-    while True:
-        assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-        try:
-            if xr.open_zarr(storage.zarr_store(url, read_only=True),
-                            consolidated=True).sizes["frame"] >= n:
-                return
-        except (OSError, KeyError, ValueError):
-            pass
-        assert time.monotonic() < deadline, "the run wrote no frames"
-        time.sleep(0.2)
 
 
 def test_readers_of_an_s3_store_never_see_a_torn_frame(s3):

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import pytest
 import xarray as xr
-from test_server import tiny_scene
+from test_server import SERVER_ENV, tiny_scene
+
+from pipebed import storage
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(900, func_only=True)
@@ -26,21 +28,24 @@ SCENE = tiny_scene(steps=5000, name="appending")
 SCENE["run"].update(output_interval=1e-9, checkpoint_interval=0.5)  # a frame every step
 
 
-def start_writer(store: Path) -> subprocess.Popen[bytes]:
+def start_writer(where: str) -> subprocess.Popen[bytes]:
+    """A run in a subprocess appending a frame every step to the store at ``where`` (a path or
+    an fsspec URL)."""
     code = ("from pipebed import engine\n"
-            f"engine.run(engine.Scene.model_validate({SCENE!r}), {str(store)!r})\n")
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(REPO / ".cache" / "numba"),
-           "NUMBA_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env,
+            f"engine.run(engine.Scene.model_validate({SCENE!r}), {where!r})\n")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=REPO,
+                            env={**os.environ, **SERVER_ENV},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
-def wait_for_frames(store: Path, proc: subprocess.Popen[bytes], n: int) -> None:
+def wait_for_frames(where: str, proc: subprocess.Popen[bytes], n: int) -> None:
+    """Until the store at ``where`` shows ``n`` frames in its consolidated metadata."""
     deadline = time.monotonic() + 600
     while True:
         assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
         try:
-            if xr.open_zarr(store).sizes["frame"] >= n:
+            if xr.open_zarr(storage.zarr_store(where, read_only=True),
+                            consolidated=True).sizes["frame"] >= n:
                 return
         except (OSError, KeyError, ValueError):
             pass
@@ -75,7 +80,7 @@ def frame_counts(source: str | Path) -> set[int]:
 
 def test_readers_over_http_never_see_a_torn_frame(tmp_path: Path, served: str):
     store = tmp_path / "run.zarr"
-    proc = start_writer(store)
+    proc = start_writer(str(store))
     try:
         wait_for_frames(store, proc, 3)
         failures, seen = [], set()
@@ -100,7 +105,7 @@ def test_a_writer_killed_mid_write_leaves_a_store_that_opens(tmp_path: Path):
     inside a write): the store opens, with one frame count in every group."""
     for kill_after in (0.05, 0.3, 0.7):
         store = tmp_path / f"killed-{kill_after}.zarr"
-        proc = start_writer(store)
+        proc = start_writer(str(store))
         wait_for_frames(store, proc, 3)
         time.sleep(kill_after)
         proc.send_signal(signal.SIGKILL)
