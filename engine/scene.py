@@ -214,6 +214,7 @@ class Numerics(Model):
     markers: Annotated[int, Field(ge=4)] | None = None
     marker_retraction: NonNegativeFloat | None = None
     forcing_iterations: Annotated[int, Field(ge=1, le=10)] | None = None
+    device: Literal["cpu", "cuda"] = "cpu"
 
     @model_validator(mode="after")
     def _one_resolution(self) -> Numerics:

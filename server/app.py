@@ -29,8 +29,8 @@ log = logging.getLogger("pipebed.server")
 
 def make_executor(settings: Settings) -> Executor:
     if settings.dask:
-        return DaskExecutor(settings.workers, settings.dask)
-    return LocalExecutor(settings.workers)
+        return DaskExecutor(settings.workers, settings.dask, gpus=settings.gpu_count)
+    return LocalExecutor(settings.workers, settings.gpu_count)
 
 
 @asynccontextmanager

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 from pathlib import Path
@@ -26,6 +27,11 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, description="jobs that run at once")
     threads_per_worker: int | None = Field(
         None, ge=1, description="Numba threads of each worker; default cores / workers"
+    )
+    gpus: int | None = Field(
+        None, ge=0, description="GPUs for jobs with numerics.device = 'cuda', one job on each "
+        "at a time beside the CPU workers; default the CUDA devices of this host (Dask: "
+        "workers started with --resources GPU=1)",
     )
     dask: str | None = Field(None, description="address of a Dask scheduler to run jobs on")
     results: str | None = Field(
@@ -131,5 +137,23 @@ class Settings(BaseSettings):
         return self.database or self.data_dir / "jobs.sqlite"
 
     @property
+    def gpu_count(self) -> int:
+        return self.gpus if self.gpus is not None else cuda_devices()
+
+    @property
     def threads(self) -> int:
         return self.threads_per_worker or max(1, (os.cpu_count() or 1) // self.workers)
+
+
+@functools.cache
+def cuda_devices() -> int:
+    """How many CUDA devices this host has: none without Numba's CUDA target, under its
+    simulator (a stand-in for tests, which set ``gpus`` themselves), or without a driver."""
+    if os.environ.get("NUMBA_ENABLE_CUDASIM") == "1":
+        return 0
+    try:
+        from numba import cuda
+
+        return len(cuda.gpus) if cuda.is_available() else 0
+    except Exception:  # noqa: BLE001 - no numba-cuda, no driver, a broken install
+        return 0

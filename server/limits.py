@@ -52,6 +52,10 @@ def _end_key(scene: Scene) -> tuple[str, str]:
 
 def exceeded(scene: Scene, d: Derived, settings: Settings) -> Iterator[Excess]:
     """Each limit of ``settings`` that the scene's estimates exceed, with the key to change."""
+    if scene.numerics.device == "cuda" and settings.gpu_count == 0:
+        yield Excess(("numerics", "device"),
+                     "this server runs no GPU jobs: it has no CUDA device (PIPEBED_GPUS = 0, or "
+                     "none found); submit with numerics.device = 'cpu' or to a server with a GPU")
     if d.n_cells > settings.max_cells:
         yield Excess(_resolution_key(scene),
                      f"the scene needs {d.n_cells} grid cells; this server runs at most "

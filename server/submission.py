@@ -133,6 +133,7 @@ def admit(submitted: Submitted, settings: Settings, store: JobStore) -> JobRecor
             submitted.n_cells,
             submitted.n_steps,
             max_queued=settings.max_queued,
+            device=submitted.scene.numerics.device,
         )
     except sqlite3.OperationalError as exc:
         if not disk_full(exc):

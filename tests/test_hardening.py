@@ -187,6 +187,15 @@ def test_each_resource_is_bounded_before_it_runs(tmp_path: Path, override, key, 
         detail[0]["msg"]
 
 
+def test_a_gpu_job_is_refused_by_a_server_without_gpus(tmp_path: Path):
+    scene = small_scene()
+    scene["numerics"] = {**scene.get("numerics", {}), "device": "cuda"}
+    response = post(client(tmp_path, gpus=0), scene)
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"][0]
+    assert detail["path"] == "numerics.device" and "no GPU" in detail["msg"]
+
+
 def test_full_data_directory_answers_507(tmp_path: Path):
     http = client(tmp_path, disk_reserve_bytes=2**62)
     response = post(http, small_scene())

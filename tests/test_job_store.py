@@ -279,3 +279,27 @@ def test_expired_counts_finished_jobs_only(store: JobStore):
     assert live.id not in store.expired(time.time() + 1, keep=0)
     store.delete(done[0])
     assert store.get(done[0]) is None
+
+
+def test_claims_are_per_device_and_an_older_database_opens(tmp_path: Path):
+    path = tmp_path / "jobs.sqlite"
+    store = JobStore(path)
+    gpu = store.create("gpu", "{}", 1, 1, device="cuda")
+    cpu = store.create("cpu", "{}", 1, 1)
+    assert gpu is not None and cpu is not None and gpu.device == "cuda" and cpu.device == "cpu"
+    assert store.claim_next().id == cpu.id  # type: ignore[union-attr]
+    assert store.claim_next() is None
+    assert store.claim_next("cuda").id == gpu.id  # type: ignore[union-attr]
+    # A database written before jobs had a device: its jobs ran on CPUs, and it still opens.
+    old = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(old)
+    conn.execute(f"ATTACH DATABASE '{path}' AS new")
+    conn.execute("CREATE TABLE jobs AS SELECT * FROM new.jobs")
+    conn.execute("ALTER TABLE jobs DROP COLUMN device")
+    conn.execute("UPDATE jobs SET status = 'accepted', attempt = 0")
+    conn.commit()
+    conn.close()
+    reopened = JobStore(old)
+    assert {j.device for j in reopened.list()} == {"cpu"}
+    assert reopened.claim_next("cuda") is None
+    assert reopened.claim_next() is not None

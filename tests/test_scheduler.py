@@ -20,14 +20,14 @@ from pipebed.server.db.records import JobStatus
 from pipebed.server.files import JobFiles
 from pipebed.server.runner.executors import Executor, Unavailable
 from pipebed.server.runner.scheduler import Scheduler
-from pipebed.server.runner.worker import Monitor, WorkerTask
+from pipebed.server.runner.worker import Monitor, WorkerTask, worker_environment
 
 
 class FakeExecutor(Executor):
     name = "fake"
 
-    def __init__(self, slots: int) -> None:
-        super().__init__(slots)
+    def __init__(self, slots: int, gpus: int = 0) -> None:
+        super().__init__(slots, gpus)
         self.running: dict[str, WorkerTask] = {}
         self.ended: list[WorkerTask] = []
         self.launched: list[WorkerTask] = []
@@ -58,14 +58,16 @@ def store(tmp_path: Path) -> JobStore:
     return JobStore(tmp_path / "jobs.sqlite")
 
 
-def scheduler(store: JobStore, tmp_path: Path, slots: int = 1, **options) -> Scheduler:
-    return Scheduler(store, FakeExecutor(slots), tmp_path, threads=1, checkpoint_interval=None,
-                     max_restarts=options.pop("max_restarts", 2), poll_s=0.1, shutdown_s=1.0,
+def scheduler(store: JobStore, tmp_path: Path, slots: int = 1, gpus: int = 0,
+              **options) -> Scheduler:
+    return Scheduler(store, FakeExecutor(slots, gpus), tmp_path, threads=1,
+                     checkpoint_interval=None, max_restarts=options.pop("max_restarts", 2),
+                     poll_s=0.1, shutdown_s=1.0,
                      **options)
 
 
-def new_job(store: JobStore, name: str = "job") -> str:
-    job = store.create(name, "{}", 1000, 10)
+def new_job(store: JobStore, name: str = "job", device: str = "cpu") -> str:
+    job = store.create(name, "{}", 1000, 10, device=device)
     assert job is not None
     return job.id
 
@@ -113,6 +115,47 @@ def test_scheduler_fills_its_slots_and_resumes_dead_workers(store: JobStore, tmp
     job = store.get(ids[0])
     assert job.status == JobStatus.failed and "died 2 times" in job.message
     assert fake.launched[3].job_id == ids[2]
+
+
+def test_gpu_jobs_take_one_gpu_each_beside_the_cpu_workers(store: JobStore, tmp_path: Path):
+    sched = scheduler(store, tmp_path, slots=1, gpus=2)
+    cpu = [new_job(store, f"cpu{i}") for i in range(2)]
+    gpu = [new_job(store, f"gpu{i}", device="cuda") for i in range(3)]
+    sched.tick()
+    fake: FakeExecutor = sched.executor  # type: ignore[assignment]
+    running = {t.job_id: t for t in fake.launched}
+    assert set(running) == {cpu[0], gpu[0], gpu[1]}
+    assert running[cpu[0]].device == "cpu" and running[cpu[0]].gpu is None
+    assert {running[gpu[0]].gpu, running[gpu[1]].gpu} == {0, 1}
+    assert all(running[j].device == "cuda" for j in gpu[:2])
+    freed = running[gpu[0]].gpu
+    fake.end(gpu[0])
+    store.succeed(gpu[0], 1, {})
+    sched.tick()
+    # The freed GPU goes to the next GPU job; the waiting CPU job does not take it.
+    assert fake.launched[-1].job_id == gpu[2] and fake.launched[-1].gpu == freed
+    assert store.get(cpu[1]).status == JobStatus.accepted
+    fake.end(cpu[0])
+    store.succeed(cpu[0], 1, {})
+    sched.tick()
+    assert fake.launched[-1].job_id == cpu[1] and fake.launched[-1].gpu is None
+
+
+def test_without_gpus_a_gpu_job_waits_and_cpu_jobs_pass_it(store: JobStore, tmp_path: Path):
+    sched = scheduler(store, tmp_path, slots=2, gpus=0)
+    waiting = new_job(store, "gpu", device="cuda")
+    later = new_job(store, "cpu")
+    sched.tick()
+    fake: FakeExecutor = sched.executor  # type: ignore[assignment]
+    assert [t.job_id for t in fake.launched] == [later]
+    assert store.get(waiting).status == JobStatus.accepted
+
+
+def test_a_gpu_worker_sees_only_its_own_gpu():
+    task = WorkerTask(job_id="j", attempt=1, job_dir="d", threads=3, device="cuda", gpu=1)
+    assert worker_environment(task) == {"NUMBA_NUM_THREADS": "3", "CUDA_VISIBLE_DEVICES": "1"}
+    cpu = replace(task, device="cpu", gpu=None)
+    assert worker_environment(cpu) == {"NUMBA_NUM_THREADS": "3"}
 
 
 def test_a_silent_worker_is_resumed_after_the_heartbeat_timeout(store: JobStore, tmp_path: Path):

@@ -46,7 +46,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     worker_pid INTEGER,
     heartbeat REAL,
     summary TEXT,
-    purged INTEGER NOT NULL DEFAULT 0
+    purged INTEGER NOT NULL DEFAULT 0,
+    device TEXT NOT NULL DEFAULT 'cpu'
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, created);
 """
@@ -61,6 +62,9 @@ class JobStore:
         self._local = threading.local()
         with self._conn() as conn:
             conn.executescript(_SCHEMA)
+            columns = {row["name"] for row in conn.execute("PRAGMA table_info(jobs)")}
+            if "device" not in columns:  # a database from before GPU jobs: all ran on CPUs
+                conn.execute("ALTER TABLE jobs ADD COLUMN device TEXT NOT NULL DEFAULT 'cpu'")
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -82,10 +86,12 @@ class JobStore:
     # -- the API side ---------------------------------------------------------------------------
 
     def create(
-        self, name: str, scene_json: str, n_cells: int, n_steps: int, max_queued: int | None = None
+        self, name: str, scene_json: str, n_cells: int, n_steps: int, max_queued: int | None = None,
+        device: str = "cpu",
     ) -> JobRecord | None:
-        """A new accepted job; None when ``max_queued`` jobs already wait. The count and the
-        insert are one write transaction, so concurrent submissions cannot overshoot."""
+        """A new accepted job to run on ``device`` (``cpu`` or ``cuda``); None when
+        ``max_queued`` jobs already wait. The count and the insert are one write transaction,
+        so concurrent submissions cannot overshoot."""
         now = time.time()
         job_id = uuid.uuid4().hex
         conn = self._conn()
@@ -98,9 +104,9 @@ class JobStore:
                 conn.execute("ROLLBACK")
                 return None
             conn.execute(
-                "INSERT INTO jobs (id, name, status, scene, n_cells, n_steps, created, updated)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (job_id, name, JobStatus.accepted, scene_json, n_cells, n_steps, now, now),
+                "INSERT INTO jobs (id, name, status, scene, n_cells, n_steps, created, updated,"
+                " device) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, name, JobStatus.accepted, scene_json, n_cells, n_steps, now, now, device),
             )
             conn.execute("COMMIT")
         except BaseException:
@@ -150,17 +156,17 @@ class JobStore:
 
     # -- the scheduler side ---------------------------------------------------------------------
 
-    def claim_next(self) -> JobRecord | None:
-        """Move the oldest accepted job to running under a new attempt number."""
+    def claim_next(self, device: str = "cpu") -> JobRecord | None:
+        """Move the oldest accepted job for ``device`` to running under a new attempt number."""
         now = time.time()
         row = (
             self._conn()
             .execute(
                 "UPDATE jobs SET status = ?, attempt = attempt + 1, updated = ?, heartbeat = ?,"
                 " worker_pid = NULL, started = COALESCE(started, ?)"
-                " WHERE id = (SELECT id FROM jobs WHERE status = ? ORDER BY created, id LIMIT 1)"
-                " AND status = ? RETURNING *",
-                (JobStatus.running, now, now, now, JobStatus.accepted, JobStatus.accepted),
+                " WHERE id = (SELECT id FROM jobs WHERE status = ? AND device = ?"
+                " ORDER BY created, id LIMIT 1) AND status = ? RETURNING *",
+                (JobStatus.running, now, now, now, JobStatus.accepted, device, JobStatus.accepted),
             )
             .fetchone()
         )

@@ -49,6 +49,8 @@ class JobRecord:
     heartbeat: float | None
     summary: str | None
     purged: int
+    device: str
+    """``cpu`` or ``cuda`` (the scene's numerics.device): which of the executor's slots it takes."""
 
     @classmethod
     def from_row(cls, row: sqlite3.Row) -> JobRecord:

@@ -30,7 +30,7 @@ class Unavailable(RuntimeError):
 
 
 class Executor(ABC):
-    """Runs worker attempts; at most ``slots`` at a time."""
+    """Runs worker attempts: at most ``slots`` CPU jobs and ``gpus`` GPU jobs at a time."""
 
     name: str
     outlives_server = False
@@ -39,8 +39,12 @@ class Executor(ABC):
     remote = False
     """Whether workers reach the server over HTTP (they may run on other hosts)."""
 
-    def __init__(self, slots: int) -> None:
-        self.slots = slots
+    def __init__(self, slots: int, gpus: int = 0) -> None:
+        self.slots, self.gpus = slots, gpus
+
+    def capacity(self, device: str) -> int:
+        """How many attempts of jobs on ``device`` (``cpu``, ``cuda``) may run at once."""
+        return self.gpus if device == "cuda" else self.slots
 
     @abstractmethod
     def start(self) -> None: ...
@@ -82,8 +86,8 @@ class LocalExecutor(Executor):
 
     name = "local"
 
-    def __init__(self, slots: int) -> None:
-        super().__init__(slots)
+    def __init__(self, slots: int, gpus: int = 0) -> None:
+        super().__init__(slots, gpus)
         self._ctx = multiprocessing.get_context("spawn")
         self._procs: dict[str, tuple[WorkerTask, BaseProcess]] = {}
 
@@ -134,8 +138,8 @@ class DaskExecutor(Executor):
     outlives_server = True
     remote = True
 
-    def __init__(self, slots: int, address: str, connect_s: float = 30.0) -> None:
-        super().__init__(slots)
+    def __init__(self, slots: int, address: str, connect_s: float = 30.0, gpus: int = 0) -> None:
+        super().__init__(slots, gpus)
         self.address, self.connect_s = address, connect_s
         self._client: Any = None
         self._futures: dict[str, tuple[WorkerTask, Any]] = {}  # distributed.Future or None
@@ -163,7 +167,9 @@ class DaskExecutor(Executor):
         from distributed import fire_and_forget
 
         key = f"pipebed-{task.job_id}-{task.attempt}"
-        future = self._connected().submit(run_job, task, key=key, pure=False)
+        # A GPU job goes to a worker started with ``--resources GPU=1``, one such job at a time.
+        resources = {"GPU": 1} if task.device == "cuda" else None
+        future = self._connected().submit(run_job, task, key=key, pure=False, resources=resources)
         fire_and_forget(future)  # runs on even when this server goes away
         self._futures[task.job_id] = (task, future)
 

@@ -3,7 +3,8 @@
 Each tick it settles the attempts the executor reports ended (a worker that left without a final
 state has its job re-queued, or failed after ``max_restarts``), re-queues jobs whose worker went
 silent, purges the files of dismissed and expired jobs, and fills the executor's free slots from
-the queue, oldest first.
+the queue, oldest first: CPU slots with CPU jobs, each GPU with one GPU job (a local worker is given
+the ordinal of its GPU).
 """
 
 from __future__ import annotations
@@ -111,33 +112,43 @@ class Scheduler:
         self._stale()
         self._purge()
         self.reserve.ensure()
-        while len(self.executor.active()) < self.executor.slots and not self._halt.is_set():
-            job = self.store.claim_next()
-            if job is None or not self._launch(job):
-                break
+        for device in ("cpu", "cuda"):
+            self._fill(device)
 
-    def _task(self, job: JobRecord) -> WorkerTask:
+    def _fill(self, device: str) -> None:
+        """Claim jobs for ``device`` while the executor has slots for it free."""
+        while not self._halt.is_set():
+            busy = [task for task in self.executor.active() if task.device == device]
+            if len(busy) >= self.executor.capacity(device):
+                return
+            gpu = None
+            if device == "cuda" and not self.executor.remote:
+                gpu = min(set(range(self.executor.gpus)) - {task.gpu for task in busy})
+            job = self.store.claim_next(device)
+            if job is None or not self._launch(job, gpu):
+                return
+
+    def _task(self, job: JobRecord, gpu: int | None = None) -> WorkerTask:
         job_dir = str(JobFiles.at(self.results_dir, job.id).root)
+        common = {"job_id": job.id, "attempt": job.attempt, "job_dir": job_dir,
+                  "threads": self.threads, "checkpoint_interval": self.checkpoint_interval,
+                  "device": job.device}
         if self.executor.remote:
             assert self.server_url is not None
             secret = attempt_secret(self.attempt_key, job.id, job.attempt)
-            return WorkerTask(job_id=job.id, attempt=job.attempt, job_dir=job_dir,
-                              threads=self.threads, checkpoint_interval=self.checkpoint_interval,
-                              server_url=self.server_url, secret=secret)
+            return WorkerTask(**common, server_url=self.server_url, secret=secret)
         return WorkerTask(
-            job_id=job.id,
-            attempt=job.attempt,
-            job_dir=job_dir,
-            threads=self.threads,
-            checkpoint_interval=self.checkpoint_interval,
+            **common,
+            gpu=gpu,
             db_path=str(self.store.path),
             reserve_dir=str(self.data_dir),
             parent_pid=self.executor.local_parent,
         )
 
-    def _launch(self, job: JobRecord) -> bool:
-        """Start the job's attempt; False when the executor is unavailable (the job waits)."""
-        task = self._task(job)
+    def _launch(self, job: JobRecord, gpu: int | None = None) -> bool:
+        """Start the job's attempt (on GPU ``gpu`` of this host, for a local GPU job); False
+        when the executor is unavailable (the job waits)."""
+        task = self._task(job, gpu)
         try:
             self.executor.launch(task)
         except Unavailable as exc:

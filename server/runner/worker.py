@@ -42,6 +42,10 @@ class WorkerTask:
     job_dir: str
     threads: int
     checkpoint_interval: float | None = None
+    # ``cuda`` jobs take a GPU slot; a local worker sees only its own GPU (``gpu``, an ordinal of
+    # the host's), a Dask worker the one it was started with.
+    device: str = "cpu"
+    gpu: int | None = None
     # The channel: the database (a local worker) or the server's URL and this attempt's secret.
     db_path: str | None = None
     reserve_dir: str | None = None
@@ -129,9 +133,18 @@ def _own_process(task: WorkerTask, main: bool = True) -> bool:
     return not main or threading.current_thread() is threading.main_thread()
 
 
+def worker_environment(task: WorkerTask) -> dict[str, str]:
+    """What a worker process of its own sets before the engine loads: its Numba threads, and
+    for a GPU job the one GPU it may see."""
+    env = {"NUMBA_NUM_THREADS": str(task.threads)}
+    if task.gpu is not None:
+        env["CUDA_VISIBLE_DEVICES"] = str(task.gpu)
+    return env
+
+
 def _import_engine(task: WorkerTask) -> Any:
     if _own_process(task):
-        os.environ["NUMBA_NUM_THREADS"] = str(task.threads)
+        os.environ.update(worker_environment(task))
     import numba
 
     from pipebed import engine
