@@ -18,7 +18,7 @@ import pytest
 from pipebed.server.db.jobstore import JobStore
 from pipebed.server.db.records import JobStatus
 from pipebed.server.files import JobFiles
-from pipebed.server.runner.executors import Executor, Unavailable
+from pipebed.server.runner.executors import DaskExecutor, Executor, Unavailable
 from pipebed.server.runner.scheduler import Scheduler
 from pipebed.server.runner.worker import Monitor, WorkerTask, worker_environment
 
@@ -149,6 +149,25 @@ def test_without_gpus_a_gpu_job_waits_and_cpu_jobs_pass_it(store: JobStore, tmp_
     fake: FakeExecutor = sched.executor  # type: ignore[assignment]
     assert [t.job_id for t in fake.launched] == [later]
     assert store.get(waiting).status == JobStatus.accepted
+
+
+def test_a_gpu_job_asks_dask_for_a_gpu_worker(monkeypatch: pytest.MonkeyPatch):
+    distributed = pytest.importorskip("distributed")
+    submitted: list[dict] = []
+
+    class Client:
+        def submit(self, fn, task, **options):
+            submitted.append(options)
+            return object()
+
+    monkeypatch.setattr(distributed, "fire_and_forget", lambda future: None)
+    executor = DaskExecutor(1, "tcp://nowhere:8786", gpus=1)
+    monkeypatch.setattr(executor, "_connected", Client)
+    task = WorkerTask(job_id="g", attempt=1, job_dir="d", threads=1, device="cuda")
+    executor.launch(task)
+    executor.launch(replace(task, job_id="c", device="cpu"))
+    assert [s["resources"] for s in submitted] == [{"GPU": 1}, None]
+    assert executor.capacity("cuda") == 1 and executor.capacity("cpu") == 1
 
 
 def test_a_gpu_worker_sees_only_its_own_gpu():
