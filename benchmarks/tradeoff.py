@@ -16,8 +16,10 @@ error and the cost (wall time of the run, peak memory of its process, cells and 
   placement.
 Then single knobs around `draft`: cells per diameter, forcing iterations and markers (Stokes K),
 particle sub-steps (bouncing sphere at St ~ 500, where the contact is fastest), time step (the
-CFL number: settling sphere and case-3 window). Last, the stability checks of
-tests/test_stability.py at a larger size (``engine.extremes`` at 8 cells per diameter).
+CFL number: settling sphere and case-3 window), precision (``numerics.precision`` float64 against
+float32: pipe flow at draft's and paper's D/dx, Stokes K, settling sphere, case-3 window; its own
+table, ``<!-- table:precision -->``). Last, the stability checks of tests/test_stability.py at a
+larger size (``engine.extremes`` at 8 cells per diameter).
 
 Every measurement runs in a fresh process (``--jobs`` at a time) and is kept as JSON under
 ``--cache``; a second call only reports, unless ``--rerun``. Every number comes from a run.
@@ -54,10 +56,12 @@ from pipebed.engine.reference import ZICK_HOMSY_K, poiseuille_pipe, stokes_array
 from pipebed.engine.scene import PRESETS, Scene, apply_overrides  # noqa: E402
 from pipebed.engine.simulation import Simulation  # noqa: E402
 from pipebed.engine.stats import ParticleStatistics  # noqa: E402
+from pipebed.engine.warmup import compile_kernels  # noqa: E402
 
 SCENES = ROOT / "scenes"
 K_REF = ZICK_HOMSY_K[0.064]
 SETTLING_CASE = "E4"
+PRECISIONS = ("float64", "float32")
 BOUNCE_NU = {"St 27": 1.036e-4, "St 500": 1.0e-5}
 """Viscosities of the bounce cases (m2/s): the scene's own, and the fastest contact."""
 
@@ -67,9 +71,10 @@ def fidelity(name: str) -> list[str]:
 
 
 # ---- the measurements (each returns a flat dict of numbers) -----------------------------------
-def pipe(preset: str) -> dict[str, Any]:
+def pipe(preset: str, precision: str = "float64") -> dict[str, Any]:
     cpd = PRESETS[preset].cells_per_diameter
-    r = poiseuille_pipe(Scene.from_file(SCENES / "poiseuille.toml"), 5 * cpd)
+    r = poiseuille_pipe(Scene.from_file(SCENES / "poiseuille.toml",
+                                        [f'numerics.precision="{precision}"']), 5 * cpd)
     return {"error": r.l2_error, "dpdx_error": abs(r.pressure_gradient_ratio - 1.0),
             "steps": r.steps}
 
@@ -165,6 +170,14 @@ def plan(window: float, cache: Path) -> dict[str, tuple[Callable[..., dict[str, 
                                                         + [f"numerics.forcing_iterations={it}"]))
     for m in (100, 180, 400):
         tasks[f"knob/markers/stokes/{m}"] = (stokes, (8, draft + [f"numerics.markers={m}"]))
+    for prec in PRECISIONS:
+        knob = [f'numerics.precision="{prec}"']
+        tasks[f"knob/precision/pipe/{prec}"] = (pipe, ("draft", prec))
+        tasks[f"knob/precision/pipe_paper/{prec}"] = (pipe, ("paper", prec))
+        tasks[f"knob/precision/stokes/{prec}"] = (stokes, (8, draft + knob))
+        tasks[f"knob/precision/settling/{prec}"] = (settling, ({"fidelity": "draft",
+                                                                "precision": prec},))
+        tasks[f"knob/precision/case3/{prec}"] = (case3, (draft + knob, window))
     for case in extremes.CASES:
         tasks[f"stability/{case}"] = (stability, (case,))
     return tasks
@@ -188,8 +201,15 @@ def _measure_item(item: tuple) -> str:
 
 
 def warm_up() -> None:
-    """Compiles (or loads from the cache) every kernel before anything is timed."""
+    """Compiles (or loads from the cache) every kernel before anything is timed: the engine's
+    warm-up scenes in both precisions, the Stokes array, and the two-cell pipe of ``pipe``
+    (transforms along all three axes) for a few steps in each precision."""
+    compile_kernels()
     stokes(5, fidelity("draft"))
+    for prec in PRECISIONS:
+        base = Scene.from_file(SCENES / "poiseuille.toml", [f'numerics.precision="{prec}"',
+                                                            "domain.length=2.5e-4"])
+        Simulation(base).run_steps(2)
 
 
 # ---- the report ------------------------------------------------------------------------------
@@ -323,6 +343,38 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def precision_report(done: dict[str, dict[str, Any]]) -> str:
+    """The precision knob around `draft`: each problem in float64 and float32, the float32 value's
+    difference from float64's beside the problem's own error, and the wall times."""
+    lines = ["Around `draft` (one thread, each run in a fresh process): `numerics.precision` "
+             "float64 against float32.", "",
+             "| problem | measure | float64 | float32 | float32 - float64 | wall s float64 "
+             "| wall s float32 | float32 / float64 wall |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    rows = [("pipe", "draft D/dx 40: L2 error of u(r)", "error", ".3e"),
+            ("pipe", "draft D/dx 40: error of -dp/dx", "dpdx_error", ".3e"),
+            ("pipe_paper", "paper D/dx 80: L2 error of u(r)", "error", ".3e"),
+            ("pipe_paper", "paper D/dx 80: error of -dp/dx", "dpdx_error", ".3e"),
+            ("stokes", "K (Zick & Homsy 2.810)", "K", ".5f"),
+            ("settling", "peak speed m/s (u_inf 0.128)", "u_max", ".5f"),
+            ("case3", "u_large m/s (t* 0.5-1)", "u_large", ".5f"),
+            ("case3", "u_small m/s (t* 0.5-1)", "u_small", ".5f"),
+            ("case3", "bed height mm", "bed_height", ".4f")]
+    for problem, label, field, fmt in rows:
+        a, b = (done.get(f"knob/precision/{problem}/{p}") for p in PRECISIONS)
+        if a is None or b is None:
+            continue
+        lines.append(f"| {problem} | {label} | {a[field]:{fmt}} | {b[field]:{fmt}} | "
+                     f"{b[field] - a[field]:+.2e} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | "
+                     f"{b['wall_s'] / a['wall_s']:.2f} |")
+    for problem in ("stokes", "settling", "case3"):
+        a, b = (done.get(f"knob/precision/{problem}/{p}") for p in PRECISIONS)
+        if a is not None and b is not None:
+            lines.append(f"| {problem} | peak memory MiB | {a['peak_rss_mib']:.0f} | "
+                         f"{b['peak_rss_mib']:.0f} | | | | |")
+    return "\n".join(lines) + "\n"
+
+
 def pareto(done: dict[str, dict[str, Any]], png: Path) -> None:
     fig, ax = plt.subplots(figsize=(8.5, 4.2))
     problems = {"pipe": ("s", "pipe flow (L2)"), "stokes": ("o", "Stokes array (K)"),
@@ -361,6 +413,11 @@ hand.
 
 <!-- table:report -->
 <!-- /table:report -->
+
+## Precision (around `draft`)
+
+<!-- table:precision -->
+<!-- /table:precision -->
 """
 
 
@@ -392,10 +449,12 @@ def main() -> None:
             if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
     command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "
                f"--window {args.window:g}")
-    text = report(done, command, args.window)
-    validate_bounce.write_doc(args.md, {"report": text}, DOC_STUB)
-    pareto(done, args.png)
-    print(text)
+    tables = {"precision": precision_report(done)}
+    if any(k.startswith("preset/") for k in done):  # else the page keeps the table it has
+        tables["report"] = report(done, command, args.window)
+        pareto(done, args.png)
+    validate_bounce.write_doc(args.md, tables, DOC_STUB)
+    print("\n\n".join(tables.values()))
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ from .scene import (
     CFL_LIMIT,
     CONTACT_OVERLAP,
     DEFAULT_FIDELITY,
+    DEFAULT_PRECISION,
     VISCOUS_LIMIT,
     Fluid,
     Run,
@@ -38,8 +39,10 @@ NS_PER_MARKER_STEP = 400.0
 NS_PER_PARTICLE_SUBSTEP = 1000.0
 """Contact cost per particle and sub-step for estimates (docs/performance_contacts.md: 2-4 us
 on a machine loaded about 4x, linear in the number of particles)."""
-BYTES_PER_CELL = 8 * 24
-"""Memory of the fluid per cell: 24 float64 arrays (velocities, pressure, RK3 stores, scratch)."""
+ARRAYS_PER_CELL = 24
+"""Fluid arrays of grid size (velocities, pressure, RK3 stores, scratch), for the memory."""
+BYTES_PER_CELL = 8 * ARRAYS_PER_CELL
+"""Memory of the fluid per cell in float64 (``numerics.precision``: half in float32)."""
 BYTES_PER_MARKER = 470
 """Memory per IBM marker (positions, weights, stencils; measured by the hardening review)."""
 BYTES_PER_PARTICLE = 8 * 64
@@ -48,6 +51,8 @@ class Derived:
     """Numbers that follow from a scene (computed once, shown by ``pipebed check``)."""
 
     fidelity: str
+    precision: str
+    """The fluid fields' floating-point type (``numerics.precision``)."""
     dx: float
     grid: tuple[int, int, int]
     lengths: tuple[float, float, float]
@@ -261,6 +266,7 @@ def derive(scene: Scene) -> Derived:
     substeps = num.particle_substeps or preset.particle_substeps
     return Derived(
         fidelity=num.fidelity or DEFAULT_FIDELITY,
+        precision=num.precision or DEFAULT_PRECISION,
         dx=dx,
         grid=grid,
         lengths=lengths,
@@ -287,7 +293,8 @@ def derive(scene: Scene) -> Derived:
         t_end=t_end,
         step_limit=scene.run.steps,
         time_limit=time_limit,
-        memory_bytes=(n_cells * BYTES_PER_CELL + n_markers * BYTES_PER_MARKER
+        memory_bytes=(n_cells * ARRAYS_PER_CELL * np.dtype(num.precision or DEFAULT_PRECISION
+                                                           ).itemsize + n_markers * BYTES_PER_MARKER
                       + n_particles * BYTES_PER_PARTICLE),
         estimated_wall_s=n_steps * 1e-9 * (
             n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP

@@ -21,11 +21,21 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
               gx: float) -> None:
     """Write u* of (5) into (us, vs, ws) and replace the stored rhs^{k-2} (ru, rv, rw) by rhs^{k-1}.
 
-    Reads u, v, w, p with filled ghosts; writes the interior 1..n of every output.
+    Reads u, v, w, p with filled ghosts; writes the interior 1..n of every output. The
+    arithmetic is in the fields' type (the scalars and constants are cast to it once), so that
+    float32 fields are stepped in float32 without conversions in the loop.
     """
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
-    idx = 1.0 / dx
-    idx2 = nu / (dx * dx)
+    real = u.dtype.type
+    h = real(0.5)
+    six = real(6.0)
+    idx = real(1.0 / dx)
+    idx2 = real(nu / (dx * dx))
+    dt = real(dt)
+    alpha = real(alpha)
+    beta = real(beta)
+    zeta = real(zeta)
+    gx = real(gx)
     for i in prange(1, nx + 1):
         for j in range(1, ny + 1):
             for k in range(1, nz + 1):
@@ -33,55 +43,55 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 vc = v[i, j, k]
                 wc = w[i, j, k]
                 # x-momentum at the u face (i, j, k)
-                ue = 0.5 * (uc + u[i + 1, j, k])
-                uw = 0.5 * (u[i - 1, j, k] + uc)
-                un = 0.5 * (uc + u[i, j + 1, k])
-                usn = 0.5 * (u[i, j - 1, k] + uc)
-                ut = 0.5 * (uc + u[i, j, k + 1])
-                ub = 0.5 * (u[i, j, k - 1] + uc)
-                vn = 0.5 * (vc + v[i + 1, j, k])
-                vsn = 0.5 * (v[i, j - 1, k] + v[i + 1, j - 1, k])
-                wt = 0.5 * (wc + w[i + 1, j, k])
-                wb = 0.5 * (w[i, j, k - 1] + w[i + 1, j, k - 1])
+                ue = h * (uc + u[i + 1, j, k])
+                uw = h * (u[i - 1, j, k] + uc)
+                un = h * (uc + u[i, j + 1, k])
+                usn = h * (u[i, j - 1, k] + uc)
+                ut = h * (uc + u[i, j, k + 1])
+                ub = h * (u[i, j, k - 1] + uc)
+                vn = h * (vc + v[i + 1, j, k])
+                vsn = h * (v[i, j - 1, k] + v[i + 1, j - 1, k])
+                wt = h * (wc + w[i + 1, j, k])
+                wb = h * (w[i, j, k - 1] + w[i + 1, j, k - 1])
                 adv = (ue * ue - uw * uw + vn * un - vsn * usn + wt * ut - wb * ub) * idx
                 lap = (u[i + 1, j, k] + u[i - 1, j, k] + u[i, j + 1, k] + u[i, j - 1, k]
-                       + u[i, j, k + 1] + u[i, j, k - 1] - 6.0 * uc) * idx2
+                       + u[i, j, k + 1] + u[i, j, k - 1] - six * uc) * idx2
                 r = lap - adv
                 us[i, j, k] = uc + dt * (alpha * r + beta * ru[i, j, k]
                                          - zeta * (p[i + 1, j, k] - p[i, j, k]) * idx + zeta * gx)
                 ru[i, j, k] = r
                 # y-momentum at the v face (i, j, k)
-                ve = 0.5 * (vc + v[i + 1, j, k])
-                vw = 0.5 * (v[i - 1, j, k] + vc)
-                vnn = 0.5 * (vc + v[i, j + 1, k])
-                vss = 0.5 * (v[i, j - 1, k] + vc)
-                vt = 0.5 * (vc + v[i, j, k + 1])
-                vb = 0.5 * (v[i, j, k - 1] + vc)
-                ue2 = 0.5 * (uc + u[i, j + 1, k])
-                uw2 = 0.5 * (u[i - 1, j, k] + u[i - 1, j + 1, k])
-                wt2 = 0.5 * (wc + w[i, j + 1, k])
-                wb2 = 0.5 * (w[i, j, k - 1] + w[i, j + 1, k - 1])
+                ve = h * (vc + v[i + 1, j, k])
+                vw = h * (v[i - 1, j, k] + vc)
+                vnn = h * (vc + v[i, j + 1, k])
+                vss = h * (v[i, j - 1, k] + vc)
+                vt = h * (vc + v[i, j, k + 1])
+                vb = h * (v[i, j, k - 1] + vc)
+                ue2 = h * (uc + u[i, j + 1, k])
+                uw2 = h * (u[i - 1, j, k] + u[i - 1, j + 1, k])
+                wt2 = h * (wc + w[i, j + 1, k])
+                wb2 = h * (w[i, j, k - 1] + w[i, j + 1, k - 1])
                 adv = (ue2 * ve - uw2 * vw + vnn * vnn - vss * vss + wt2 * vt - wb2 * vb) * idx
                 lap = (v[i + 1, j, k] + v[i - 1, j, k] + v[i, j + 1, k] + v[i, j - 1, k]
-                       + v[i, j, k + 1] + v[i, j, k - 1] - 6.0 * vc) * idx2
+                       + v[i, j, k + 1] + v[i, j, k - 1] - six * vc) * idx2
                 r = lap - adv
                 vs[i, j, k] = vc + dt * (alpha * r + beta * rv[i, j, k]
                                          - zeta * (p[i, j + 1, k] - p[i, j, k]) * idx)
                 rv[i, j, k] = r
                 # z-momentum at the w face (i, j, k)
-                we = 0.5 * (wc + w[i + 1, j, k])
-                ww = 0.5 * (w[i - 1, j, k] + wc)
-                wn = 0.5 * (wc + w[i, j + 1, k])
-                wsn = 0.5 * (w[i, j - 1, k] + wc)
-                wtt = 0.5 * (wc + w[i, j, k + 1])
-                wbb = 0.5 * (w[i, j, k - 1] + wc)
-                ue3 = 0.5 * (uc + u[i, j, k + 1])
-                uw3 = 0.5 * (u[i - 1, j, k] + u[i - 1, j, k + 1])
-                vn3 = 0.5 * (vc + v[i, j, k + 1])
-                vs3 = 0.5 * (v[i, j - 1, k] + v[i, j - 1, k + 1])
+                we = h * (wc + w[i + 1, j, k])
+                ww = h * (w[i - 1, j, k] + wc)
+                wn = h * (wc + w[i, j + 1, k])
+                wsn = h * (w[i, j - 1, k] + wc)
+                wtt = h * (wc + w[i, j, k + 1])
+                wbb = h * (w[i, j, k - 1] + wc)
+                ue3 = h * (uc + u[i, j, k + 1])
+                uw3 = h * (u[i - 1, j, k] + u[i - 1, j, k + 1])
+                vn3 = h * (vc + v[i, j, k + 1])
+                vs3 = h * (v[i, j - 1, k] + v[i, j - 1, k + 1])
                 adv = (ue3 * we - uw3 * ww + vn3 * wn - vs3 * wsn + wtt * wtt - wbb * wbb) * idx
                 lap = (w[i + 1, j, k] + w[i - 1, j, k] + w[i, j + 1, k] + w[i, j - 1, k]
-                       + w[i, j, k + 1] + w[i, j, k - 1] - 6.0 * wc) * idx2
+                       + w[i, j, k + 1] + w[i, j, k - 1] - six * wc) * idx2
                 r = lap - adv
                 ws[i, j, k] = wc + dt * (alpha * r + beta * rw[i, j, k]
                                          - zeta * (p[i, j, k + 1] - p[i, j, k]) * idx)

@@ -2,7 +2,8 @@
 
 Fields carry one ghost layer per side, shape (nx + 2, ny + 2, nz + 2), interior 1..n. With
 padded indices, p[i, j, k] sits at ((i - 1/2) dx, (j - 1/2) dx, (k - 1/2) dx) and component c of
-the velocity sits a half cell further along its own direction c.
+the velocity sits a half cell further along its own direction c. ``dtype`` is the fields' type
+(``numerics.precision``): every array of grid size the fluid step allocates takes it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ class Grid:
     shape: tuple[int, int, int]
     dx: float
     walls: tuple[Face, ...] = ()
+    dtype: str = "float64"
 
     @property
     def lengths(self) -> tuple[float, float, float]:
@@ -52,4 +54,4 @@ class Grid:
         return (np.arange(n) + self.offsets(component)[axis]) * self.dx
 
     def zeros(self) -> np.ndarray:
-        return np.zeros(self.padded)
+        return np.zeros(self.padded, dtype=self.dtype)

@@ -24,6 +24,10 @@ along walled axes in place, r2c along periodic ones, and back with c2r and REDFT
 FFTW does not normalise; the factor 1 / prod(2 n_walled n_periodic) is folded into the lines
 (their h^2) or the eigenvalues, so the result is scipy.fft's (``norm="backward"``) to round-off.
 Without pyfftw installed, or with ``backend="scipy"``, scipy.fft does the same transforms.
+
+In the grid's ``dtype``: float32 fields are solved with single-precision plans (float32 and
+complex64 buffers, FFTW's fftwf), the line factors and eigenvalues in float32 too (half the
+memory traffic of the lines, which read the factors once per solve), the (0, 0) line in float64.
 """
 
 from __future__ import annotations
@@ -153,6 +157,11 @@ def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarra
                     d[i, j, k] -= s[j, k] * z[i, j, k]
 
 
+def _complex(dtype: str | np.dtype) -> np.dtype:
+    """complex64 for float32, complex128 for float64."""
+    return np.result_type(dtype, np.complex64)
+
+
 class PlannedTransforms:
     """pyFFTW plans over ``axes`` of one real aligned buffer ``real`` (the solver's right-hand
     side and its result): ``forward`` is REDFT10 along ``walled`` (in place), then r2c along
@@ -160,9 +169,9 @@ class PlannedTransforms:
     up to the factor ``scale`` = 1 / prod(2 n_walled n_periodic), left to the caller."""
 
     def __init__(self, shape: tuple[int, ...], walled: tuple[int, ...],
-                 periodic: tuple[int, ...], threads: int) -> None:
+                 periodic: tuple[int, ...], threads: int, dtype: str = "float64") -> None:
         flags = (PLANNER, "FFTW_DESTROY_INPUT")
-        self.real = pyfftw.zeros_aligned(shape, dtype=np.float64)
+        self.real = pyfftw.zeros_aligned(shape, dtype=dtype)
         self.hat = self.real
         self.scale = 1.0 / float(np.prod([2 * shape[a] for a in walled] +
                                          [shape[a] for a in periodic]))
@@ -178,7 +187,7 @@ class PlannedTransforms:
         if periodic:
             spectral = list(shape)
             spectral[periodic[-1]] = shape[periodic[-1]] // 2 + 1
-            self.hat = pyfftw.zeros_aligned(tuple(spectral), dtype=np.complex128)
+            self.hat = pyfftw.zeros_aligned(tuple(spectral), dtype=_complex(dtype))
             self._forward.append(pyfftw.FFTW(self.real, self.hat, axes=periodic, flags=flags,
                                              threads=threads))
             self._inverse.insert(0, pyfftw.FFTW(self.hat, self.real, axes=periodic,
@@ -201,11 +210,13 @@ class PlannedTransforms:
 class PoissonSolver:
     """Exact solver of the discrete Poisson equation on the grid: transforms along y and z and
     tridiagonal lines along x, or (``lines=False``) transforms along every axis. ``backend``
-    "fftw" (planned pyFFTW transforms, the default when pyfftw is installed) or "scipy"."""
+    "fftw" (planned pyFFTW transforms, the default when pyfftw is installed) or "scipy". It
+    works in ``grid.dtype``."""
 
     def __init__(self, grid: Grid, lines: bool | None = None,
                  backend: Literal["fftw", "scipy"] | None = None) -> None:
         self.grid = grid
+        self.dtype = np.dtype(grid.dtype)
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
         self.periodic_axes = tuple(a for a in range(3) if grid.periodic[a])
         self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
@@ -220,15 +231,15 @@ class PoissonSolver:
         self.plans: PlannedTransforms | None = None
         if self.backend == "fftw":
             threads = min(get_num_threads(), max(1, grid.n_cells // CELLS_PER_FFTW_THREAD))
-            self.plans = PlannedTransforms(grid.shape, *self._axes(), threads)
+            self.plans = PlannedTransforms(grid.shape, *self._axes(), threads, self.dtype)
             self.rhs = self.plans.real
         else:
-            self.rhs = np.zeros(grid.shape)
+            self.rhs = np.zeros(grid.shape, dtype=self.dtype)
         scale = self.plans.scale if self.plans is not None else 1.0
-        self._h2 = grid.dx**2 * scale
+        self._h2 = self.dtype.type(grid.dx**2 * scale)
         self._scale = scale
         if not self.lines:
-            self.eig = self.eig / scale
+            self.eig = (self.eig / scale).astype(self.dtype)
 
     def _axes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(walled, periodic) axes the transforms run along."""
@@ -281,16 +292,18 @@ class PoissonSolver:
         inv[0] = 1.0 / b[0]
         for i in range(1, n):
             inv[i] = 1.0 / (b[i] - inv[i - 1])
-        self.inv = inv
-        self.z = np.zeros_like(b)
-        self.fact = np.ones_like(mu)
+        z = np.zeros_like(b)
+        fact = np.ones_like(mu)
         if self.cyclic:
-            self.z[0] = self.gamma
-            self.z[-1] = 1.0
-            _solve_lines(self.z, inv, self.z, self.gamma, self.fact, 1.0, False,
-                         np.zeros_like(mu))
-            self.fact = 1.0 / (1.0 + self.z[0] + self.z[-1] / self.gamma)
-        self._s = np.zeros(mu.shape, dtype=complex if self.cross_periodic else float)
+            z[0] = self.gamma
+            z[-1] = 1.0
+            _solve_lines(z, inv, z, self.gamma, fact, 1.0, False, np.zeros_like(mu))
+            fact = 1.0 / (1.0 + z[0] + z[-1] / self.gamma)
+        # factored in float64, kept in the fields' type
+        self.inv, self.z, self.fact, self.gamma = (a.astype(self.dtype)
+                                                   for a in (inv, z, fact, self.gamma))
+        self._s = np.zeros(mu.shape, dtype=_complex(self.dtype) if self.cross_periodic
+                           else self.dtype)
         theta = (2.0 * np.pi if self.cyclic else np.pi) * np.arange(n) / n
         self.eig_x = (2.0 * np.cos(theta) - 2.0) / dx2
 
@@ -344,7 +357,8 @@ class PoissonSolver:
         else:
             hat = self._forward(rhs, walled, periodic, workers, overwrite)
         if self.lines:
-            line = self._x_line(hat[:, 0, 0] * self._scale)
+            line = self._x_line(hat[:, 0, 0].astype(np.result_type(hat.dtype, np.float64))
+                                * self._scale)
             _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self._h2, self.cyclic,
                          self._s)
             hat[:, 0, 0] = line

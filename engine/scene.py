@@ -180,6 +180,7 @@ class Collisions(Model):
 
 
 Fidelity = Literal["draft", "standard", "paper"]
+Precision = Literal["float64", "float32"]
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,9 @@ PRESETS: dict[str, Preset] = {
                     marker_retraction=0.3),
 }
 DEFAULT_FIDELITY: Fidelity = "paper"
+DEFAULT_PRECISION: Precision = "float64"
+"""The fluid's floating-point type unless ``numerics.precision`` says otherwise; no preset sets
+it (float32 is a fidelity knob of its own, docs/tradeoff.md)."""
 
 
 class Numerics(Model):
@@ -214,6 +218,9 @@ class Numerics(Model):
     markers: Annotated[int, Field(ge=4)] | None = None
     marker_retraction: NonNegativeFloat | None = None
     forcing_iterations: Annotated[int, Field(ge=1, le=10)] | None = None
+    precision: Precision | None = None
+    """The fluid fields' type (u, v, w, p, the stage stores and the pressure solve); particles,
+    contacts and the store stay float64. None: ``DEFAULT_PRECISION``."""
 
     @model_validator(mode="after")
     def _one_resolution(self) -> Numerics:
@@ -354,9 +361,10 @@ class Scene(Model):
 
 
 __all__ = [
-    "CFL_LIMIT", "CONTACT_OVERLAP", "DEFAULT_FIDELITY", "LIGHT_MARGIN", "MAX_CONTACT_OVERLAP",
-    "MAX_SCENE_ERRORS", "MIN_CELLS_PER_DIAMETER", "PRESETS", "RANDOM_CLOSE_PACKING",
-    "RANDOM_PLACEMENT_LIMIT", "VISCOUS_LIMIT", "BoxDomain", "Collisions", "Domain", "Fidelity",
-    "Flow", "Fluid", "Model", "Numerics", "Particle", "PeriodicDomain", "PipeDomain", "Preset",
-    "Run", "Scene", "Species", "apply_overrides", "format_errors", "parse_text", "set_values",
+    "CFL_LIMIT", "CONTACT_OVERLAP", "DEFAULT_FIDELITY", "DEFAULT_PRECISION", "LIGHT_MARGIN",
+    "MAX_CONTACT_OVERLAP", "MAX_SCENE_ERRORS", "MIN_CELLS_PER_DIAMETER", "PRESETS",
+    "RANDOM_CLOSE_PACKING", "RANDOM_PLACEMENT_LIMIT", "VISCOUS_LIMIT", "BoxDomain", "Collisions",
+    "Domain", "Fidelity", "Flow", "Fluid", "Model", "Numerics", "Particle", "PeriodicDomain",
+    "PipeDomain", "Precision", "Preset", "Run", "Scene", "Species", "apply_overrides",
+    "format_errors", "parse_text", "set_values",
 ]

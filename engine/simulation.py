@@ -46,7 +46,7 @@ class Simulation:
         self.scene = scene
         self.derived = d = scene.derived()
         self.domain = d.domain
-        self.grid = grid = Grid(d.grid, d.dx, d.domain.walls)
+        self.grid = grid = Grid(d.grid, d.dx, d.domain.walls, d.precision)
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
         self.u, self.v, self.w, self.p = (grid.zeros() for _ in range(4))
         self._star = [grid.zeros() for _ in range(3)]

@@ -95,7 +95,8 @@ class PipeWall(StageModel):
         self.radius = domain.radius
         self.centre = domain.centre
         self.points = [forcing_points(grid, c, self.radius, self.centre) for c in range(3)]
-        self.buffers = [np.zeros((grid.shape[0], p.j.size)) for p in self.points]
+        self.buffers = [np.zeros((grid.shape[0], p.j.size), dtype=grid.dtype)
+                        for p in self.points]
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)
 
     def force(self, u: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:

@@ -4,9 +4,11 @@ Numba compiles a kernel on its first call and keeps it in the cache folder of ``
 the first run on a new machine, or after the code changed, spends minutes there. This module runs
 a few tiny scenes, a few steps each, that between them take every code path of the engine: the
 pipe with two species, contacts, lubrication and a settled start; the particle-free pipe; the
-closed box of a wall impact; the periodic box with a fixed sphere. Afterwards a job loads its
-kernels from the cache in seconds. ``tests/test_startup.py`` checks that running the scenes of
-``scenes/`` after this adds no kernel signature.
+closed box of a wall impact; the periodic box with a fixed sphere; each in float64 and in
+float32 (``numerics.precision``: the kernels that touch the fluid fields compile a float32
+signature of their own). Afterwards a job loads its kernels from the cache in seconds.
+``tests/test_startup.py`` checks that running the scenes of ``scenes/`` after this, in either
+precision, adds no kernel signature.
 """
 
 from __future__ import annotations
@@ -76,21 +78,30 @@ WARMUP_SCENES: dict[str, dict[str, Any]] = {
 }
 
 
+PRECISIONS = ("float64", "float32")
+"""The precisions the warm-up compiles for (``numerics.precision``)."""
+
+
 def compile_kernels(report: Callable[[str, float], None] | None = None) -> dict[str, float]:
-    """Run each warm-up scene into a scratch store; returns the wall seconds of each.
+    """Run each warm-up scene in each precision into a scratch store; returns the wall seconds
+    of each (``name`` for float64, ``name/float32``).
 
     The first call on a machine compiles (minutes); later calls load the cache (seconds).
     """
     configure_cache()
     seconds: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="pipebed-compile-") as scratch:
-        for name, data in WARMUP_SCENES.items():
-            start = time.perf_counter()
-            run(Scene.model_validate(data), Path(scratch) / f"{name}.zarr")
-            seconds[name] = time.perf_counter() - start
-            if report is not None:
-                report(name, seconds[name])
+        for precision in PRECISIONS:
+            for name, data in WARMUP_SCENES.items():
+                key = name if precision == "float64" else f"{name}/{precision}"
+                numerics = {**data["numerics"], "precision": precision}
+                start = time.perf_counter()
+                run(Scene.model_validate({**data, "numerics": numerics}),
+                    Path(scratch) / f"{name}_{precision}.zarr")
+                seconds[key] = time.perf_counter() - start
+                if report is not None:
+                    report(key, seconds[key])
     return seconds
 
 
-__all__ = ["WARMUP_SCENES", "compile_kernels"]
+__all__ = ["PRECISIONS", "WARMUP_SCENES", "compile_kernels"]

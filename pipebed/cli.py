@@ -49,6 +49,7 @@ def check(args: argparse.Namespace) -> int:
     rows = [
         ("scene", scene.name),
         ("fidelity", d.fidelity),
+        ("precision", d.precision),
         ("grid", " x ".join(map(str, d.grid)) + f" = {d.n_cells:,} cells"),
         ("dx", f"{d.dx:.4e} m" + (f" ({d.cells_per_diameter:.2f} cells per largest diameter)"
                                  if d.cells_per_diameter else "")),
@@ -143,13 +144,14 @@ def run_command(args: argparse.Namespace) -> int:
 
 def compile_command(args: argparse.Namespace) -> int:
     from pipebed.engine import CACHE_DIR
-    from pipebed.engine.warmup import WARMUP_SCENES, compile_kernels
+    from pipebed.engine.warmup import PRECISIONS, WARMUP_SCENES, compile_kernels
 
-    print(f"compiling the engine's kernels into {CACHE_DIR} ({len(WARMUP_SCENES)} tiny scenes; "
-          "minutes the first time, seconds once cached)", flush=True)
+    print(f"compiling the engine's kernels into {CACHE_DIR} ({len(WARMUP_SCENES)} tiny scenes "
+          f"in {' and '.join(PRECISIONS)}; minutes the first time, seconds once cached)",
+          flush=True)
 
     def report(name: str, seconds: float) -> None:
-        print(f"  {name:<24} {seconds:7.1f} s", flush=True)
+        print(f"  {name:<32} {seconds:7.1f} s", flush=True)
 
     seconds = compile_kernels(report)
     print(f"done in {sum(seconds.values()):.1f} s")

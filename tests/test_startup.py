@@ -124,10 +124,12 @@ before = signatures()
 tiny = json.loads(sys.argv[1])
 with tempfile.TemporaryDirectory() as scratch:
     for name, overrides in tiny.items():
-        for initial in ("random", "settled") if name == "first" else ("random",):
+        for initial, precision in [("random", "float64"), ("random", "float32"),
+                                   *([("settled", "float64")] if name == "first" else [])]:
             scene = Scene.from_file(f"scenes/{name}.toml",
-                                    [*overrides, "run.steps=3", f"run.initial='{initial}'"])
-            out = Path(scratch) / f"{name}_{initial}.zarr"
+                                    [*overrides, "run.steps=3", f"run.initial='{initial}'",
+                                     f"numerics.precision='{precision}'"])
+            out = Path(scratch) / f"{name}_{initial}_{precision}.zarr"
             calls = []
             try:
                 run(scene, out, should_stop=lambda: calls.append(1) or len(calls) > 2)
@@ -140,8 +142,9 @@ print(json.dumps({"compiled": sum(map(len, before.values())), "new": new}))
 
 
 def test_compile_covers_every_kernel_of_the_scenes():
-    """After ``pipebed compile``, running (and resuming) every scene of scenes/ (the first-run
-    scene also from a settled start) needs no kernel signature the warm-up did not compile."""
+    """After ``pipebed compile``, running (and resuming) every scene of scenes/, in float64 and
+    in float32 (the first-run scene also from a settled start), needs no kernel signature the
+    warm-up did not compile."""
     env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", COVERAGE, json.dumps(TINY)], env=env,
                          check=True, capture_output=True, text=True, cwd=REPO, timeout=840)
