@@ -1,11 +1,11 @@
 """float32 against float64 fluid fields (``numerics.precision``), alternated in one run.
 
-    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_precision.py [--steps 5] [--rounds 3]
+    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_precision.py [--steps 1] [--rounds 10]
         [--pipe 96x320] [--case3-cells 16]
 
 Two problems, each built once per precision and stepped in turn (``--rounds`` rounds of
 ``--steps`` steps, after two warm-up steps; the best round per precision), with the breakdown by
-part (``Simulation.timers``, summed over the rounds): the particle-free pipe of
+part (``Simulation.timers``, each part's best round): the particle-free pipe of
 benchmarks/bench_fluid.py (``--pipe`` ny x nx) and paper case 3 at ``--case3-cells`` cells per
 large diameter (all models). Every time is also given in copies of one float64 field of the
 pipe's grid, timed in the same run (the yardstick of issue 15). Then one pressure solve on the
@@ -51,8 +51,8 @@ def case3_scene(cells: float, precision: str) -> Scene:
         "run.steps=1000000"])
 
 
-def copy_time(shape: tuple[int, int, int], repeat: int = 15) -> float:
-    """Median seconds of one copy of a float64 field of ``shape`` (padded)."""
+def copy_time(shape: tuple[int, int, int], repeat: int = 30) -> float:
+    """Best seconds of one copy of a float64 field of ``shape`` (padded)."""
     a = np.random.default_rng(0).standard_normal(tuple(n + 2 for n in shape))
     b = np.empty_like(a)
     times = []
@@ -60,37 +60,49 @@ def copy_time(shape: tuple[int, int, int], repeat: int = 15) -> float:
         t0 = time.perf_counter()
         np.copyto(b, a)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return min(times)
 
 
 def alternate(scenes: dict[str, Scene], steps: int, rounds: int
-              ) -> dict[str, tuple[float, dict[str, float], int]]:
-    """Per precision: the best round's seconds per step, the parts' seconds per step (mean over
-    the rounds) and the cells."""
+              ) -> tuple[dict[str, tuple[float, dict[str, float], int]], list[float]]:
+    """Per precision: the best round's seconds per step, each part's best round (seconds per
+    step) and the cells; and each round's float32 / float64 time (paired: the two ran one
+    after the other). The machine is shared: the best of alternated rounds, and the median of
+    the paired ratios, are the figures least disturbed by the other load."""
     sims = {k: Simulation(s) for k, s in scenes.items()}
     for sim in sims.values():
         sim.run_steps(2)
-        sim.timers.clear()
     best = dict.fromkeys(sims, float("inf"))
+    parts: dict[str, dict[str, float]] = {k: {} for k in sims}
+    ratios = []
     for _ in range(rounds):
+        now = {}
         for k, sim in sims.items():
+            sim.timers.clear()
             t0 = time.perf_counter()
             sim.run_steps(steps)
-            best[k] = min(best[k], (time.perf_counter() - t0) / steps)
-    return {k: (best[k], {p: v / (steps * rounds) for p, v in sim.timers.items()},
-                sim.grid.n_cells) for k, sim in sims.items()}
+            now[k] = (time.perf_counter() - t0) / steps
+            best[k] = min(best[k], now[k])
+            for part, seconds in sim.timers.items():
+                parts[k][part] = min(parts[k].get(part, float("inf")), seconds / steps)
+        ratios.append(now["float32"] / now["float64"])
+    return {k: (best[k], parts[k], sim.grid.n_cells) for k, sim in sims.items()}, ratios
 
 
-def show(title: str, result: dict[str, tuple[float, dict[str, float], int]],
+def show(title: str, measured: tuple[dict[str, tuple[float, dict[str, float], int]], list[float]],
          copy_s: float) -> None:
+    result, ratios = measured
     print(f"\n{title}")
     ref = result["float64"][0]
     for k, (step, _, cells) in result.items():
         print(f"  {k}: {step * 1e3:8.1f} ms/step = {step * 1e9 / cells:6.1f} ns/cell/step = "
               f"{step / copy_s:6.1f} field copies ({step / ref:.2f} of float64)")
+    print(f"  float32 / float64 per round: median {statistics.median(ratios):.2f}, range "
+          f"{min(ratios):.2f}-{max(ratios):.2f}")
     for part in result["float64"][1]:
         vals = "   ".join(f"{k} {result[k][1].get(part, 0.0) / copy_s:6.1f}" for k in result)
-        print(f"    {part:20s} field copies: {vals}")
+        ratio = result["float32"][1].get(part, 0.0) / result["float64"][1][part]
+        print(f"    {part:20s} field copies: {vals}   ({ratio:.2f})")
 
 
 def solve_times(shape: tuple[int, int, int], repeat: int) -> dict[str, float]:
@@ -117,8 +129,8 @@ def solve_times(shape: tuple[int, int, int], repeat: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--pipe", default="96x320", help="ny x nx of the pipe")
     ap.add_argument("--case3-cells", type=float, default=16.0)
     args = ap.parse_args()
