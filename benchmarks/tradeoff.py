@@ -343,7 +343,7 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def precision_report(done: dict[str, dict[str, Any]]) -> str:
+def precision_report(done: dict[str, dict[str, Any]], window: float) -> str:
     """The precision knob around `draft`: each problem in float64 and float32, the float32 value's
     difference from float64's beside the problem's own error, and the wall times."""
     lines = ["Around `draft` (one thread, each run in a fresh process): `numerics.precision` "
@@ -357,8 +357,8 @@ def precision_report(done: dict[str, dict[str, Any]]) -> str:
             ("pipe_paper", "paper D/dx 80: error of -dp/dx", "dpdx_error", ".3e"),
             ("stokes", "K (Zick & Homsy 2.810)", "K", ".5f"),
             ("settling", "peak speed m/s (u_inf 0.128)", "u_max", ".5f"),
-            ("case3", "u_large m/s (t* 0.5-1)", "u_large", ".5f"),
-            ("case3", "u_small m/s (t* 0.5-1)", "u_small", ".5f"),
+            ("case3", "u_large m/s (window's second half)", "u_large", ".5f"),
+            ("case3", "u_small m/s (window's second half)", "u_small", ".5f"),
             ("case3", "bed height mm", "bed_height", ".4f")]
     for problem, label, field, fmt in rows:
         a, b = (done.get(f"knob/precision/{problem}/{p}") for p in PRECISIONS)
@@ -367,11 +367,11 @@ def precision_report(done: dict[str, dict[str, Any]]) -> str:
         lines.append(f"| {problem} | {label} | {a[field]:{fmt}} | {b[field]:{fmt}} | "
                      f"{b[field] - a[field]:+.2e} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | "
                      f"{b['wall_s'] / a['wall_s']:.2f} |")
-    for problem in ("stokes", "settling", "case3"):
-        a, b = (done.get(f"knob/precision/{problem}/{p}") for p in PRECISIONS)
-        if a is not None and b is not None:
-            lines.append(f"| {problem} | peak memory MiB | {a['peak_rss_mib']:.0f} | "
-                         f"{b['peak_rss_mib']:.0f} | | | | |")
+    est = [case3_scene(fidelity("draft") + [f'numerics.precision="{p}"'], window).derived()
+           for p in PRECISIONS]
+    lines.append(f"| case3 | `pipebed check` memory estimate MiB | "
+                 f"{est[0].memory_bytes / 2**20:.0f} | {est[1].memory_bytes / 2**20:.0f} | "
+                 "| | | |")
     return "\n".join(lines) + "\n"
 
 
@@ -449,7 +449,7 @@ def main() -> None:
             if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
     command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "
                f"--window {args.window:g}")
-    tables = {"precision": precision_report(done)}
+    tables = {"precision": precision_report(done, window=args.window)}
     if any(k.startswith("preset/") for k in done):  # else the page keeps the table it has
         tables["report"] = report(done, command, args.window)
         pareto(done, args.png)
