@@ -264,9 +264,10 @@ def derive(scene: Scene) -> Derived:
     n_cells = math.prod(grid)
     n_particles = sum(counts_random.values()) + sum(counts_placed.values())
     substeps = num.particle_substeps or preset.particle_substeps
+    precision = num.precision or DEFAULT_PRECISION
     return Derived(
         fidelity=num.fidelity or DEFAULT_FIDELITY,
-        precision=num.precision or DEFAULT_PRECISION,
+        precision=precision,
         dx=dx,
         grid=grid,
         lengths=lengths,
@@ -293,9 +294,8 @@ def derive(scene: Scene) -> Derived:
         t_end=t_end,
         step_limit=scene.run.steps,
         time_limit=time_limit,
-        memory_bytes=(n_cells * ARRAYS_PER_CELL * np.dtype(num.precision or DEFAULT_PRECISION
-                                                           ).itemsize + n_markers * BYTES_PER_MARKER
-                      + n_particles * BYTES_PER_PARTICLE),
+        memory_bytes=(n_cells * ARRAYS_PER_CELL * np.dtype(precision).itemsize
+                      + n_markers * BYTES_PER_MARKER + n_particles * BYTES_PER_PARTICLE),
         estimated_wall_s=n_steps * 1e-9 * (
             n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP
             + (3 * substeps * n_particles * NS_PER_PARTICLE_SUBSTEP if n_particles > 0 else 0)),
