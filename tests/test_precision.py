@@ -10,7 +10,8 @@ import zarr
 from pydantic import ValidationError
 
 from pipebed.engine import Cancelled, run
-from pipebed.engine.pressure import divergence
+from pipebed.engine.grid import Grid
+from pipebed.engine.pressure import PoissonSolver, divergence
 from pipebed.engine.reference import fitted_order, poiseuille_pipe
 from pipebed.engine.scene import DEFAULT_PRECISION, PRESETS, Scene, format_errors
 
@@ -79,6 +80,25 @@ def test_float32_fields_float64_particles_and_no_upcast_after_steps():
     for name in ("position", "velocity", "angular_velocity"):
         assert getattr(sim.particles, name).dtype == np.float64, name
     assert sim.particle_model.hydrodynamic_force.dtype == np.float64
+
+
+@pytest.mark.parametrize("walls", [(), ("z-", "z+"), ("x-", "x+", "y-", "y+", "z-", "z+")])
+@pytest.mark.parametrize("lines", [True, False])
+@pytest.mark.parametrize("backend", ["fftw", "scipy"])
+def test_float32_poisson_solve_is_the_float64_solve_to_round_off(walls, lines, backend):
+    """Each transform layout (complex or real y-z spectra, cyclic or Neumann lines, or
+    transforms along every axis), planned FFTW or scipy.fft: the float32 phi is float64's to
+    2e-6 of its size (float32 round-off; measured at most 3.2e-7) and stays float32."""
+    if backend == "fftw":
+        pytest.importorskip("pyfftw")
+    shape = (24, 18, 14)
+    rhs = np.random.default_rng(5).standard_normal(shape)
+    rhs -= rhs.mean()
+    ref = PoissonSolver(Grid(shape, 0.1, walls), lines, backend=backend).solve(rhs)
+    single = PoissonSolver(Grid(shape, 0.1, walls, "float32"), lines, backend=backend)
+    phi = single.solve(rhs.astype(np.float32))
+    assert phi.dtype == np.float32
+    assert np.abs(phi - ref).max() < 2e-6 * np.abs(ref).max()
 
 
 def pipe_runs(base: Scene, precision: str, cells: tuple[int, ...]):
