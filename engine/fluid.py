@@ -12,8 +12,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+STENCIL_FASTMATH = {"contract", "reassoc", "nsz", "arcp"}
+"""LLVM may fuse multiply-adds and reorder the stencil sums of the predictor (0.72 of its time,
+float64 and float32 alike: docs/performance.md), but keeps IEEE NaN and infinity, so a blow-up
+still reaches the guard. The round-off changes, the same in every run (resume stays bit for bit)."""
 
-@njit(parallel=True, cache=True)
+
+@njit(parallel=True, cache=True, fastmath=STENCIL_FASTMATH)
 def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
               us: np.ndarray, vs: np.ndarray, ws: np.ndarray,
               ru: np.ndarray, rv: np.ndarray, rw: np.ndarray,
