@@ -3,26 +3,37 @@
 Case 3 at 16 cells per large diameter: a 96 x 96 x 320 grid, 112 large spheres (d = 16 dx) and
 240 small ones (d = 8 dx) placed at random in the pipe. Times (median of ``--repeat`` calls):
   - the fluid stage: one particle-free ``Simulation.step`` divided by three;
-  - ``ParticleModel.stage`` (markers, interpolation, forcing, spreading, ghosts, (30)-(33),
-    particle update) and each kernel alone;
+  - the particle stage as ``Simulation`` runs it (``ParticleModel.begin_stage`` with its
+    slip time, then ``ParticleModel.stage``: markers, interpolation, forcing, spreading, ghosts,
+    (30)-(33), particle update; no contacts) and each kernel alone;
   - the race-free slab-coloured spreading against the same kernel run on one slab (one thread).
 
-    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_ibm.py [--repeat 5]
+With ``--baseline REV`` the IBM modules of git revision REV (``engine/ibm/*.py``) are loaded
+as a second package and every row is timed for both, the two calls alternated, so that the
+ratio old / new comes from the same process on the same (shared, noisy) machine:
+
+    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_ibm.py [--repeat 5] [--baseline REV]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numba
 import numpy as np
+from numba.core import config
 
 from pipebed.engine import ibm, rk3
 from pipebed.engine.placement import random_positions
@@ -30,23 +41,101 @@ from pipebed.engine.rigid import Geometry, Particles
 from pipebed.engine.scene import Scene
 from pipebed.engine.simulation import Simulation
 
-SCENE = Path(__file__).resolve().parents[1] / "scenes" / "case3.toml"
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "scenes" / "case3.toml"
+MODULES = ("kernels", "integrals", "model", "__init__")
 
 
-def _median(fn: Callable[[], object], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def load_baseline(rev: str) -> ModuleType:
+    """The ``engine/ibm`` package of git revision ``rev``, imported as ``ibm_<sha>`` from
+    ``.cache/ibm_baseline`` (kept, so its kernels stay in the Numba cache between runs)."""
+    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, check=True, capture_output=True,
+                         text=True).stdout.strip()
+    name = f"ibm_{sha[:10]}"
+    base = ROOT / ".cache" / "ibm_baseline"
+    folder = base / name
+    folder.mkdir(parents=True, exist_ok=True)
+    for module in MODULES:
+        text = subprocess.run(["git", "show", f"{sha}:engine/ibm/{module}.py"], cwd=ROOT,
+                              check=True, capture_output=True, text=True).stdout
+        target = folder / f"{module}.py"
+        text = text.replace("pipebed.engine.ibm.", f"{name}.")
+        if not target.is_file() or target.read_text() != text:
+            target.write_text(text)
+    sys.path.insert(0, str(base))
+    # its own Numba cache folder: the engine's is renamed whenever an engine kernel changes
+    saved = config.CACHE_DIR
+    config.CACHE_DIR = str(base / "numba")
+    try:
+        return importlib.import_module(name)
+    finally:
+        config.CACHE_DIR = saved
+
+
+def _medians(fns: list[Callable[[], object]], repeat: int) -> list[float]:
+    """Median time of each function, the functions called in turn in every round."""
+    for fn in fns:
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeat):
+        for fn, t in zip(fns, times, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            t.append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
+
+
+def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarray,
+             zdt: float, shape: tuple[int, int, int]) -> dict[str, Callable[[], object]]:
+    """The rows of the table for one IBM package and its model."""
+    m = model
+    u, v, w = fields
+    mom, ang = np.empty_like(pos), np.empty_like(pos)
+    n_slabs = m._slab_start.size - 1
+    serial_start = np.array([0, m.X.shape[0]], dtype=np.int64)
+    order = np.arange(m.X.shape[0], dtype=np.int64)
+
+    def stage() -> None:
+        m.begin_stage(u, v, w)
+        m.stage(u, v, w, 0, zdt)
+
+    def ghosts() -> None:
+        for c, f in enumerate(fields):
+            pkg.refresh_ghosts(f, m.X, m.dx, m.origin[c], m.periodic)
+
+    return {
+        "particle stage (begin_stage + stage)": stage,
+        "place + sort markers": lambda: (
+            pkg.place_markers(pos, m.owner, m.offset, m.X),
+            pkg.sort_into_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
+                                n_slabs, m._order, m._slab_start)),
+        "kept shares": lambda: pkg.kept_shares(
+            m.X, m.dx, m._shape, m.origin, m.periodic, m._solid, m._near, m._use_solid, m._kept,
+            m._kept_moment),
+        "interpolate (3 components)": lambda: pkg.interpolate(
+            u, v, w, m.X, m.dx, m.origin, m.periodic, m._U),
+        "marker forces": lambda: pkg.marker_forces(
+            m._U, m._U_from, 0.5, m.offset, m.owner, m.particles.velocity,
+            m.particles.angular_velocity, 1.0 / zdt, m._F, m.marker_force),
+        "spread, slab-coloured, parallel": lambda: pkg.spread(
+            u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, m._order, m._slab_start),
+        "spread, one slab (serial)": lambda: pkg.spread(
+            u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, order, serial_start),
+        "refresh ghosts (3 fields)": ghosts,
+        "marker moments (30), (31)": lambda: pkg.marker_moments(
+            m.marker_force, m.dV, m.offset, m.first, m._kept, m._kept_moment, m._ibm_force,
+            m._ibm_torque),
+        "internal integrals (32), (33)": lambda: pkg.internal_integrals(
+            u, v, w, pos, m.radius, m.dx, m.origin, m.periodic, mom, ang),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", type=Path, default=SCENE)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--baseline", default=None,
+                        help="git revision whose engine/ibm is timed alongside, alternated")
     args = parser.parse_args()
 
     data = tomllib.loads(args.scene.read_text())
@@ -57,7 +146,7 @@ def main() -> None:
     bare["run"] = {"steps": 1000}
     sim = Simulation(Scene.model_validate(bare))
     grid = sim.grid
-    step = _median(sim.step, args.repeat)
+    (step,) = _medians([sim.step], args.repeat)
     fluid_stage = step / 3.0
 
     dom = scene.domain
@@ -66,48 +155,43 @@ def main() -> None:
     pos, species = random_positions(geometry, [s.diameter for s in scene.species],
                                     [d.counts_random[n] for n in names], seed=1)
     radius = np.array([0.5 * scene.species[s].diameter for s in species])
-    particles = Particles.create(pos, radius, 2500.0, species)
-    model = ibm.ParticleModel(grid, particles, rho_f=scene.fluid.density,
-                              nu=scene.fluid.kinematic_viscosity, gravity=scene.gravity)
-    u, v, w = sim.u.copy(), sim.v.copy(), sim.w.copy()
     zdt = rk3.ZETA[0] * d.dt
-    particle_stage = _median(lambda: model.stage(u, v, w, 0, zdt), args.repeat)
+    pos_c = np.ascontiguousarray(pos)
+    packages = {"new": ibm}
+    if args.baseline is not None:
+        packages = {"old": load_baseline(args.baseline), "new": ibm}
+    rows: dict[str, list[Callable[[], object]]] = {}
+    model = None
+    for pkg in packages.values():
+        particles = Particles.create(pos, radius, 2500.0, species)
+        model = pkg.ParticleModel(grid, particles, rho_f=scene.fluid.density,
+                                  nu=scene.fluid.kinematic_viscosity, gravity=scene.gravity,
+                                  forcing_iterations=d.forcing_iterations, slip_time=d.dt / 3.0)
+        fields = (sim.u.copy(), sim.v.copy(), sim.w.copy())
+        for name, fn in _kernels(pkg, model, fields, pos_c, zdt, grid.shape).items():
+            rows.setdefault(name, []).append(fn)
+    timed = {name: _medians(fns, args.repeat) for name, fns in rows.items()}
 
-    m = model
-    pos_c = np.ascontiguousarray(particles.position)
-    mom, ang = np.empty_like(pos_c), np.empty_like(pos_c)
-    n_slabs = m._slab_start.size - 1
-    serial_start = np.array([0, m.X.shape[0]], dtype=np.int64)
-    order = np.arange(m.X.shape[0], dtype=np.int64)
-    kernels = {
-        "place + sort markers": lambda: (
-            ibm.place_markers(pos_c, m.owner, m.offset, m.X),
-            ibm.sort_into_slabs(m.X, m._axis, m.dx, grid.shape[m._axis],
-                                int(m.periodic[m._axis]), n_slabs, m._order, m._slab_start)),
-        "interpolate (3 components)": lambda: ibm.interpolate(
-            u, v, w, m.X, m.dx, m.origin, m.periodic, m._U),
-        "spread, slab-coloured, parallel": lambda: ibm.spread(
-            u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, m._order, m._slab_start),
-        "spread, one slab (serial)": lambda: ibm.spread(
-            u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, order, serial_start),
-        "internal integrals (32), (33)": lambda: ibm.internal_integrals(
-            u, v, w, pos_c, m.radius, m.dx, m.origin, m.periodic, mom, ang),
-    }
-    timed = {name: _median(fn, args.repeat) for name, fn in kernels.items()}
-
+    assert model is not None
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"numba threads {numba.get_num_threads()}")
-    print(f"grid {grid.shape}, {len(particles)} particles "
+          f"numba threads {numba.get_num_threads()}, load average {os.getloadavg()[0]:.1f}")
+    print(f"grid {grid.shape}, {len(pos)} particles "
           f"({', '.join(f'{d.counts_random[n]} {n}' for n in names)}), "
-          f"{m.X.shape[0]} markers (per particle: {sorted(set(m.n_markers.tolist()))}), "
-          f"{n_slabs} slabs")
-    print("| part | ms per stage | vs fluid stage |")
-    print("| --- | ---: | ---: |")
-    print(f"| fluid stage (step / 3, no particles) | {1e3 * fluid_stage:.1f} | 100 % |")
-    print(f"| particle stage (ParticleModel.stage) | {1e3 * particle_stage:.1f} | "
-          f"{100 * particle_stage / fluid_stage:.1f} % |")
-    for name, t in timed.items():
-        print(f"| - {name} | {1e3 * t:.1f} | {100 * t / fluid_stage:.1f} % |")
+          f"{model.X.shape[0]} markers (per particle: {sorted(set(model.n_markers.tolist()))}), "
+          f"{model._slab_start.size - 1} slabs, forcing iterations {d.forcing_iterations}")
+    cols = list(packages)
+    head = " | ".join(f"{c} ms" for c in cols)
+    extra = " old / new |" if len(cols) == 2 else ""
+    print(f"| part | {head} | new vs fluid stage |{extra}")
+    print("| --- |" + " ---: |" * (len(cols) + 1 + (len(cols) == 2)))
+    print("| fluid stage (step / 3, no particles) | "
+          + " | ".join(f"{1e3 * fluid_stage:.1f}" for _ in cols) + " | 100 % |"
+          + (" - |" if len(cols) == 2 else ""))
+    for name, ts in timed.items():
+        ratio = f" {ts[0] / ts[1]:.2f} |" if len(ts) == 2 else ""
+        label = name if name.startswith("particle stage") else f"- {name}"
+        print(f"| {label} | " + " | ".join(f"{1e3 * t:.1f}" for t in ts)
+              + f" | {100 * ts[-1] / fluid_stage:.1f} % |{ratio}")
 
 
 if __name__ == "__main__":

@@ -154,6 +154,57 @@ def test_parallel_spreading_matches_serial() -> None:
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
 
 
+def _direct_weights(grid: Grid, c: int, a: int, x: float, spreading: bool) -> np.ndarray:
+    """delta_h along axis a of component c at every padded index, straight from ``roma_delta``:
+    the nearest periodic image of each interior point (1..n) along a periodic axis; along a wall
+    axis every padded index (interpolation) or the fluid points that spreading writes (1..n, or
+    1..n-1 for the wall-normal component, whose index n is the wall face)."""
+    n = grid.shape[a]
+    idx = np.arange(n + 2)
+    d = (idx + Grid.offsets(c)[a]) - x / grid.dx
+    keep = np.ones(n + 2, dtype=bool)
+    if grid.periodic[a]:
+        d -= n * np.round(d / n)
+        keep[[0, n + 1]] = False
+    elif spreading:
+        keep[[0, n + 1]] = False
+        if c == a:
+            keep[n] = False
+    phi = np.empty(n + 2)
+    ibm.roma_delta(d, phi)
+    return np.where(keep, phi, 0.0)
+
+
+@pytest.mark.parametrize("walls", [(), ("x-", "x+", "z-", "z+")])
+def test_kernels_match_the_direct_formula(walls: tuple[str, ...]) -> None:
+    """``interpolate`` and ``spread`` (six stencils per marker shared by the three components,
+    the weights from one square root per axis) against the sums of section 5 over every grid
+    point, U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3 and
+    f_c[ijk] = sum_l F_lc delta_h(x_c[ijk] - X_l) dV_l, the kernel from ``roma_delta``, with
+    markers up against the walls and across the periodic boundaries: equal to 1e-12."""
+    grid = Grid((12, 10, 8), DX, walls)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    rng = np.random.default_rng(11)
+    L = np.array(grid.lengths)
+    X = rng.uniform(0.0, 1.0, (60, 3)) * L
+    X[:12] = np.array([0.01, 0.995, 0.5]) * L + rng.uniform(-0.02, 0.02, (12, 3)) * DX
+    fields = [rng.normal(size=grid.padded) for _ in range(3)]
+    U = np.empty_like(X)
+    ibm.interpolate(*fields, X, DX, _origin(), periodic, U)
+    F = rng.normal(size=X.shape)
+    dV = rng.uniform(0.5, 1.5, len(X)) * DX**3
+    spread = _spread(grid, X, F, dV)
+    for c in range(3):
+        expected = np.zeros(grid.padded)
+        for ml, x in enumerate(X):
+            wi, wj, wk = (_direct_weights(grid, c, a, x[a], False) for a in range(3))
+            assert U[ml, c] == pytest.approx(np.einsum("i,j,k,ijk", wi, wj, wk, fields[c]),
+                                             rel=0, abs=1e-12)
+            wi, wj, wk = (_direct_weights(grid, c, a, x[a], True) for a in range(3))
+            expected += np.einsum("i,j,k->ijk", wi, wj, wk) * F[ml, c] * dV[ml] / DX**3
+        np.testing.assert_allclose(spread[c], expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+
+
 @pytest.mark.parametrize("walls", [(), ("y-", "y+", "z-", "z+"), ("x-", "x+", "z-", "z+")])
 def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
     """Spreading near every boundary, then ``refresh_ghosts``, leaves the same fields as a full

@@ -110,6 +110,24 @@ def kept_shares(X: NDArray[np.float64], dx: float, shape: NDArray[np.int64],
             kept_moment[ml, c, 2] = A * Sz
 
 
+@njit(inline="always", cache=True)
+def _stride(n: int) -> int:
+    """A step s coprime to n near n / golden ratio: slot -> slot s mod n visits every particle
+    once, and any run of consecutive slots (the share of one thread in a ``prange``) samples
+    the whole list evenly (a Weyl sequence), so that a list ordered by size (the large spheres
+    first) splits into equal work."""
+    if n < 3:
+        return 1
+    s = int(0.6180339887498949 * n)
+    while True:
+        a, b = s, n
+        while b:
+            a, b = b, a % b
+        if a == 1:
+            return s
+        s += 1
+
+
 @njit(parallel=True, cache=True)
 def marker_moments(F: NDArray[np.float64], dV: NDArray[np.float64],
                    offset: NDArray[np.float64], first: NDArray[np.int64],
@@ -125,9 +143,13 @@ def marker_moments(F: NDArray[np.float64], dV: NDArray[np.float64],
     sum_l (X_l - x_c) x F_l dV_l. Near a box wall or a pipe wall part of the kernel of a marker
     falls on points that do not keep the forcing; counting it would load the particle with a
     reaction that no fluid momentum balances (a spurious drag near walls that grows as dt shrinks,
-    since the markers ask for the same velocity again every stage).
+    since the markers ask for the same velocity again every stage). Particles in the order of
+    ``_stride``, as in ``internal_integrals``.
     """
-    for p in prange(first.size - 1):
+    n = first.size - 1
+    stride = _stride(n)
+    for slot in prange(n):
+        p = (slot * stride) % n
         f0 = f1 = f2 = t0 = t1 = t2 = 0.0
         for ml in range(first[p], first[p + 1]):
             g0 = F[ml, 0] * dV[ml] * kept[ml, 0]
@@ -147,30 +169,48 @@ def marker_moments(F: NDArray[np.float64], dV: NDArray[np.float64],
 
 
 @njit(inline="always", cache=True)
-def _fraction(px: float, py: float, pz: float, R: float, h: float) -> float:
-    """Volume fraction of the cube of half-side h centred at (px, py, pz) (relative to the
-    sphere centre) inside the sphere of radius R: level-set approximation of Kempe & Frohlich
-    (2012), alpha = sum_m max(-phi_m, 0) / sum_m |phi_m| over the 8 corners, phi = |x| - R."""
-    d2 = px * px + py * py + pz * pz
-    band = R + 0.8660254037844387 * 2.0 * h
-    if d2 >= band * band:
-        return 0.0
-    inner = R - 0.8660254037844387 * 2.0 * h
-    if inner > 0.0 and d2 <= inner * inner:
-        return 1.0
-    neg = 0.0
-    tot = 0.0
-    for sx in (-h, h):
-        for sy in (-h, h):
-            for sz in (-h, h):
-                x, y, z = px + sx, py + sy, pz + sz
-                phi = math.sqrt(x * x + y * y + z * z) - R
-                tot += abs(phi)
-                if phi < 0.0:
-                    neg -= phi
-    if tot == 0.0:
-        return 0.0
-    return neg / tot
+def _cut_cells(f: NDArray[np.float64], iw: int, jw: int, ka: int, kb: int, rx: float, ry: float,
+               zc: float, orgz: float, dx: float, nz: int, R: float,
+               h: float) -> tuple[float, float, float, float]:
+    """Over the cells k = ka..kb of one grid line along z (consecutive, cut by the surface), the
+    cells of side dx centred at (rx, ry, rz) from the sphere centre, rz = (k + orgz) dx - zc:
+    sum alpha u and its moments with rx, ry, rz. alpha, the volume fraction of the cell inside
+    the sphere of radius R, is the level-set approximation of Kempe & Frohlich (2012),
+    alpha = sum_m max(-phi_m, 0) / sum_m |phi_m| over the 8 corners, phi = |x| - R (h = dx / 2).
+    Neighbouring cells of the line share four corners, so the level set is evaluated once per
+    corner plane: four square roots a cell instead of eight."""
+    s0 = sx = sy = sz = 0.0
+    if ka > kb:
+        return s0, sx, sy, sz
+    xm, xp, ym, yp = rx - h, rx + h, ry - h, ry + h
+    dmm, dmp, dpm, dpp = xm * xm + ym * ym, xm * xm + yp * yp, xp * xp + ym * ym, xp * xp + yp * yp
+    z = (ka + orgz) * dx - zc - h
+    z2 = z * z
+    p0, p1 = math.sqrt(dmm + z2) - R, math.sqrt(dmp + z2) - R
+    p2, p3 = math.sqrt(dpm + z2) - R, math.sqrt(dpp + z2) - R
+    for k in range(ka, kb + 1):
+        rz = (k + orgz) * dx - zc
+        z = rz + h
+        z2 = z * z
+        q0, q1 = math.sqrt(dmm + z2) - R, math.sqrt(dmp + z2) - R
+        q2, q3 = math.sqrt(dpm + z2) - R, math.sqrt(dpp + z2) - R
+        tot = (abs(p0) + abs(q0) + abs(p1) + abs(q1) + abs(p2) + abs(q2) + abs(p3) + abs(q3))
+        neg = -(min(p0, 0.0) + min(q0, 0.0) + min(p1, 0.0) + min(q1, 0.0) + min(p2, 0.0)
+                + min(q2, 0.0) + min(p3, 0.0) + min(q3, 0.0))
+        p0, p1, p2, p3 = q0, q1, q2, q3
+        if neg == 0.0:
+            continue
+        kw = k
+        if kw < 1:
+            kw += nz
+        elif kw > nz:
+            kw -= nz
+        q = f[iw, jw, kw] * (neg / tot)
+        s0 += q
+        sx += rx * q
+        sy += ry * q
+        sz += rz * q
+    return s0, sx, sy, sz
 
 
 @njit(inline="always", cache=True)
@@ -194,15 +234,21 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
         INT (x - x_c) x u dV = sum_ijk (x_ijk - x_c) x u_ijk dx^3 alpha_ijk      (33)
 
     each component on its own staggered points, alpha_ijk the fraction of that component's cell
-    (the cube of side dx centred on the point) inside the sphere (``_fraction``). Along periodic
+    (the cube of side dx centred on the point) inside the sphere (``_cut_cells``). Along periodic
     axes the indices wrap (x_ijk then stays the unwrapped image next to the sphere); along wall
     axes only interior points 1..n count. On each grid line along z the points whose cell lies
     wholly inside (|x - x_c| <= R - sqrt(3) dx / 2, alpha = 1) are a run: there the sums take
-    sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha.
+    sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha; only the cells
+    cut by the surface on either side of the run evaluate it, sharing corners along the line.
+    The particles are visited in the order of ``_stride``, so that the threads get equal work
+    when the list is ordered by size.
     """
     h = 0.5 * dx
     vol = dx * dx * dx
-    for p in prange(centre.shape[0]):
+    n = centre.shape[0]
+    stride = _stride(n)
+    for slot in prange(n):
+        p = (slot * stride) % n
         R = radius[p]
         m0 = m1 = m2 = a0 = a1 = a2 = 0.0
         for c in range(3):
@@ -248,22 +294,20 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
                     sx += rx * t0
                     sy += ry * t0
                     sz += dx * tk + (org[2] * dx - centre[p, 2]) * t0
-                    for kk in range(k0, k1 + 1 - (kb + 1 - ka)):  # the cells cut by the surface
-                        k = kk if kk < ka else kk + (kb + 1 - ka)
-                        rz = (k + org[2]) * dx - centre[p, 2]
-                        alpha = _fraction(rx, ry, rz, R, h)
-                        if alpha == 0.0:
-                            continue
-                        kw = k
-                        if kw < 1:
-                            kw += nz
-                        elif kw > nz:
-                            kw -= nz
-                        q = f[iw, jw, kw] * alpha
-                        s0 += q
-                        sx += rx * q
-                        sy += ry * q
-                        sz += rz * q
+                    # the cells cut by the surface: before the run and after it
+                    zc = centre[p, 2]
+                    q0, qx, qy, qz = _cut_cells(f, iw, jw, k0, ka - 1, rx, ry, zc, org[2], dx,
+                                                nz, R, h)
+                    s0 += q0
+                    sx += qx
+                    sy += qy
+                    sz += qz
+                    q0, qx, qy, qz = _cut_cells(f, iw, jw, kb + 1, k1, rx, ry, zc, org[2], dx,
+                                                nz, R, h)
+                    s0 += q0
+                    sx += qx
+                    sy += qy
+                    sz += qz
             if c == 0:
                 m0 += s0 * vol
                 a1 += sz * vol

@@ -60,8 +60,18 @@ def roma_delta(r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
 
 
 @njit(inline="always", cache=True)
+def _weights(t: float) -> tuple[float, float, float]:
+    """phi(t + 1), phi(t), phi(t - 1) for -1/2 <= t <= 1/2: the three points of the stencil fall
+    on the branches |r| - 1, r and |r| + 1 of the kernel (see module), which share one root,
+    q = sqrt(1 - 3 t^2): phi(t) = (1 + q) / 3, phi(t +- 1) = (2 -+ 3 t - q) / 6 (no branches,
+    one square root for the three weights instead of three)."""
+    q = math.sqrt(1.0 - 3.0 * t * t)
+    return (2.0 - 3.0 * t - q) / 6.0, (1.0 + q) / 3.0, (2.0 + 3.0 * t - q) / 6.0
+
+
+@njit(inline="always", cache=True)
 def stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
-          hi: int) -> tuple[int, int, int, float, float, float]:
+            hi: int) -> tuple[int, int, int, float, float, float]:
     """Indices and weights of the 3-point kernel along one axis about the point nearest to x.
 
     Periodic: the indices wrap into 1..n. Otherwise an index outside lo..hi gets weight 0 and is
@@ -69,7 +79,7 @@ def stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
     """
     s = x / dx - org
     c = int(math.floor(s + 0.5))
-    w0, w1, w2 = _roma(s - c + 1.0), _roma(s - c), _roma(s - c - 1.0)
+    w0, w1, w2 = _weights(s - c)
     i0, i1, i2 = c - 1, c, c + 1
     if periodic:
         i0, i1, i2 = (i0 - 1) % n + 1, (i1 - 1) % n + 1, (i2 - 1) % n + 1
@@ -92,12 +102,9 @@ def _plane(f: NDArray[np.float64], i: int, j0: int, j1: int, j2: int, k0: int, k
 
 
 @njit(inline="always", cache=True)
-def _interp_one(f: NDArray[np.float64], x: float, y: float, z: float, org: NDArray[np.float64],
-                dx: float, periodic: NDArray[np.int8]) -> float:
-    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
-    i0, i1, i2, a0, a1, a2 = stencil(x, dx, org[0], nx, periodic[0], 0, nx + 1)
-    j0, j1, j2, b0, b1, b2 = stencil(y, dx, org[1], ny, periodic[1], 0, ny + 1)
-    k0, k1, k2, c0, c1, c2 = stencil(z, dx, org[2], nz, periodic[2], 0, nz + 1)
+def _interp_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: int, j2: int,
+                k0: int, k1: int, k2: int, a0: float, a1: float, a2: float, b0: float,
+                b1: float, b2: float, c0: float, c1: float, c2: float) -> float:
     return (a0 * _plane(f, i0, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2)
             + a1 * _plane(f, i1, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2)
             + a2 * _plane(f, i2, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2))
@@ -110,11 +117,27 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
     """Velocity at the markers, out[ml, c] = U_c(X_l) (section 5, first step):
 
         U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3
+
+    On the staggered grid component c is offset along axis a by origin[c, a]: 0 along its own
+    axis, -1/2 along the other two. So each axis has two stencils, the face one (component a) and
+    the centre one (the other two components, origin[c, a] equal for c != a): six evaluations of
+    the kernel's weights per marker, shared by the three components, instead of nine.
     """
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
-        out[ml, 0] = _interp_one(u, X[ml, 0], X[ml, 1], X[ml, 2], origin[0], dx, periodic)
-        out[ml, 1] = _interp_one(v, X[ml, 0], X[ml, 1], X[ml, 2], origin[1], dx, periodic)
-        out[ml, 2] = _interp_one(w, X[ml, 0], X[ml, 1], X[ml, 2], origin[2], dx, periodic)
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
+        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
+        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
+        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
+        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
+        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
+        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
 
 
 @njit(inline="always", cache=True)
@@ -145,14 +168,9 @@ def last_fluid(n: int, org: float, periodic: int) -> int:
 
 
 @njit(inline="always", cache=True)
-def _spread_one(f: NDArray[np.float64], x: float, y: float, z: float, value: float,
-                org: NDArray[np.float64], dx: float, periodic: NDArray[np.int8]) -> None:
-    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
-    hx, hy, hz = (last_fluid(nx, org[0], periodic[0]), last_fluid(ny, org[1], periodic[1]),
-                  last_fluid(nz, org[2], periodic[2]))
-    i0, i1, i2, a0, a1, a2 = stencil(x, dx, org[0], nx, periodic[0], 1, hx)
-    j0, j1, j2, b0, b1, b2 = stencil(y, dx, org[1], ny, periodic[1], 1, hy)
-    k0, k1, k2, c0, c1, c2 = stencil(z, dx, org[2], nz, periodic[2], 1, hz)
+def _spread_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: int, j2: int,
+                k0: int, k1: int, k2: int, a0: float, a1: float, a2: float, b0: float,
+                b1: float, b2: float, c0: float, c1: float, c2: float, value: float) -> None:
     _add_plane(f, i0, j0, j1, j2, k0, k1, k2, value * a0, b0, b1, b2, c0, c1, c2)
     _add_plane(f, i1, j0, j1, j2, k0, k1, k2, value * a1, b0, b1, b2, c0, c1, c2)
     _add_plane(f, i2, j0, j1, j2, k0, k1, k2, value * a2, b0, b1, b2, c0, c1, c2)
@@ -169,8 +187,17 @@ def spread(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64
 
     (scale = zeta_k dt gives u*** = u** + zeta_k dt f). ``order`` lists the markers slab by slab,
     slab s holding order[slab_start[s]:slab_start[s + 1]] (``sort_into_slabs``); even slabs run
-    in parallel, then odd ones, so no two threads write the same point.
+    in parallel, then odd ones, so no two threads write the same point. As in ``interpolate``,
+    six evaluations of the weights per marker (face and centre stencil per axis) serve the three
+    components; along a wall axis the face stencil stops at n - 1 (``last_fluid``).
     """
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    fx = last_fluid(nx, origin[0, 0], periodic[0])
+    fy = last_fluid(ny, origin[1, 1], periodic[1])
+    fz = last_fluid(nz, origin[2, 2], periodic[2])
+    cx = last_fluid(nx, origin[1, 0], periodic[0])
+    cy = last_fluid(ny, origin[0, 1], periodic[1])
+    cz = last_fluid(nz, origin[0, 2], periodic[2])
     n_slabs = slab_start.size - 1
     inv_vol = 1.0 / (dx * dx * dx)
     for parity in range(2):
@@ -180,9 +207,18 @@ def spread(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64
                 ml = order[q]
                 c = scale * dV[ml] * inv_vol
                 x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
-                _spread_one(u, x, y, z, c * F[ml, 0], origin[0], dx, periodic)
-                _spread_one(v, x, y, z, c * F[ml, 1], origin[1], dx, periodic)
-                _spread_one(w, x, y, z, c * F[ml, 2], origin[2], dx, periodic)
+                fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 1, fx)
+                ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 1, cx)
+                fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 1, fy)
+                cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 1, cy)
+                fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 1, fz)
+                ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 1, cz)
+                _spread_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                            fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2, c * F[ml, 0])
+                _spread_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                            ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2, c * F[ml, 1])
+                _spread_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                            ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2, c * F[ml, 2])
 
 
 @njit(inline="always", cache=True)
@@ -235,9 +271,17 @@ def refresh_ghosts(f: NDArray[np.float64], X: NDArray[np.float64], dx: float,
     """After ``spread``: the ghost images (docs/conventions.md) of the boundary points that the
     markers wrote, so that ghosts valid before spreading are valid after it, as if the whole
     ghost layer had been refilled (``boundary.fill_ghosts``), at the cost of the few markers near
-    a boundary. Serial: only markers whose stencil reaches a boundary plane do any work."""
+    a boundary. Serial: only markers whose stencil reaches a boundary plane do any work (the others
+    are told apart by the stencil's centre index alone)."""
     nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
     for ml in range(X.shape[0]):
+        # the stencil's centre index per axis (as in ``stencil``): 3..n-2 on every axis puts the
+        # whole stencil inside 2..n-1, no boundary plane, without evaluating its weights
+        ci = int(math.floor(X[ml, 0] / dx - org[0] + 0.5))
+        cj = int(math.floor(X[ml, 1] / dx - org[1] + 0.5))
+        ck = int(math.floor(X[ml, 2] / dx - org[2] + 0.5))
+        if 3 <= ci <= nx - 2 and 3 <= cj <= ny - 2 and 3 <= ck <= nz - 2:
+            continue
         i0, i1, i2, _, _, _ = stencil(X[ml, 0], dx, org[0], nx, periodic[0], 1, nx)
         j0, j1, j2, _, _, _ = stencil(X[ml, 1], dx, org[1], ny, periodic[1], 1, ny)
         k0, k1, k2, _, _, _ = stencil(X[ml, 2], dx, org[2], nz, periodic[2], 1, nz)
