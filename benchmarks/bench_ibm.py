@@ -1,7 +1,8 @@
 """Cost of the particle IBM per RK stage against the particle-free fluid stage (paper case 3).
 
 Case 3 at 16 cells per large diameter: a 96 x 96 x 320 grid, 112 large spheres (d = 16 dx) and
-240 small ones (d = 8 dx) placed at random in the pipe. Times (median of ``--repeat`` calls):
+240 small ones (d = 8 dx) placed at random in the pipe. Times (median and minimum of
+``--repeat`` calls):
   - the fluid stage: one particle-free ``Simulation.step`` divided by three;
   - the particle stage as ``Simulation`` runs it (``ParticleModel.begin_stage`` with its
     slip time, then ``ParticleModel.stage``: markers, interpolation, forcing, spreading, ghosts,
@@ -72,8 +73,9 @@ def load_baseline(rev: str) -> ModuleType:
         config.CACHE_DIR = saved
 
 
-def _medians(fns: list[Callable[[], object]], repeat: int) -> list[float]:
-    """Median time of each function, the functions called in turn in every round."""
+def _times(fns: list[Callable[[], object]], repeat: int) -> list[tuple[float, float]]:
+    """Median and minimum time of each function, the functions called in turn in every round
+    (on a loaded machine the minimum is the steadier of the two)."""
     for fn in fns:
         fn()
     times: list[list[float]] = [[] for _ in fns]
@@ -82,7 +84,7 @@ def _medians(fns: list[Callable[[], object]], repeat: int) -> list[float]:
             t0 = time.perf_counter()
             fn()
             t.append(time.perf_counter() - t0)
-    return [statistics.median(t) for t in times]
+    return [(statistics.median(t), min(t)) for t in times]
 
 
 def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarray,
@@ -146,7 +148,7 @@ def main() -> None:
     bare["run"] = {"steps": 1000}
     sim = Simulation(Scene.model_validate(bare))
     grid = sim.grid
-    (step,) = _medians([sim.step], args.repeat)
+    ((step, _),) = _times([sim.step], args.repeat)
     fluid_stage = step / 3.0
 
     dom = scene.domain
@@ -170,7 +172,7 @@ def main() -> None:
         fields = (sim.u.copy(), sim.v.copy(), sim.w.copy())
         for name, fn in _kernels(pkg, model, fields, pos_c, zdt, grid.shape).items():
             rows.setdefault(name, []).append(fn)
-    timed = {name: _medians(fns, args.repeat) for name, fns in rows.items()}
+    timed = {name: _times(fns, args.repeat) for name, fns in rows.items()}
 
     assert model is not None
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -180,19 +182,19 @@ def main() -> None:
           f"{model.X.shape[0]} markers (per particle: {sorted(set(model.n_markers.tolist()))}), "
           f"{model._slab_start.size - 1} slabs, forcing iterations {d.forcing_iterations}")
     cols = list(packages)
-    head = " | ".join(f"{c} ms" for c in cols)
-    extra = " old / new |" if len(cols) == 2 else ""
+    pair = len(cols) == 2
+    head = " | ".join(f"{c} ms (median, min)" for c in cols)
+    extra = " old / new (median, min) |" if pair else ""
     print(f"| part | {head} | new vs fluid stage |{extra}")
-    print("| --- |" + " ---: |" * (len(cols) + 1 + (len(cols) == 2)))
+    print("| --- |" + " ---: |" * (len(cols) + 1 + pair))
     print("| fluid stage (step / 3, no particles) | "
           + " | ".join(f"{1e3 * fluid_stage:.1f}" for _ in cols) + " | 100 % |"
-          + (" - |" if len(cols) == 2 else ""))
+          + (" - |" if pair else ""))
     for name, ts in timed.items():
-        ratio = f" {ts[0] / ts[1]:.2f} |" if len(ts) == 2 else ""
+        ratio = f" {ts[0][0] / ts[1][0]:.2f}, {ts[0][1] / ts[1][1]:.2f} |" if pair else ""
         label = name if name.startswith("particle stage") else f"- {name}"
-        print(f"| {label} | " + " | ".join(f"{1e3 * t:.1f}" for t in ts)
-              + f" | {100 * ts[-1] / fluid_stage:.1f} % |{ratio}")
-
+        print(f"| {label} | " + " | ".join(f"{1e3 * med:.1f}, {1e3 * low:.1f}" for med, low in ts)
+              + f" | {100 * ts[-1][0] / fluid_stage:.1f} % |{ratio}")
 
 if __name__ == "__main__":
     main()

@@ -237,9 +237,10 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
     (the cube of side dx centred on the point) inside the sphere (``_cut_cells``). Along periodic
     axes the indices wrap (x_ijk then stays the unwrapped image next to the sphere); along wall
     axes only interior points 1..n count. On each grid line along z the points whose cell lies
-    wholly inside (|x - x_c| <= R - sqrt(3) dx / 2, alpha = 1) are a run: there the sums take
-    sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha; only the cells
-    cut by the surface on either side of the run evaluate it, sharing corners along the line.
+    wholly inside (its farthest corner inside the sphere, alpha = 1) are a run: there the sums
+    take sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha; only the
+    cells cut by the surface (nearest corner inside, farthest outside) on either side of the run
+    evaluate it, sharing corners along the line.
     The particles are visited in the order of ``_stride``, so that the threads get equal work
     when the list is ordered by size.
     """
@@ -258,24 +259,27 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
             ilo, ihi = _range(centre[p, 0], R, dx, org[0], nx, periodic[0])
             jlo, jhi = _range(centre[p, 1], R, dx, org[1], ny, periodic[1])
             klo, khi = _range(centre[p, 2], R, dx, org[2], nz, periodic[2])
-            band2 = (R + 0.8660254037844387 * dx) ** 2
-            inner2 = max(R - 0.8660254037844387 * dx, 0.0) ** 2
+            R2 = R * R
             s0 = sx = sy = sz = 0.0
             for i in range(ilo, ihi + 1):
                 rx = (i + org[0]) * dx - centre[p, 0]
                 iw = (i - 1) % nx + 1
                 for j in range(jlo, jhi + 1):
                     ry = (j + org[1]) * dx - centre[p, 1]
-                    r2 = rx * rx + ry * ry
-                    if r2 >= band2:
+                    # squared distance across the line to the nearest and farthest cell corner
+                    near2 = (abs(rx) - h) ** 2 + (abs(ry) - h) ** 2
+                    if near2 >= R2:
                         continue
                     jw = (j - 1) % ny + 1
-                    half = math.sqrt(band2 - r2)
+                    # alpha > 0 needs a corner inside: |z - z_c| < h + sqrt(R^2 - near2)
+                    half = h + math.sqrt(R2 - near2)
                     k0 = max(klo, int(math.ceil((centre[p, 2] - half) / dx - org[2])))
                     k1 = min(khi, int(math.floor((centre[p, 2] + half) / dx - org[2])))
                     ka, kb = k1 + 1, k1  # the run of whole cells, empty unless the row has one
-                    if r2 < inner2:
-                        run = math.sqrt(inner2 - r2)
+                    far2 = (abs(rx) + h) ** 2 + (abs(ry) + h) ** 2
+                    if far2 < R2:
+                        # alpha = 1, every corner inside: |z - z_c| <= sqrt(R^2 - far2) - h
+                        run = math.sqrt(R2 - far2) - h
                         ka = max(k0, int(math.ceil((centre[p, 2] - run) / dx - org[2])))
                         kb = min(k1, int(math.floor((centre[p, 2] + run) / dx - org[2])))
                         if ka > kb:
