@@ -285,8 +285,10 @@ def test_internal_angular_momentum_of_rigid_rotation() -> None:
 
 def test_internal_integrals_match_a_direct_sum() -> None:
     """(32), (33) against a plain NumPy sum of alpha u and (x - x_c) x alpha u over every point
-    (alpha from the same 8-corner level set): the kernel's runs of whole cells change nothing
-    but the rounding. Spheres of 4 and 10 cells across, one across the periodic boundaries."""
+    (alpha from the same 8-corner level set): the kernel's runs of whole cells, its cut cells
+    told apart by their nearest and farthest corner and its corners shared along a grid line
+    change nothing but the rounding (1e-12). Spheres of 4 and 10 cells across, one across the
+    periodic boundaries."""
     cells, dx = 24, 1.0 / 24
     grid = Grid((cells,) * 3, dx)
     rng = np.random.default_rng(3)
@@ -309,8 +311,8 @@ def test_internal_integrals_match_a_direct_sum() -> None:
             e = np.zeros(3)
             e[c] = 1.0
             expected_a += np.cross(r, e).reshape(-1, 3).T @ q.ravel()
-        np.testing.assert_allclose(mom[p], expected_m, rtol=1e-10, atol=1e-14)
-        np.testing.assert_allclose(ang[p], expected_a, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(mom[p], expected_m, rtol=1e-12, atol=1e-17)
+        np.testing.assert_allclose(ang[p], expected_a, rtol=1e-12, atol=1e-17)
 
 
 # ---- one stage of the particle model ----------------------------------------------------
