@@ -61,10 +61,11 @@ def roma_delta(r: NDArray[np.float64], out: NDArray[np.float64]) -> None:
 
 @njit(inline="always", cache=True)
 def _weights(t: float) -> tuple[float, float, float]:
-    """phi(t + 1), phi(t), phi(t - 1) for -1/2 <= t <= 1/2: the three points of the stencil fall
-    on the branches |r| - 1, r and |r| + 1 of the kernel (see module), which share one root,
-    q = sqrt(1 - 3 t^2): phi(t) = (1 + q) / 3, phi(t +- 1) = (2 -+ 3 t - q) / 6 (no branches,
-    one square root for the three weights instead of three)."""
+    """phi(t + 1), phi(t), phi(t - 1) for -1/2 <= t <= 1/2 (the kernel of the module docstring):
+    the middle point lies on the inner branch, sqrt(1 - 3 t^2), the outer two on the outer
+    branch, where 1 - |r| is -t and t, so the three weights share one root q = sqrt(1 - 3 t^2):
+    phi(t) = (1 + q) / 3 and phi(t +- 1) = (2 -+ 3 t - q) / 6. No branches, one square root for
+    the three weights instead of three."""
     q = math.sqrt(1.0 - 3.0 * t * t)
     return (2.0 - 3.0 * t - q) / 6.0, (1.0 + q) / 3.0, (2.0 + 3.0 * t - q) / 6.0
 
