@@ -31,16 +31,22 @@ from .scene import (
 )
 from .series import PARTICLE_ARRAYS
 
-NS_PER_CELL_STEP = 300.0
-"""Fluid cost per cell and step for estimates: the 96 x 96 x 320 pipe measured 1302 ns on one
-thread with about a quarter of a core free (docs/performance.md), scaled by that load."""
-NS_PER_MARKER_STEP = 400.0
-"""Measured IBM cost per marker and step (interpolate + spread, three stages), for estimates."""
-NS_PER_PARTICLE_SUBSTEP = 1000.0
-"""Contact cost per particle and sub-step for estimates (docs/performance_contacts.md: 2-4 us
-on a machine loaded about 4x, linear in the number of particles)."""
+NS_PER_CELL_STEP = 110.0
+"""Fluid cost per cell and step, one thread, for estimates. This and the two constants below are
+the least-squares fit of ``benchmarks/fit_cost_model.py --cells 8 12 16`` (case 3's variants,
+2026-12-15, idle 2-core machine, docs/performance.md): the estimates of those runs fall within
+0.81-1.24 of the measured step times (0.89-1.14 for case 1, which the fit did not see)."""
+NS_PER_MARKER_STEP = 2500.0
+"""IBM cost per marker and step, one thread: interpolation, forcing and spreading of three
+stages, and the internal integrals (30)-(33), which grow with the spheres' volume."""
+NS_PER_PARTICLE_SUBSTEP = 250.0
+"""Contact cost per particle and sub-step, one thread (linear in the number of particles:
+docs/performance_contacts.md)."""
 ARRAYS_PER_CELL = 24
 """Fluid arrays of grid size (velocities, pressure, RK3 stores, scratch), for the memory."""
+CELL_COST = {"float64": 1.0, "float32": 0.9}
+"""The fluid's cost per cell relative to float64: float32 stepped the particle-free pipe of
+96 x 96 x 320 in 0.88-0.91 of the time (``benchmarks/bench_precision.py``, docs/tradeoff.md)."""
 BYTES_PER_CELL = 8 * ARRAYS_PER_CELL
 """Memory of the fluid per cell in float64 (``numerics.precision``: half in float32)."""
 BYTES_PER_MARKER = 470
@@ -297,7 +303,7 @@ def derive(scene: Scene) -> Derived:
         memory_bytes=(n_cells * ARRAYS_PER_CELL * np.dtype(precision).itemsize
                       + n_markers * BYTES_PER_MARKER + n_particles * BYTES_PER_PARTICLE),
         estimated_wall_s=n_steps * 1e-9 * (
-            n_cells * NS_PER_CELL_STEP + n_markers * NS_PER_MARKER_STEP
+            n_cells * NS_PER_CELL_STEP * CELL_COST[precision] + n_markers * NS_PER_MARKER_STEP
             + (3 * substeps * n_particles * NS_PER_PARTICLE_SUBSTEP if n_particles > 0 else 0)),
         output_bytes=_output_bytes(scene.run, t_end, n_cells, n_particles),
         models=_models(scene, n_particles),
