@@ -1,0 +1,591 @@
+"""Collisions and lubrication (method.md section 6) with the particle sub-steps (34)-(36) of
+section 7 on the device: ``advance`` has the signature and the semantics of the host
+``engine.contacts.integration.advance`` (host NumPy ``Particles`` and ``ContactState`` in, updated
+in place out), so a particle model swaps one import.
+
+One call uploads the particle and contact state once, runs all n_sub sub-steps on the device and
+downloads once at the end. A sub-step is five launches on one stream, one thread per particle
+(grid-stride loops, ``launch``), with no host synchronisation between them:
+
+- ``_sort_kernel`` (one thread) and ``_scan_kernel``, ``_finish_kernel``: the Verlet lists rebuilt
+  at the predicted positions when a particle moved more than skin / 2 since the last build
+  (the device flag ``status[0]``, raised by the predictor; without it the three return at once):
+  the counting sort of ``neighbours.sort_into_cells``, each particle's scan of ``neighbours._scan``
+  in the same cell order (so the lists, and the order of every force sum, are the CPU's), and the
+  history carried over as in ``neighbours.carry_history``. A list that does not fit marks the
+  sub-step in ``status[1]``; every later launch of the call then returns at once, and the host
+  grows the lists (``ContactState.grow``) and goes on from that sub-step, as ``_run_substeps``.
+- ``_force_kernel``: the contact and lubrication forces (26)-(29) from each particle's list and
+  the walls, in the order of ``forces.compute_forces`` (the same sums, bit for bit on the
+  simulator).
+- ``_update_kernel``: the corrector (34)-(36) of the sub-step and the predictor of the next.
+
+The force laws (17')-(25), (27) are not ported: the kernels call the ``@njit`` scalar functions of
+``engine.contacts.laws`` (``contact_force``, ``lubrication_force``, ``cutoff``,
+``pipe_curvature``) and ``neighbours`` (``min_image``, ``neighbour_cell``, ``cell_coord``).
+Numba's CUDA target compiles a CPU dispatcher called from a kernel as a device function of the
+same Python source (``CUDATypingContext.resolve_value_type``, numba and numba-cuda alike); under
+the simulator they are plain calls of the CPU code. Only the glue that reads arrays (the pair and
+wall geometry of ``forces.pair_force``, ``forces.wall_force``, the list scan, the updates) is
+written here as device functions, since a CPU function cannot take a simulator array.
+
+What stays on the host, and why: the set-up of each call (``ContactState.prepare``: buffer sizes,
+the cell grid, 1/m and 1/I; the law record ``laws.law_parameters``), a few microseconds of NumPy,
+and the growth of the lists after an overflow (rare; it costs one extra download and upload).
+Device buffers are allocated per call (about twenty small arrays).
+
+What to measure on a real GPU (benchmarks/gpu_check.sh): that the retargeted ``laws`` functions
+compile for the device (the simulator cannot show it), the device advance against the host one to
+1e-12 (the GPU contracts multiply-adds, so not bit for bit), and the time of one stage of case 3
+(352 spheres, 50 sub-steps: 250 launches, about 1-2 ms of launch latency; the host takes about
+12 ms on one core). The single-thread counting sort costs O(n + cells) serial device work per
+rebuild: fine for hundreds of spheres, worth a parallel sort at tens of thousands.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import config, cuda
+
+from pipebed.engine.contacts.integration import _increments
+from pipebed.engine.contacts.laws import (
+    REACH,
+    ContactLaw,
+    contact_force,
+    cutoff,
+    law_parameters,
+    lubrication_force,
+    pipe_curvature,
+)
+from pipebed.engine.contacts.neighbours import cell_coord, min_image, neighbour_cell
+from pipebed.engine.contacts.state import ContactState
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
+
+THREADS = 128
+"""Threads per block on a GPU."""
+SIMULATOR_THREADS = 4
+"""Threads of the one block a launch runs under the CUDA simulator (each a Python thread)."""
+
+
+def launch(n: int) -> tuple[int, int]:
+    """(blocks, threads) for n indices: one thread each on a GPU; under the simulator one block
+    of ``SIMULATOR_THREADS``, which the grid-stride loops spread over all n."""
+    if config.ENABLE_CUDASIM:
+        return 1, SIMULATOR_THREADS
+    return max(1, (n + THREADS - 1) // THREADS), THREADS
+
+
+# ---- the particle update (34)-(36) and the contact-free closed form -----------------------------
+@cuda.jit(device=True)
+def _wrap(x, i, lengths, periodic):  # noqa: ANN001, ANN202
+    """x_i <- x_i - L floor(x_i / L) along periodic axes (``integration._wrap``)."""
+    for a in range(3):
+        if periodic[a]:
+            x[i, a] -= lengths[a] * math.floor(x[i, a] / lengths[a])
+
+
+@cuda.jit
+def _update_kernel(x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew, minv, iinv,  # noqa: ANN001, ANN201
+                   h, x_ref, lengths, periodic, lim2, status, correct, predict):  # fmt: skip
+    """Corrector of the sub-step just evaluated, then the predictor of the next (per particle,
+    ``integration.correct_and_predict``); returns at once after a list overflow (status[1]).
+
+    corrector (34)-(36): u^q = u^{q-1} + du + (h/2)(F^q + F^{q-1})/m,
+    x^q = x^{q-1} + (h/2)(u^q + u^{q-1}), w^q = w^{q-1} + dw + (h/2)(T^q + T^{q-1})/I,
+    F^{q-1} <- F^q (fnew, tnew);
+    predictor: u* = u + du + h F / m, x* = x + h (u + u*) / 2 (wrapped), w* likewise, with the
+    mid-step um = (u + u*) / 2, wm = (w + w*) / 2 for the spring increment; a move of more than
+    skin / 2 since the last list build (|x* - x_ref|^2 > lim2) raises status[0]."""
+    if status[1] >= 0:
+        return
+    start, stride = cuda.grid(1), cuda.gridsize(1)
+    for i in range(start, x.shape[0], stride):
+        if correct:
+            for a in range(3):
+                un = u[i, a] + dv[i, a] + 0.5 * h * (fnew[i, a] + force[i, a]) * minv[i]
+                x[i, a] += 0.5 * h * (u[i, a] + un) * (minv[i] > 0.0)
+                u[i, a] = un
+                w[i, a] += dw[i, a] + 0.5 * h * (tnew[i, a] + torque[i, a]) * iinv[i]
+                force[i, a] = fnew[i, a]
+                torque[i, a] = tnew[i, a]
+            _wrap(x, i, lengths, periodic)
+        if predict:
+            d2 = 0.0
+            for a in range(3):
+                up[i, a] = u[i, a] + dv[i, a] + h * force[i, a] * minv[i]
+                wp[i, a] = w[i, a] + dw[i, a] + h * torque[i, a] * iinv[i]
+                um[i, a] = 0.5 * (u[i, a] + up[i, a])
+                wm[i, a] = 0.5 * (w[i, a] + wp[i, a])
+                xp[i, a] = x[i, a] + h * um[i, a] * (minv[i] > 0.0)
+            _wrap(xp, i, lengths, periodic)
+            for a in range(3):
+                d = min_image(xp[i, a] - x_ref[i, a], lengths[a], periodic[a])
+                d2 += d * d
+            if d2 > lim2:
+                status[0] = 1
+
+
+@cuda.jit(device=True)
+def _np_mod(x, length):  # noqa: ANN001, ANN202
+    """NumPy's ``np.mod`` of floats: fmod, moved into [0, L) (L > 0)."""
+    r = math.fmod(x, length)
+    if r < 0.0:
+        r += length
+    elif r == 0.0:
+        r = 0.0
+    return r
+
+
+@cuda.jit
+def _free_motion_kernel(x, u, w, dv, dw, fixed, dt, lengths, periodic):  # noqa: ANN001, ANN201
+    """The update without contacts (``integration.free_motion``): the trapezoidal rule (34),
+    (35) with the stage increments in closed form, x += dt (u + dv / 2), u += dv, w += dw (free
+    particles), then x <- x mod L along periodic axes."""
+    start, stride = cuda.grid(1), cuda.gridsize(1)
+    for i in range(start, x.shape[0], stride):
+        if not fixed[i]:
+            for a in range(3):
+                x[i, a] += dt * (u[i, a] + 0.5 * dv[i, a])
+                u[i, a] += dv[i, a]
+                w[i, a] += dw[i, a]
+        for a in range(3):
+            if periodic[a]:
+                x[i, a] = _np_mod(x[i, a], lengths[a])
+
+
+# ---- the Verlet lists (engine.contacts.neighbours) ---------------------------------------------
+@cuda.jit(device=True)
+def _cell_index(x, i, lengths, ncell):  # noqa: ANN001, ANN202
+    """Flat cell (ci ny + cj) nz + ck of point x[i] (``neighbours.cell_index``)."""
+    c = cell_coord(x[i, 0], lengths[0], ncell[0]) * ncell[1]
+    c = (c + cell_coord(x[i, 1], lengths[1], ncell[1])) * ncell[2]
+    return c + cell_coord(x[i, 2], lengths[2], ncell[2])
+
+
+@cuda.jit
+def _sort_kernel(x, lengths, ncell, cell_of, cell_start, cell_order, status):  # noqa: ANN001, ANN201
+    """The counting sort of ``neighbours.sort_into_cells`` on one thread, when a rebuild is due
+    (status[0], no overflow): the points of cell c are cell_order[cell_start[c]:cell_start[c+1]],
+    in increasing index."""
+    if status[0] == 0 or status[1] >= 0 or cuda.grid(1) != 0:
+        return
+    n = x.shape[0]
+    n_cells = ncell[0] * ncell[1] * ncell[2]
+    for c in range(n_cells + 1):
+        cell_start[c] = 0
+    for i in range(n):
+        c = _cell_index(x, i, lengths, ncell)
+        cell_of[i] = c
+        cell_start[c + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    for i in range(n):
+        c = cell_of[i]
+        cell_order[cell_start[c]] = i
+        cell_start[c] += 1
+    for c in range(n_cells, 0, -1):
+        cell_start[c] = cell_start[c - 1]
+    cell_start[0] = 0
+
+
+@cuda.jit(device=True)
+def _distance2(x, a, b, lengths, periodic):  # noqa: ANN001, ANN202
+    """|x_b - x_a|^2, minimum image (``neighbours.distance2``)."""
+    dx = min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
+    dy = min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
+    dz = min_image(x[b, 2] - x[a, 2], lengths[2], periodic[2])
+    return dx * dx + dy * dy + dz * dz
+
+
+@cuda.jit
+def _scan_kernel(x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,  # noqa: ANN001, ANN201
+                 cell_order, nb_index, nb_count, nb_disp, old_index, old_count, old_disp,
+                 nb_need, status, q):  # fmt: skip
+    """Verlet list of each particle when a rebuild is due (``neighbours._scan``): every j != i
+    of the 27 cells around its own with |x_j - x_i| < R_i + R_j + reach_pp + skin, in the cell
+    order of the CPU, as far as it fits (nb_need: the full length). The current list is kept in
+    old_* first; a list that does not fit sets status[1] = q (the sub-step)."""
+    if status[0] == 0 or status[1] >= 0:
+        return
+    cap = nb_index.shape[1]
+    start, stride = cuda.grid(1), cuda.gridsize(1)
+    for i in range(start, x.shape[0], stride):
+        for s in range(cap):
+            old_index[i, s] = nb_index[i, s]
+            for a in range(3):
+                old_disp[i, s, a] = nb_disp[i, s, a]
+        old_count[i] = nb_count[i]
+        c = cell_of[i]
+        ci = c // (ncell[1] * ncell[2])
+        cj = (c // ncell[2]) % ncell[1]
+        ck = c % ncell[2]
+        cnt = 0
+        for t in range(27):
+            ii = neighbour_cell(ci, t // 9 - 1, ncell[0], periodic[0])
+            jj = neighbour_cell(cj, (t // 3) % 3 - 1, ncell[1], periodic[1])
+            kk = neighbour_cell(ck, t % 3 - 1, ncell[2], periodic[2])
+            if ii < 0 or jj < 0 or kk < 0:
+                continue
+            cc = (ii * ncell[1] + jj) * ncell[2] + kk
+            for p in range(cell_start[cc], cell_start[cc + 1]):
+                j = cell_order[p]
+                cut = radius[i] + radius[j] + reach_pp + skin
+                if j != i and _distance2(x, i, j, lengths, periodic) < cut * cut:
+                    if cnt < cap:
+                        nb_index[i, cnt] = j
+                    cnt += 1
+        nb_need[i] = cnt
+        nb_count[i] = min(cnt, cap)
+        if cnt > cap:
+            status[1] = q
+
+
+@cuda.jit
+def _finish_kernel(x, nb_index, nb_count, nb_disp, old_index, old_count, old_disp, x_ref,  # noqa: ANN001, ANN201
+                   status, q):  # fmt: skip
+    """End of a rebuild: after an overflow at this sub-step (status[1] = q) the old lists and
+    their history come back (``neighbours.rebuild_lists``); else each contact's delta_t moves to
+    its slot in the new list (``neighbours.carry_history``) and x_ref <- x."""
+    if status[0] == 0 or (status[1] >= 0 and status[1] != q):
+        return
+    cap = nb_index.shape[1]
+    start, stride = cuda.grid(1), cuda.gridsize(1)
+    for i in range(start, x.shape[0], stride):
+        if status[1] == q:
+            for s in range(cap):
+                nb_index[i, s] = old_index[i, s]
+                for a in range(3):
+                    nb_disp[i, s, a] = old_disp[i, s, a]
+            nb_count[i] = old_count[i]
+            continue
+        for s in range(nb_count[i]):
+            nb_disp[i, s, 0] = nb_disp[i, s, 1] = nb_disp[i, s, 2] = 0.0
+        for s in range(old_count[i]):
+            d0, d1, d2 = old_disp[i, s, 0], old_disp[i, s, 1], old_disp[i, s, 2]
+            if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
+                continue
+            j = old_index[i, s]
+            for t in range(nb_count[i]):
+                if nb_index[i, t] == j:
+                    nb_disp[i, t, 0], nb_disp[i, t, 1], nb_disp[i, t, 2] = d0, d1, d2
+                    break
+        for a in range(3):
+            x_ref[i, a] = x[i, a]
+
+
+# ---- the forces (engine.contacts.forces) -------------------------------------------------------
+@cuda.jit(device=True)
+def _pair_velocity(u, w, a, b, ra, rb, nx, ny, nz):  # noqa: ANN001, ANN202
+    """u_a - u_b + (R_a w_a + R_b w_b) x n (``forces._pair_velocity``)."""
+    ox = ra * w[a, 0] + rb * w[b, 0]
+    oy = ra * w[a, 1] + rb * w[b, 1]
+    oz = ra * w[a, 2] + rb * w[b, 2]
+    return (u[a, 0] - u[b, 0] + oy * nz - oz * ny, u[a, 1] - u[b, 1] + oz * nx - ox * nz,
+            u[a, 2] - u[b, 2] + ox * ny - oy * nx)  # fmt: skip
+
+
+@cuda.jit(device=True)
+def _wall_velocity(u, w, i, ri, nx, ny, nz):  # noqa: ANN001, ANN202
+    """u_i + R_i w_i x n (``forces._wall_velocity``)."""
+    return (u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny),
+            u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz),
+            u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx))  # fmt: skip
+
+
+@cuda.jit(device=True)
+def _pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h, dox, doy, doz):  # noqa: ANN001, ANN202
+    """Force of b on a (a < b), eqs (17)-(25) (``forces.pair_force``): n = (x_b - x_a) / d
+    (minimum image), gap = d - R_a - R_b; contact (gap < 0): ``laws.contact_force`` with
+    m_e = (1/m_a + 1/m_b)^-1 (22) and the mid-step contact-point velocity for the spring;
+    else lubrication (17'), (18') with eps = gap / R_mean, beta = min / max radius, prefactor
+    6 pi mu max(R_a, R_b). Returns (F on a, c = n x F_t, new delta_t)."""
+    z = 0.0
+    sinv = minv[a] + minv[b]
+    if sinv == 0.0:
+        return z, z, z, z, z, z, z, z, z
+    ra, rb = radius[a], radius[b]
+    rm = 0.5 * (ra + rb)
+    eps_dx = cutoff(law.eps_pp_dx, law.cdx_pp, law.q_pp, law.dx, rm)
+    reach = ra + rb + (REACH * eps_dx * rm if law.lubrication else 0.0)
+    dx = min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
+    dy = min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
+    dz = min_image(x[b, 2] - x[a, 2], lengths[2], periodic[2])
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 >= reach * reach or d2 == 0.0:
+        return z, z, z, z, z, z, z, z, z
+    d = math.sqrt(d2)
+    nx, ny, nz = dx / d, dy / d, dz / d
+    gap = d - ra - rb
+    vx, vy, vz = _pair_velocity(u, w, a, b, ra, rb, nx, ny, nz)
+    if gap >= 0.0:
+        a1 = max(ra, rb)
+        un = vx * nx + vy * ny + vz * nz
+        c = lubrication_force(gap / rm, eps_dx, False, min(ra, rb) / a1, a1, un, law)
+        return c * nx, c * ny, c * nz, z, z, z, z, z, z
+    mx, my, mz = _pair_velocity(um, wm, a, b, ra, rb, nx, ny, nz)
+    return contact_force(1.0 / sinv, gap, nx, ny, nz, vx, vy, vz, mx, my, mz, law, h, dox, doy,
+                         doz)  # fmt: skip
+
+
+@cuda.jit(device=True)
+def _wall_gap(i, k, x, radius, w_axis, w_pos, w_sign, n_planes, pipe_r, pipe_cy, pipe_cz):  # noqa: ANN001, ANN202
+    """Gap and unit normal (particle to wall) of wall object k (``forces.wall_gap``): planes
+    first, gap = sign (x_axis - position) - R; then the pipe, gap = R_pipe - |r_c| - R."""
+    if k < n_planes:
+        axis = w_axis[k]
+        sign = w_sign[k]
+        gap = sign * (x[i, axis] - w_pos[k]) - radius[i]
+        return (gap, -sign if axis == 0 else 0.0, -sign if axis == 1 else 0.0,
+                -sign if axis == 2 else 0.0)  # fmt: skip
+    ry = x[i, 1] - pipe_cy
+    rz = x[i, 2] - pipe_cz
+    r = math.sqrt(ry * ry + rz * rz)
+    if r == 0.0:
+        return pipe_r - radius[i], 0.0, 0.0, 1.0
+    return pipe_r - r - radius[i], 0.0, ry / r, rz / r
+
+
+@cuda.jit(device=True)
+def _wall_force(i, k, x, u, w, um, wm, radius, minv, w_axis, w_pos, w_sign, n_planes, pipe_r,  # noqa: ANN001, ANN202
+                pipe_cy, pipe_cz, law, h, dox, doy, doz):  # fmt: skip
+    """Force of wall object k on particle i, eqs (17), (19)-(25) with m_e = m_i (22)
+    (``forces.wall_force``): contact: ``laws.contact_force``; else lubrication (17'), (19),
+    eps = gap / R_i, with the concave pipe's kappa (``laws.pipe_curvature``).
+    Returns (F, c = n x F_t, new delta_t)."""
+    z = 0.0
+    if minv[i] == 0.0:
+        return z, z, z, z, z, z, z, z, z
+    ri = radius[i]
+    gap, nx, ny, nz = _wall_gap(i, k, x, radius, w_axis, w_pos, w_sign, n_planes, pipe_r,
+                                pipe_cy, pipe_cz)  # fmt: skip
+    eps_dx = cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri)
+    if gap >= (REACH * eps_dx * ri if law.lubrication else 0.0):
+        return z, z, z, z, z, z, z, z, z
+    vx, vy, vz = _wall_velocity(u, w, i, ri, nx, ny, nz)
+    if gap >= 0.0:
+        kappa = 1.0 if k < n_planes else pipe_curvature(ri, pipe_r)
+        un = vx * nx + vy * ny + vz * nz
+        c = lubrication_force(gap / ri, eps_dx, True, kappa, ri, un, law)
+        return c * nx, c * ny, c * nz, z, z, z, z, z, z
+    mx, my, mz = _wall_velocity(um, wm, i, ri, nx, ny, nz)
+    return contact_force(1.0 / minv[i], gap, nx, ny, nz, vx, vy, vz, mx, my, mz, law, h, dox,
+                         doy, doz)  # fmt: skip
+
+
+@cuda.jit
+def _force_kernel(x, u, w, um, wm, radius, minv, nb_index, nb_count, nb_disp, wall_disp, n_obj,  # noqa: ANN001, ANN201
+                  lengths, periodic, w_axis, w_pos, w_sign, n_planes, pipe_r, pipe_cy, pipe_cz,
+                  law, h, force, torque, status):  # fmt: skip
+    """F_i = sum_j (F_n + F_t + dF_lub)_ij + walls, T_i = sum_j R_i (n_ij x F_t,ij) (26)-(29),
+    and the new springs, at the predicted state (``forces.compute_forces``, the same order:
+    the list, then the walls). A pair is evaluated with the lower index first, so both particles
+    get bit-identical opposite forces and copies of delta_t. Clears the rebuild flag status[0]
+    (the rebuild kernels of this sub-step are done); returns at once after an overflow."""
+    if status[1] >= 0:
+        return
+    start, stride = cuda.grid(1), cuda.gridsize(1)
+    if start == 0:
+        status[0] = 0
+    for i in range(start, x.shape[0], stride):
+        fx = fy = fz = 0.0
+        tx = ty = tz = 0.0
+        ri = radius[i]
+        for s in range(nb_count[i]):
+            j = nb_index[i, s]
+            a = min(i, j)
+            b = max(i, j)
+            sg = 1.0 if a == i else -1.0
+            r = _pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h,
+                            nb_disp[i, s, 0], nb_disp[i, s, 1], nb_disp[i, s, 2])  # fmt: skip
+            fx += sg * r[0]
+            fy += sg * r[1]
+            fz += sg * r[2]
+            tx += ri * r[3]
+            ty += ri * r[4]
+            tz += ri * r[5]
+            nb_disp[i, s, 0], nb_disp[i, s, 1], nb_disp[i, s, 2] = r[6], r[7], r[8]
+        for k in range(n_obj):
+            r = _wall_force(i, k, x, u, w, um, wm, radius, minv, w_axis, w_pos, w_sign, n_planes,
+                            pipe_r, pipe_cy, pipe_cz, law, h, wall_disp[i, k, 0],
+                            wall_disp[i, k, 1], wall_disp[i, k, 2])  # fmt: skip
+            fx += r[0]
+            fy += r[1]
+            fz += r[2]
+            tx += ri * r[3]
+            ty += ri * r[4]
+            tz += ri * r[5]
+            wall_disp[i, k, 0], wall_disp[i, k, 1], wall_disp[i, k, 2] = r[6], r[7], r[8]
+        force[i, 0], force[i, 1], force[i, 2] = fx, fy, fz
+        torque[i, 0], torque[i, 1], torque[i, 2] = tx, ty, tz
+
+
+# ---- the host side ------------------------------------------------------------------------------
+def _padded(a: np.ndarray, dtype: type) -> np.ndarray:
+    """``a`` as a contiguous array of ``dtype`` with at least one element (no empty device
+    arrays; the kernels are told the true length)."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return a if a.size else np.zeros((1,) + a.shape[1:], dtype=dtype)
+
+
+class _Device:
+    """The device copies of one call's particle and contact state."""
+
+    def __init__(self, particles: Particles, state: ContactState, geometry: Geometry) -> None:
+        n = len(particles)
+        self.n_obj = state.wall_disp.shape[1]
+        walls = geometry.kernel_walls()
+        self.n_planes = int(walls.axis.size)
+        self.pipe = (float(walls.pipe_radius), float(walls.pipe_centre_y),
+                     float(walls.pipe_centre_z))  # fmt: skip
+        self.w_axis = cuda.to_device(_padded(walls.axis, np.int64))
+        self.w_pos = cuda.to_device(_padded(walls.position, np.float64))
+        self.w_sign = cuda.to_device(_padded(walls.sign, np.float64))
+        self.lengths = cuda.to_device(geometry.lengths)
+        self.periodic = cuda.to_device(geometry.periodic)
+        self.x = cuda.to_device(particles.position)
+        self.u = cuda.to_device(particles.velocity)
+        self.w = cuda.to_device(particles.angular_velocity)
+        self.radius = cuda.to_device(particles.radius)
+        self.minv = cuda.to_device(state.minv)
+        self.iinv = cuda.to_device(state.iinv)
+        self.dv = cuda.to_device(state.dv)
+        self.dw = cuda.to_device(state.dw)
+        self.force = cuda.to_device(state.force)
+        self.torque = cuda.to_device(state.torque)
+        self.xp, self.up, self.wp, self.um, self.wm, self.fnew, self.tnew = (
+            cuda.device_array((n, 3)) for _ in range(7))  # fmt: skip
+        self.nb_index = cuda.to_device(state.nb_index)
+        self.nb_count = cuda.to_device(state.nb_count)
+        self.nb_disp = cuda.to_device(state.nb_disp)
+        self.old_index = cuda.device_array_like(state.nb_index)
+        self.old_count = cuda.device_array_like(state.nb_count)
+        self.old_disp = cuda.device_array_like(state.nb_disp)
+        self.nb_need = cuda.to_device(state.nb_need)
+        self.wall_disp = cuda.to_device(state.wall_disp if self.n_obj else np.zeros((n, 1, 3)))
+        self.x_ref = cuda.to_device(state.ref_position)
+        self.ncell = cuda.to_device(np.asarray(state.ncell, dtype=np.int64))
+        self.cell_of = cuda.device_array(n, dtype=np.int64)
+        self.cell_order = cuda.device_array(n, dtype=np.int64)
+        self.cell_start = cuda.device_array(state.cell_start.shape[0], dtype=np.int64)
+
+    def download(self, particles: Particles, state: ContactState) -> None:
+        """The state back into the host arrays, in place."""
+        self.x.copy_to_host(particles.position)
+        self.u.copy_to_host(particles.velocity)
+        self.w.copy_to_host(particles.angular_velocity)
+        self.force.copy_to_host(state.force)
+        self.torque.copy_to_host(state.torque)
+        self.nb_index.copy_to_host(state.nb_index)
+        self.nb_count.copy_to_host(state.nb_count)
+        self.nb_disp.copy_to_host(state.nb_disp)
+        self.nb_need.copy_to_host(state.nb_need)
+        self.x_ref.copy_to_host(state.ref_position)
+        if self.n_obj:
+            state.wall_disp[...] = self.wall_disp.copy_to_host()
+
+
+def _substeps(d: _Device, law: ContactLaw, h: float, n_sub: int, skin: float, pairs: bool,
+              rebuild: bool) -> int:  # fmt: skip
+    """n_sub sub-steps of (34)-(36) on the device (``integration._substeps``), launched without
+    a host synchronisation in between; the one download of the status at the end says how many
+    were done: fewer than n_sub when a rebuilt list overflowed (grow the lists, call again)."""
+    n = d.x.shape[0]
+    blocks, threads = launch(n)
+    status = cuda.to_device(np.array([1 if rebuild else 0, -1], dtype=np.int64))
+    lim2 = 0.25 * skin * skin
+    update = (d.x, d.u, d.w, d.dv, d.dw, d.force, d.torque, d.xp, d.up, d.wp, d.um, d.wm,
+              d.fnew, d.tnew, d.minv, d.iinv, h, d.x_ref, d.lengths, d.periodic, lim2, status)
+    _update_kernel[blocks, threads](*update, False, True)
+    for q in range(n_sub):
+        if pairs:
+            _sort_kernel[1, 1](d.xp, d.lengths, d.ncell, d.cell_of, d.cell_start, d.cell_order,
+                               status)  # fmt: skip
+            _scan_kernel[blocks, threads](d.xp, d.radius, d.lengths, d.periodic, d.ncell,
+                                          law.reach, skin, d.cell_of, d.cell_start,
+                                          d.cell_order, d.nb_index, d.nb_count, d.nb_disp,
+                                          d.old_index, d.old_count, d.old_disp, d.nb_need,
+                                          status, q)  # fmt: skip
+            _finish_kernel[blocks, threads](d.xp, d.nb_index, d.nb_count, d.nb_disp,
+                                            d.old_index, d.old_count, d.old_disp, d.x_ref,
+                                            status, q)  # fmt: skip
+        _force_kernel[blocks, threads](d.xp, d.up, d.wp, d.um, d.wm, d.radius, d.minv,
+                                       d.nb_index, d.nb_count, d.nb_disp, d.wall_disp, d.n_obj,
+                                       d.lengths, d.periodic, d.w_axis, d.w_pos, d.w_sign,
+                                       d.n_planes, *d.pipe, law, h, d.fnew, d.tnew,
+                                       status)  # fmt: skip
+        _update_kernel[blocks, threads](*update, True, q < n_sub - 1)
+    overflow = int(status.copy_to_host()[1])
+    return overflow if overflow >= 0 else n_sub
+
+
+def _run_substeps(particles: Particles, state: ContactState, geometry: Geometry, law: ContactLaw,
+                  h: float, n_sub: int) -> None:  # fmt: skip
+    """Uploads, runs the sub-steps on the device, downloads; after an overflow the lists grow
+    on the host and the device goes on from that sub-step (``integration._run_substeps``)."""
+    pairs = len(particles) > 1
+    done = 0
+    while done < n_sub:
+        rebuild = pairs and not state.valid
+        d = _Device(particles, state, geometry)
+        step = _substeps(d, law, h, n_sub - done, state.skin, pairs, rebuild)
+        d.download(particles, state)
+        if pairs:
+            state.valid = True
+        done += step
+        if done < n_sub:
+            state.grow(int(state.nb_need.max()) + 8)
+            state.valid = False
+
+
+def _free_motion(particles: Particles, dv: np.ndarray, dw: np.ndarray, dt_stage: float,
+                 geometry: Geometry) -> None:  # fmt: skip
+    """``integration.free_motion`` on the device (``_free_motion_kernel``)."""
+    x = cuda.to_device(particles.position)
+    u = cuda.to_device(particles.velocity)
+    w = cuda.to_device(particles.angular_velocity)
+    blocks, threads = launch(len(particles))
+    _free_motion_kernel[blocks, threads](x, u, w, cuda.to_device(dv), cuda.to_device(dw),
+                                         cuda.to_device(particles.fixed), dt_stage,
+                                         cuda.to_device(geometry.lengths),
+                                         cuda.to_device(geometry.periodic))  # fmt: skip
+    x.copy_to_host(particles.position)
+    u.copy_to_host(particles.velocity)
+    w.copy_to_host(particles.angular_velocity)
+
+
+def advance(
+    particles: Particles,
+    state: ContactState,
+    geometry: Geometry,
+    params: ContactParams,
+    dv_fluid: np.ndarray | None,
+    dw_fluid: np.ndarray | None,
+    dt_stage: float,
+    n_sub: int,
+    gravity_dv: np.ndarray | None = None,
+) -> None:
+    """``engine.contacts.integration.advance`` on the device: advances the particles in place
+    over one RK stage of length ``dt_stage`` in ``n_sub`` sub-steps h = dt_stage / n_sub,
+    eqs (34)-(36), with the fluid increments ``dv_fluid``, ``dw_fluid`` (n, 3) over the stage
+    (and ``gravity_dv``) spread evenly over the sub-steps; ``state.force`` / ``state.torque``
+    hold the contact and lubrication force and torque of the last sub-step. Fixed particles
+    neither move nor rotate; positions are wrapped along periodic axes; with ``params.enabled``
+    false the contact-free closed form (``integration.free_motion``)."""
+    n = len(particles)
+    if n == 0 or n_sub < 1:
+        return
+    dv = _increments(particles, dv_fluid, gravity_dv)
+    dw = _increments(particles, dw_fluid, None)
+    if not params.enabled:
+        _free_motion(particles, dv, dw, dt_stage, geometry)
+        if state.force.shape[0] == n:
+            state.force[:] = 0.0
+            state.torque[:] = 0.0
+        return
+    state.prepare(particles, geometry, params)
+    state.dv[:] = dv / n_sub
+    state.dw[:] = dw / n_sub
+    law = law_parameters(params, float(particles.radius.max()))
+    _run_substeps(particles, state, geometry, law, dt_stage / n_sub, n_sub)
