@@ -45,6 +45,8 @@ rebuild: fine for hundreds of spheres, worth a parallel sort at tens of thousand
 from __future__ import annotations
 
 import math
+import weakref
+from typing import Any
 
 import numpy as np
 from numba import config, cuda
@@ -63,6 +65,11 @@ from pipebed.engine.contacts.neighbours import cell_coord, min_image, neighbour_
 from pipebed.engine.contacts.state import ContactState
 from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
+Array = Any
+"""A numba device array (under the CUDA simulator, its NumPy-backed stand-in)."""
+Force = tuple[float, float, float, float, float, float, float, float, float]
+"""(F, c = n x F_t, new delta_t) of one pair or wall (``forces.pair_force``)."""
+
 THREADS = 128
 """Threads per block on a GPU."""
 SIMULATOR_THREADS = 4
@@ -79,7 +86,7 @@ def launch(n: int) -> tuple[int, int]:
 
 # ---- the particle update (34)-(36) and the contact-free closed form -----------------------------
 @cuda.jit(device=True)
-def _wrap(x, i, lengths, periodic):  # noqa: ANN001, ANN202
+def _wrap(x: Array, i: int, lengths: Array, periodic: Array) -> None:
     """x_i <- x_i - L floor(x_i / L) along periodic axes (``integration._wrap``)."""
     for a in range(3):
         if periodic[a]:
@@ -87,8 +94,11 @@ def _wrap(x, i, lengths, periodic):  # noqa: ANN001, ANN202
 
 
 @cuda.jit
-def _update_kernel(x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew, minv, iinv,  # noqa: ANN001, ANN201
-                   h, x_ref, lengths, periodic, lim2, status, correct, predict):  # fmt: skip
+def _update_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Array,
+                   torque: Array, xp: Array, up: Array, wp: Array, um: Array, wm: Array,
+                   fnew: Array, tnew: Array, minv: Array, iinv: Array, h: float, x_ref: Array,
+                   lengths: Array, periodic: Array, lim2: float, status: Array, correct: bool,
+                   predict: bool) -> None:  # fmt: skip
     """Corrector of the sub-step just evaluated, then the predictor of the next (per particle,
     ``integration.correct_and_predict``); returns at once after a list overflow (status[1]).
 
@@ -128,7 +138,7 @@ def _update_kernel(x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tne
 
 
 @cuda.jit(device=True)
-def _np_mod(x, length):  # noqa: ANN001, ANN202
+def _np_mod(x: float, length: float) -> float:
     """NumPy's ``np.mod`` of floats: fmod, moved into [0, L) (L > 0)."""
     r = math.fmod(x, length)
     if r < 0.0:
@@ -139,7 +149,8 @@ def _np_mod(x, length):  # noqa: ANN001, ANN202
 
 
 @cuda.jit
-def _free_motion_kernel(x, u, w, dv, dw, fixed, dt, lengths, periodic):  # noqa: ANN001, ANN201
+def _free_motion_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, fixed: Array,
+                        dt: float, lengths: Array, periodic: Array) -> None:  # fmt: skip
     """The update without contacts (``integration.free_motion``): the trapezoidal rule (34),
     (35) with the stage increments in closed form, x += dt (u + dv / 2), u += dv, w += dw (free
     particles), then x <- x mod L along periodic axes."""
@@ -157,7 +168,7 @@ def _free_motion_kernel(x, u, w, dv, dw, fixed, dt, lengths, periodic):  # noqa:
 
 # ---- the Verlet lists (engine.contacts.neighbours) ---------------------------------------------
 @cuda.jit(device=True)
-def _cell_index(x, i, lengths, ncell):  # noqa: ANN001, ANN202
+def _cell_index(x: Array, i: int, lengths: Array, ncell: Array) -> int:
     """Flat cell (ci ny + cj) nz + ck of point x[i] (``neighbours.cell_index``)."""
     c = cell_coord(x[i, 0], lengths[0], ncell[0]) * ncell[1]
     c = (c + cell_coord(x[i, 1], lengths[1], ncell[1])) * ncell[2]
@@ -165,7 +176,8 @@ def _cell_index(x, i, lengths, ncell):  # noqa: ANN001, ANN202
 
 
 @cuda.jit
-def _sort_kernel(x, lengths, ncell, cell_of, cell_start, cell_order, status):  # noqa: ANN001, ANN201
+def _sort_kernel(x: Array, lengths: Array, ncell: Array, cell_of: Array, cell_start: Array,
+                 cell_order: Array, status: Array) -> None:  # fmt: skip
     """The counting sort of ``neighbours.sort_into_cells`` on one thread, when a rebuild is due
     (status[0], no overflow): the points of cell c are cell_order[cell_start[c]:cell_start[c+1]],
     in increasing index."""
@@ -191,7 +203,7 @@ def _sort_kernel(x, lengths, ncell, cell_of, cell_start, cell_order, status):  #
 
 
 @cuda.jit(device=True)
-def _distance2(x, a, b, lengths, periodic):  # noqa: ANN001, ANN202
+def _distance2(x: Array, a: int, b: int, lengths: Array, periodic: Array) -> float:
     """|x_b - x_a|^2, minimum image (``neighbours.distance2``)."""
     dx = min_image(x[b, 0] - x[a, 0], lengths[0], periodic[0])
     dy = min_image(x[b, 1] - x[a, 1], lengths[1], periodic[1])
@@ -200,9 +212,11 @@ def _distance2(x, a, b, lengths, periodic):  # noqa: ANN001, ANN202
 
 
 @cuda.jit
-def _scan_kernel(x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, cell_start,  # noqa: ANN001, ANN201
-                 cell_order, nb_index, nb_count, nb_disp, old_index, old_count, old_disp,
-                 nb_need, status, q):  # fmt: skip
+def _scan_kernel(x: Array, radius: Array, lengths: Array, periodic: Array, ncell: Array,
+                 reach_pp: float, skin: float, cell_of: Array, cell_start: Array,
+                 cell_order: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
+                 old_index: Array, old_count: Array, old_disp: Array, nb_need: Array,
+                 status: Array, q: int) -> None:  # fmt: skip
     """Verlet list of each particle when a rebuild is due (``neighbours._scan``): every j != i
     of the 27 cells around its own with |x_j - x_i| < R_i + R_j + reach_pp + skin, in the cell
     order of the CPU, as far as it fits (nb_need: the full length). The current list is kept in
@@ -243,8 +257,9 @@ def _scan_kernel(x, radius, lengths, periodic, ncell, reach_pp, skin, cell_of, c
 
 
 @cuda.jit
-def _finish_kernel(x, nb_index, nb_count, nb_disp, old_index, old_count, old_disp, x_ref,  # noqa: ANN001, ANN201
-                   status, q):  # fmt: skip
+def _finish_kernel(x: Array, nb_index: Array, nb_count: Array, nb_disp: Array, old_index: Array,
+                   old_count: Array, old_disp: Array, x_ref: Array, status: Array, q: int
+                   ) -> None:  # fmt: skip
     """End of a rebuild: after an overflow at this sub-step (status[1] = q) the old lists and
     their history come back (``neighbours.rebuild_lists``); else each contact's delta_t moves to
     its slot in the new list (``neighbours.carry_history``) and x_ref <- x."""
@@ -277,7 +292,8 @@ def _finish_kernel(x, nb_index, nb_count, nb_disp, old_index, old_count, old_dis
 
 # ---- the forces (engine.contacts.forces) -------------------------------------------------------
 @cuda.jit(device=True)
-def _pair_velocity(u, w, a, b, ra, rb, nx, ny, nz):  # noqa: ANN001, ANN202
+def _pair_velocity(u: Array, w: Array, a: int, b: int, ra: float, rb: float, nx: float,
+                   ny: float, nz: float) -> tuple[float, float, float]:  # fmt: skip
     """u_a - u_b + (R_a w_a + R_b w_b) x n (``forces._pair_velocity``)."""
     ox = ra * w[a, 0] + rb * w[b, 0]
     oy = ra * w[a, 1] + rb * w[b, 1]
@@ -287,7 +303,8 @@ def _pair_velocity(u, w, a, b, ra, rb, nx, ny, nz):  # noqa: ANN001, ANN202
 
 
 @cuda.jit(device=True)
-def _wall_velocity(u, w, i, ri, nx, ny, nz):  # noqa: ANN001, ANN202
+def _wall_velocity(u: Array, w: Array, i: int, ri: float, nx: float, ny: float, nz: float
+                   ) -> tuple[float, float, float]:  # fmt: skip
     """u_i + R_i w_i x n (``forces._wall_velocity``)."""
     return (u[i, 0] + ri * (w[i, 1] * nz - w[i, 2] * ny),
             u[i, 1] + ri * (w[i, 2] * nx - w[i, 0] * nz),
@@ -295,7 +312,9 @@ def _wall_velocity(u, w, i, ri, nx, ny, nz):  # noqa: ANN001, ANN202
 
 
 @cuda.jit(device=True)
-def _pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h, dox, doy, doz):  # noqa: ANN001, ANN202
+def _pair_force(a: int, b: int, x: Array, u: Array, w: Array, um: Array, wm: Array,
+                radius: Array, minv: Array, lengths: Array, periodic: Array, law: ContactLaw,
+                h: float, dox: float, doy: float, doz: float) -> Force:  # fmt: skip
     """Force of b on a (a < b), eqs (17)-(25) (``forces.pair_force``): n = (x_b - x_a) / d
     (minimum image), gap = d - R_a - R_b; contact (gap < 0): ``laws.contact_force`` with
     m_e = (1/m_a + 1/m_b)^-1 (22) and the mid-step contact-point velocity for the spring;
@@ -330,7 +349,9 @@ def _pair_force(a, b, x, u, w, um, wm, radius, minv, lengths, periodic, law, h, 
 
 
 @cuda.jit(device=True)
-def _wall_gap(i, k, x, radius, w_axis, w_pos, w_sign, n_planes, pipe_r, pipe_cy, pipe_cz):  # noqa: ANN001, ANN202
+def _wall_gap(i: int, k: int, x: Array, radius: Array, w_axis: Array, w_pos: Array,
+              w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float, pipe_cz: float
+              ) -> tuple[float, float, float, float]:  # fmt: skip
     """Gap and unit normal (particle to wall) of wall object k (``forces.wall_gap``): planes
     first, gap = sign (x_axis - position) - R; then the pipe, gap = R_pipe - |r_c| - R."""
     if k < n_planes:
@@ -348,8 +369,10 @@ def _wall_gap(i, k, x, radius, w_axis, w_pos, w_sign, n_planes, pipe_r, pipe_cy,
 
 
 @cuda.jit(device=True)
-def _wall_force(i, k, x, u, w, um, wm, radius, minv, w_axis, w_pos, w_sign, n_planes, pipe_r,  # noqa: ANN001, ANN202
-                pipe_cy, pipe_cz, law, h, dox, doy, doz):  # fmt: skip
+def _wall_force(i: int, k: int, x: Array, u: Array, w: Array, um: Array, wm: Array,
+                radius: Array, minv: Array, w_axis: Array, w_pos: Array, w_sign: Array,
+                n_planes: int, pipe_r: float, pipe_cy: float, pipe_cz: float, law: ContactLaw,
+                h: float, dox: float, doy: float, doz: float) -> Force:  # fmt: skip
     """Force of wall object k on particle i, eqs (17), (19)-(25) with m_e = m_i (22)
     (``forces.wall_force``): contact: ``laws.contact_force``; else lubrication (17'), (19),
     eps = gap / R_i, with the concave pipe's kappa (``laws.pipe_curvature``).
@@ -375,18 +398,23 @@ def _wall_force(i, k, x, u, w, um, wm, radius, minv, w_axis, w_pos, w_sign, n_pl
 
 
 @cuda.jit
-def _force_kernel(x, u, w, um, wm, radius, minv, nb_index, nb_count, nb_disp, wall_disp, n_obj,  # noqa: ANN001, ANN201
-                  lengths, periodic, w_axis, w_pos, w_sign, n_planes, pipe_r, pipe_cy, pipe_cz,
-                  law, h, force, torque, status):  # fmt: skip
+def _force_kernel(x: Array, u: Array, w: Array, um: Array, wm: Array, radius: Array,
+                  minv: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
+                  wall_disp: Array, n_obj: int, lengths: Array, periodic: Array, w_axis: Array,
+                  w_pos: Array, w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float,
+                  pipe_cz: float, law: ContactLaw, h: float, force: Array, torque: Array,
+                  status: Array) -> None:  # fmt: skip
     """F_i = sum_j (F_n + F_t + dF_lub)_ij + walls, T_i = sum_j R_i (n_ij x F_t,ij) (26)-(29),
     and the new springs, at the predicted state (``forces.compute_forces``, the same order:
     the list, then the walls). A pair is evaluated with the lower index first, so both particles
     get bit-identical opposite forces and copies of delta_t. Clears the rebuild flag status[0]
-    (the rebuild kernels of this sub-step are done); returns at once after an overflow."""
+    (the rebuild kernels of this sub-step are done) and counts the rebuild in status[2];
+    returns at once after an overflow."""
     if status[1] >= 0:
         return
     start, stride = cuda.grid(1), cuda.gridsize(1)
     if start == 0:
+        status[2] += status[0]
         status[0] = 0
     for i in range(start, x.shape[0], stride):
         fx = fy = fz = 0.0
@@ -422,102 +450,138 @@ def _force_kernel(x, u, w, um, wm, radius, minv, nb_index, nb_count, nb_disp, wa
 
 
 # ---- the host side ------------------------------------------------------------------------------
-def _padded(a: np.ndarray, dtype: type) -> np.ndarray:
-    """``a`` as a contiguous array of ``dtype`` with at least one element (no empty device
-    arrays; the kernels are told the true length)."""
-    a = np.ascontiguousarray(a, dtype=dtype)
-    return a if a.size else np.zeros((1,) + a.shape[1:], dtype=dtype)
+X, U, W, DV, DW, FORCE, TORQUE, X_REF, SCALARS = range(9)
+"""Slots of the (9, n, 3) particle pack, one transfer each way: position, velocity, angular
+velocity, the fluid increments per sub-step, F^{q-1}, T^{q-1}, the positions of the last list
+build, and (radius, 1/m, 1/I)."""
 
 
 class _Device:
-    """The device copies of one call's particle and contact state."""
+    """The device buffers of one ``ContactState`` (kept between calls while the sizes hold):
+    the particle pack, the predictor's scratch (xp, up, wp, um, wm, F^q, T^q), the lists and
+    their springs, the cell sort, the geometry (``fgeo``: lengths, pipe radius and centre, plane
+    positions and signs; ``igeo``: periodic flags, cells per axis, plane axes) and the status
+    (0: rebuild due, 1: sub-step of a list overflow or -1, 2: lists rebuilt in this call)."""
 
-    def __init__(self, particles: Particles, state: ContactState, geometry: Geometry) -> None:
-        n = len(particles)
-        self.n_obj = state.wall_disp.shape[1]
-        walls = geometry.kernel_walls()
-        self.n_planes = int(walls.axis.size)
-        self.pipe = (float(walls.pipe_radius), float(walls.pipe_centre_y),
-                     float(walls.pipe_centre_z))  # fmt: skip
-        self.w_axis = cuda.to_device(_padded(walls.axis, np.int64))
-        self.w_pos = cuda.to_device(_padded(walls.position, np.float64))
-        self.w_sign = cuda.to_device(_padded(walls.sign, np.float64))
-        self.lengths = cuda.to_device(geometry.lengths)
-        self.periodic = cuda.to_device(geometry.periodic)
-        self.x = cuda.to_device(particles.position)
-        self.u = cuda.to_device(particles.velocity)
-        self.w = cuda.to_device(particles.angular_velocity)
-        self.radius = cuda.to_device(particles.radius)
-        self.minv = cuda.to_device(state.minv)
-        self.iinv = cuda.to_device(state.iinv)
-        self.dv = cuda.to_device(state.dv)
-        self.dw = cuda.to_device(state.dw)
-        self.force = cuda.to_device(state.force)
-        self.torque = cuda.to_device(state.torque)
-        self.xp, self.up, self.wp, self.um, self.wm, self.fnew, self.tnew = (
-            cuda.device_array((n, 3)) for _ in range(7))  # fmt: skip
-        self.nb_index = cuda.to_device(state.nb_index)
-        self.nb_count = cuda.to_device(state.nb_count)
-        self.nb_disp = cuda.to_device(state.nb_disp)
-        self.old_index = cuda.device_array_like(state.nb_index)
-        self.old_count = cuda.device_array_like(state.nb_count)
-        self.old_disp = cuda.device_array_like(state.nb_disp)
-        self.nb_need = cuda.to_device(state.nb_need)
-        self.wall_disp = cuda.to_device(state.wall_disp if self.n_obj else np.zeros((n, 1, 3)))
-        self.x_ref = cuda.to_device(state.ref_position)
-        self.ncell = cuda.to_device(np.asarray(state.ncell, dtype=np.int64))
+    def __init__(self, n: int, capacity: int, n_obj: int, n_cells: int, n_planes: int) -> None:
+        self.shape = (n, capacity, n_obj, n_cells, n_planes)
+        planes = max(n_planes, 1)
+        self.host = np.zeros((9, n, 3))
+        self.pack = cuda.device_array((9, n, 3))
+        self.scratch = cuda.device_array((7, n, 3))
+        self.nb_index = cuda.device_array((n, capacity), dtype=np.int32)
+        self.nb_count = cuda.device_array(n, dtype=np.int32)
+        self.nb_disp = cuda.device_array((n, capacity, 3))
+        self.old_index = cuda.device_array((n, capacity), dtype=np.int32)
+        self.old_count = cuda.device_array(n, dtype=np.int32)
+        self.old_disp = cuda.device_array((n, capacity, 3))
+        self.nb_need = cuda.device_array(n, dtype=np.int32)
+        self.wall_disp = cuda.device_array((n, max(n_obj, 1), 3))
         self.cell_of = cuda.device_array(n, dtype=np.int64)
         self.cell_order = cuda.device_array(n, dtype=np.int64)
-        self.cell_start = cuda.device_array(state.cell_start.shape[0], dtype=np.int64)
+        self.cell_start = cuda.device_array(n_cells + 1, dtype=np.int64)
+        self.fgeo = cuda.device_array(3 + 2 * planes)
+        self.igeo = cuda.device_array(6 + planes, dtype=np.int64)
+        self.status = cuda.device_array(3, dtype=np.int64)
+        self.lengths, self.w_pos = self.fgeo[0:3], self.fgeo[3:3 + planes]
+        self.w_sign = self.fgeo[3 + planes:3 + 2 * planes]
+        self.periodic, self.ncell, self.w_axis = self.igeo[0:3], self.igeo[3:6], self.igeo[6:]
+        self.n_obj, self.n_planes = n_obj, n_planes
+        self.pipe = (0.0, 0.0, 0.0)
 
-    def download(self, particles: Particles, state: ContactState) -> None:
-        """The state back into the host arrays, in place."""
-        self.x.copy_to_host(particles.position)
-        self.u.copy_to_host(particles.velocity)
-        self.w.copy_to_host(particles.angular_velocity)
-        self.force.copy_to_host(state.force)
-        self.torque.copy_to_host(state.torque)
-        self.nb_index.copy_to_host(state.nb_index)
-        self.nb_count.copy_to_host(state.nb_count)
-        self.nb_disp.copy_to_host(state.nb_disp)
-        self.nb_need.copy_to_host(state.nb_need)
-        self.x_ref.copy_to_host(state.ref_position)
+    def upload(self, particles: Particles, state: ContactState, geometry: Geometry,
+               rebuild: bool) -> None:  # fmt: skip
+        """The host state onto the device (the status: a rebuild due or not, no overflow)."""
+        hp = self.host
+        hp[X], hp[U], hp[W] = particles.position, particles.velocity, particles.angular_velocity
+        hp[DV], hp[DW], hp[FORCE], hp[TORQUE] = state.dv, state.dw, state.force, state.torque
+        hp[X_REF] = state.ref_position
+        hp[SCALARS, :, 0], hp[SCALARS, :, 1], hp[SCALARS, :, 2] = (particles.radius, state.minv,
+                                                                   state.iinv)  # fmt: skip
+        self.pack.copy_to_device(hp)
+        self.nb_index.copy_to_device(state.nb_index)
+        self.nb_count.copy_to_device(state.nb_count)
+        self.nb_disp.copy_to_device(state.nb_disp)
         if self.n_obj:
-            state.wall_disp[...] = self.wall_disp.copy_to_host()
+            self.wall_disp.copy_to_device(state.wall_disp)
+        walls = geometry.kernel_walls()
+        planes = max(self.n_planes, 1)
+        fgeo = np.zeros(3 + 2 * planes)
+        igeo = np.zeros(6 + planes, dtype=np.int64)
+        fgeo[0:3] = geometry.lengths
+        fgeo[3:3 + self.n_planes] = walls.position
+        fgeo[3 + planes:3 + planes + self.n_planes] = walls.sign
+        igeo[0:3], igeo[3:6] = geometry.periodic, state.ncell
+        igeo[6:6 + self.n_planes] = walls.axis
+        self.fgeo.copy_to_device(fgeo)
+        self.igeo.copy_to_device(igeo)
+        self.pipe = (float(walls.pipe_radius), float(walls.pipe_centre_y),
+                     float(walls.pipe_centre_z))  # fmt: skip
+        self.status.copy_to_device(np.array([1 if rebuild else 0, -1, 0], dtype=np.int64))
+
+    def download(self, particles: Particles, state: ContactState) -> np.ndarray:
+        """The state back into the host arrays, in place (the lists only when they were rebuilt
+        or overflowed). Returns the status."""
+        status = self.status.copy_to_host()
+        hp = self.pack.copy_to_host(self.host)
+        particles.position[...], particles.velocity[...] = hp[X], hp[U]
+        particles.angular_velocity[...] = hp[W]
+        state.force[...], state.torque[...], state.ref_position[...] = (hp[FORCE], hp[TORQUE],
+                                                                        hp[X_REF])  # fmt: skip
+        self.nb_disp.copy_to_host(state.nb_disp)
+        if self.n_obj:
+            self.wall_disp.copy_to_host(state.wall_disp)
+        if status[2] or status[1] >= 0:
+            self.nb_index.copy_to_host(state.nb_index)
+            self.nb_count.copy_to_host(state.nb_count)
+            self.nb_need.copy_to_host(state.nb_need)
+        return status
 
 
-def _substeps(d: _Device, law: ContactLaw, h: float, n_sub: int, skin: float, pairs: bool,
-              rebuild: bool) -> int:  # fmt: skip
+_BUFFERS: weakref.WeakKeyDictionary[ContactState, _Device] = weakref.WeakKeyDictionary()
+"""The device buffers of each live ``ContactState``."""
+
+
+def _device(state: ContactState, geometry: Geometry) -> _Device:
+    """The device buffers of ``state``, allocated anew when a size changed."""
+    shape = (state.n, state.capacity, state.wall_disp.shape[1], state.cell_start.shape[0] - 1,
+             len(geometry.walls))  # fmt: skip
+    d = _BUFFERS.get(state)
+    if d is None or d.shape != shape:
+        d = _BUFFERS[state] = _Device(*shape)
+    return d
+
+
+def _substeps(d: _Device, law: ContactLaw, h: float, n_sub: int, skin: float, pairs: bool
+              ) -> None:  # fmt: skip
     """n_sub sub-steps of (34)-(36) on the device (``integration._substeps``), launched without
-    a host synchronisation in between; the one download of the status at the end says how many
-    were done: fewer than n_sub when a rebuilt list overflowed (grow the lists, call again)."""
-    n = d.x.shape[0]
+    a host synchronisation in between; after a list overflow (status[1] = its sub-step) the
+    remaining launches return at once."""
+    n = d.pack.shape[1]
     blocks, threads = launch(n)
-    status = cuda.to_device(np.array([1 if rebuild else 0, -1], dtype=np.int64))
+    pk, sc, st = d.pack, d.scratch, d.status
+    x, u, w, dv, dw, force, torque, x_ref = (pk[k] for k in range(8))
+    scal = pk[SCALARS]
+    radius, minv, iinv = scal[:, 0], scal[:, 1], scal[:, 2]
+    xp, up, wp, um, wm, fnew, tnew = (sc[k] for k in range(7))
     lim2 = 0.25 * skin * skin
-    update = (d.x, d.u, d.w, d.dv, d.dw, d.force, d.torque, d.xp, d.up, d.wp, d.um, d.wm,
-              d.fnew, d.tnew, d.minv, d.iinv, h, d.x_ref, d.lengths, d.periodic, lim2, status)
+    update = (x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew, minv, iinv, h,
+              x_ref, d.lengths, d.periodic, lim2, st)  # fmt: skip
     _update_kernel[blocks, threads](*update, False, True)
     for q in range(n_sub):
         if pairs:
-            _sort_kernel[1, 1](d.xp, d.lengths, d.ncell, d.cell_of, d.cell_start, d.cell_order,
-                               status)  # fmt: skip
-            _scan_kernel[blocks, threads](d.xp, d.radius, d.lengths, d.periodic, d.ncell,
-                                          law.reach, skin, d.cell_of, d.cell_start,
-                                          d.cell_order, d.nb_index, d.nb_count, d.nb_disp,
-                                          d.old_index, d.old_count, d.old_disp, d.nb_need,
-                                          status, q)  # fmt: skip
-            _finish_kernel[blocks, threads](d.xp, d.nb_index, d.nb_count, d.nb_disp,
-                                            d.old_index, d.old_count, d.old_disp, d.x_ref,
-                                            status, q)  # fmt: skip
-        _force_kernel[blocks, threads](d.xp, d.up, d.wp, d.um, d.wm, d.radius, d.minv,
-                                       d.nb_index, d.nb_count, d.nb_disp, d.wall_disp, d.n_obj,
-                                       d.lengths, d.periodic, d.w_axis, d.w_pos, d.w_sign,
-                                       d.n_planes, *d.pipe, law, h, d.fnew, d.tnew,
-                                       status)  # fmt: skip
+            _sort_kernel[1, 1](xp, d.lengths, d.ncell, d.cell_of, d.cell_start, d.cell_order, st)
+            _scan_kernel[blocks, threads](xp, radius, d.lengths, d.periodic, d.ncell, law.reach,
+                                          skin, d.cell_of, d.cell_start, d.cell_order,
+                                          d.nb_index, d.nb_count, d.nb_disp, d.old_index,
+                                          d.old_count, d.old_disp, d.nb_need, st, q)  # fmt: skip
+            _finish_kernel[blocks, threads](xp, d.nb_index, d.nb_count, d.nb_disp, d.old_index,
+                                            d.old_count, d.old_disp, x_ref, st, q)  # fmt: skip
+        _force_kernel[blocks, threads](xp, up, wp, um, wm, radius, minv, d.nb_index, d.nb_count,
+                                       d.nb_disp, d.wall_disp, d.n_obj, d.lengths, d.periodic,
+                                       d.w_axis, d.w_pos, d.w_sign, d.n_planes, *d.pipe, law, h,
+                                       fnew, tnew, st)  # fmt: skip
         _update_kernel[blocks, threads](*update, True, q < n_sub - 1)
-    overflow = int(status.copy_to_host()[1])
-    return overflow if overflow >= 0 else n_sub
 
 
 def _run_substeps(particles: Particles, state: ContactState, geometry: Geometry, law: ContactLaw,
@@ -527,13 +591,13 @@ def _run_substeps(particles: Particles, state: ContactState, geometry: Geometry,
     pairs = len(particles) > 1
     done = 0
     while done < n_sub:
-        rebuild = pairs and not state.valid
-        d = _Device(particles, state, geometry)
-        step = _substeps(d, law, h, n_sub - done, state.skin, pairs, rebuild)
-        d.download(particles, state)
+        d = _device(state, geometry)
+        d.upload(particles, state, geometry, pairs and not state.valid)
+        _substeps(d, law, h, n_sub - done, state.skin, pairs)
+        overflow = int(d.download(particles, state)[1])
         if pairs:
             state.valid = True
-        done += step
+        done += overflow if overflow >= 0 else n_sub - done
         if done < n_sub:
             state.grow(int(state.nb_need.max()) + 8)
             state.valid = False
