@@ -3,7 +3,8 @@ host ``engine.contacts.integration.advance``, stage by stage, to 1e-12 relative 
 each quantity: a head-on collision (spring-dashpot), a sphere sliding on the pipe wall with
 friction (tangential history), a lubricated approach (pair and wall), a Verlet-list rebuild in
 the middle of a stage with lists that overflow and grow, a dozen spheres in a short periodic pipe
-(two fixed), and the contact-free update.
+(two fixed), and the contact-free update; each on both device paths (one launch of one block
+per stage, and five launches per sub-step).
 
 Without a GPU (CI) everything runs under Numba's CUDA simulator: this module switches it on
 before numba.cuda is first imported, unless PIPEBED_TEST_GPU=1 asks for the real device.
@@ -51,6 +52,17 @@ R = 1.0e-3
 RHO = 2500.0
 DT = 1.0e-4
 """Fluid step: a dry collision lasts 8 DT (``ContactParams.stretch_steps``)."""
+
+
+
+@pytest.fixture(autouse=True, params=["one block", "launches"])
+def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test on both device paths: a stage as one launch of one block (``_stage_kernel``),
+    and as five launches per sub-step."""
+    if request.param == "launches":
+        monkeypatch.setattr(dev, "ONE_BLOCK_MAX", 0)
+    return request.param
+
 
 Increments = Callable[[Particles, int], tuple[np.ndarray, np.ndarray]]
 

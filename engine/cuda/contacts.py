@@ -76,6 +76,20 @@ SIMULATOR_THREADS = 4
 """Threads of the one block a launch runs under the CUDA simulator (each a Python thread)."""
 
 
+ONE_BLOCK_MAX = 2048
+"""Particle count up to which a stage runs as one launch of one block (``_stage_kernel``): the
+sub-steps' work per thread is a few pairs, so one block is as fast as many while launches cost
+more than the work (to be tuned on a GPU); above it, five launches per sub-step."""
+ONE_BLOCK_THREADS = 256
+"""Threads of the one block of ``_stage_kernel`` on a GPU."""
+
+
+def one_block_threads() -> int:
+    """Threads of the one block of ``_stage_kernel`` (``SIMULATOR_THREADS`` under the
+    simulator)."""
+    return SIMULATOR_THREADS if config.ENABLE_CUDASIM else ONE_BLOCK_THREADS
+
+
 def launch(n: int) -> tuple[int, int]:
     """(blocks, threads) for n indices: one thread each on a GPU; under the simulator one block
     of ``SIMULATOR_THREADS``, which the grid-stride loops spread over all n."""
@@ -93,14 +107,14 @@ def _wrap(x: Array, i: int, lengths: Array, periodic: Array) -> None:
             x[i, a] -= lengths[a] * math.floor(x[i, a] / lengths[a])
 
 
-@cuda.jit
-def _update_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Array,
-                   torque: Array, xp: Array, up: Array, wp: Array, um: Array, wm: Array,
-                   fnew: Array, tnew: Array, minv: Array, iinv: Array, h: float, x_ref: Array,
-                   lengths: Array, periodic: Array, lim2: float, status: Array, correct: bool,
-                   predict: bool) -> None:  # fmt: skip
-    """Corrector of the sub-step just evaluated, then the predictor of the next (per particle,
-    ``integration.correct_and_predict``); returns at once after a list overflow (status[1]).
+@cuda.jit(device=True)
+def _update_rows(start: int, stride: int, x: Array, u: Array, w: Array, dv: Array, dw: Array,
+                 force: Array, torque: Array, xp: Array, up: Array, wp: Array, um: Array,
+                 wm: Array, fnew: Array, tnew: Array, minv: Array, iinv: Array, h: float,
+                 x_ref: Array, lengths: Array, periodic: Array, lim2: float, status: Array,
+                 correct: bool, predict: bool) -> None:  # fmt: skip
+    """Corrector of the sub-step just evaluated, then the predictor of the next, for particles
+    start, start + stride, ... (``integration.correct_and_predict``).
 
     corrector (34)-(36): u^q = u^{q-1} + du + (h/2)(F^q + F^{q-1})/m,
     x^q = x^{q-1} + (h/2)(u^q + u^{q-1}), w^q = w^{q-1} + dw + (h/2)(T^q + T^{q-1})/I,
@@ -108,9 +122,6 @@ def _update_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Ar
     predictor: u* = u + du + h F / m, x* = x + h (u + u*) / 2 (wrapped), w* likewise, with the
     mid-step um = (u + u*) / 2, wm = (w + w*) / 2 for the spring increment; a move of more than
     skin / 2 since the last list build (|x* - x_ref|^2 > lim2) raises status[0]."""
-    if status[1] >= 0:
-        return
-    start, stride = cuda.grid(1), cuda.gridsize(1)
     for i in range(start, x.shape[0], stride):
         if correct:
             for a in range(3):
@@ -135,6 +146,21 @@ def _update_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Ar
                 d2 += d * d
             if d2 > lim2:
                 status[0] = 1
+
+
+@cuda.jit
+def _update_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Array,
+                   torque: Array, xp: Array, up: Array, wp: Array, um: Array, wm: Array,
+                   fnew: Array, tnew: Array, minv: Array, iinv: Array, h: float, x_ref: Array,
+                   lengths: Array, periodic: Array, lim2: float, status: Array, correct: bool,
+                   predict: bool) -> None:  # fmt: skip
+    """``_update_rows`` over all particles, one thread each; returns at once after a list
+    overflow (status[1])."""
+    if status[1] >= 0:
+        return
+    _update_rows(cuda.grid(1), cuda.gridsize(1), x, u, w, dv, dw, force, torque, xp, up, wp, um,
+                 wm, fnew, tnew, minv, iinv, h, x_ref, lengths, periodic, lim2, status, correct,
+                 predict)  # fmt: skip
 
 
 @cuda.jit(device=True)
@@ -175,14 +201,11 @@ def _cell_index(x: Array, i: int, lengths: Array, ncell: Array) -> int:
     return c + cell_coord(x[i, 2], lengths[2], ncell[2])
 
 
-@cuda.jit
-def _sort_kernel(x: Array, lengths: Array, ncell: Array, cell_of: Array, cell_start: Array,
-                 cell_order: Array, status: Array) -> None:  # fmt: skip
-    """The counting sort of ``neighbours.sort_into_cells`` on one thread, when a rebuild is due
-    (status[0], no overflow): the points of cell c are cell_order[cell_start[c]:cell_start[c+1]],
-    in increasing index."""
-    if status[0] == 0 or status[1] >= 0 or cuda.grid(1) != 0:
-        return
+@cuda.jit(device=True)
+def _sort_cells(x: Array, lengths: Array, ncell: Array, cell_of: Array, cell_start: Array,
+                cell_order: Array) -> None:  # fmt: skip
+    """The counting sort of ``neighbours.sort_into_cells``, serial: the points of cell c are
+    cell_order[cell_start[c]:cell_start[c+1]], in increasing index."""
     n = x.shape[0]
     n_cells = ncell[0] * ncell[1] * ncell[2]
     for c in range(n_cells + 1):
@@ -202,6 +225,15 @@ def _sort_kernel(x: Array, lengths: Array, ncell: Array, cell_of: Array, cell_st
     cell_start[0] = 0
 
 
+@cuda.jit
+def _sort_kernel(x: Array, lengths: Array, ncell: Array, cell_of: Array, cell_start: Array,
+                 cell_order: Array, status: Array) -> None:  # fmt: skip
+    """``_sort_cells`` on one thread when a rebuild is due (status[0]) and no list overflowed."""
+    if status[0] == 0 or status[1] >= 0 or cuda.grid(1) != 0:
+        return
+    _sort_cells(x, lengths, ncell, cell_of, cell_start, cell_order)
+
+
 @cuda.jit(device=True)
 def _distance2(x: Array, a: int, b: int, lengths: Array, periodic: Array) -> float:
     """|x_b - x_a|^2, minimum image (``neighbours.distance2``)."""
@@ -211,20 +243,17 @@ def _distance2(x: Array, a: int, b: int, lengths: Array, periodic: Array) -> flo
     return dx * dx + dy * dy + dz * dz
 
 
-@cuda.jit
-def _scan_kernel(x: Array, radius: Array, lengths: Array, periodic: Array, ncell: Array,
-                 reach_pp: float, skin: float, cell_of: Array, cell_start: Array,
-                 cell_order: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
-                 old_index: Array, old_count: Array, old_disp: Array, nb_need: Array,
-                 status: Array, q: int) -> None:  # fmt: skip
-    """Verlet list of each particle when a rebuild is due (``neighbours._scan``): every j != i
-    of the 27 cells around its own with |x_j - x_i| < R_i + R_j + reach_pp + skin, in the cell
-    order of the CPU, as far as it fits (nb_need: the full length). The current list is kept in
-    old_* first; a list that does not fit sets status[1] = q (the sub-step)."""
-    if status[0] == 0 or status[1] >= 0:
-        return
+@cuda.jit(device=True)
+def _scan_rows(start: int, stride: int, x: Array, radius: Array, lengths: Array,
+               periodic: Array, ncell: Array, reach_pp: float, skin: float, cell_of: Array,
+               cell_start: Array, cell_order: Array, nb_index: Array, nb_count: Array,
+               nb_disp: Array, old_index: Array, old_count: Array, old_disp: Array,
+               nb_need: Array, status: Array, q: int) -> None:  # fmt: skip
+    """Verlet lists of particles start, start + stride, ... (``neighbours._scan``): every
+    j != i of the 27 cells around its own with |x_j - x_i| < R_i + R_j + reach_pp + skin, in the
+    cell order of the CPU, as far as it fits (nb_need: the full length). The current list is
+    kept in old_* first; a list that does not fit sets status[1] = q (the sub-step)."""
     cap = nb_index.shape[1]
-    start, stride = cuda.grid(1), cuda.gridsize(1)
     for i in range(start, x.shape[0], stride):
         for s in range(cap):
             old_index[i, s] = nb_index[i, s]
@@ -257,18 +286,30 @@ def _scan_kernel(x: Array, radius: Array, lengths: Array, periodic: Array, ncell
 
 
 @cuda.jit
-def _finish_kernel(x: Array, nb_index: Array, nb_count: Array, nb_disp: Array, old_index: Array,
-                   old_count: Array, old_disp: Array, x_ref: Array, status: Array, q: int
-                   ) -> None:  # fmt: skip
-    """End of a rebuild: after an overflow at this sub-step (status[1] = q) the old lists and
-    their history come back (``neighbours.rebuild_lists``); else each contact's delta_t moves to
-    its slot in the new list (``neighbours.carry_history``) and x_ref <- x."""
-    if status[0] == 0 or (status[1] >= 0 and status[1] != q):
+def _scan_kernel(x: Array, radius: Array, lengths: Array, periodic: Array, ncell: Array,
+                 reach_pp: float, skin: float, cell_of: Array, cell_start: Array,
+                 cell_order: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
+                 old_index: Array, old_count: Array, old_disp: Array, nb_need: Array,
+                 status: Array, q: int) -> None:  # fmt: skip
+    """``_scan_rows`` over all particles when a rebuild is due (status[0]) and no list
+    overflowed."""
+    if status[0] == 0 or status[1] >= 0:
         return
+    _scan_rows(cuda.grid(1), cuda.gridsize(1), x, radius, lengths, periodic, ncell, reach_pp,
+               skin, cell_of, cell_start, cell_order, nb_index, nb_count, nb_disp, old_index,
+               old_count, old_disp, nb_need, status, q)  # fmt: skip
+
+
+@cuda.jit(device=True)
+def _finish_rows(start: int, stride: int, x: Array, nb_index: Array, nb_count: Array,
+                 nb_disp: Array, old_index: Array, old_count: Array, old_disp: Array,
+                 x_ref: Array, overflow: bool) -> None:  # fmt: skip
+    """End of a rebuild for particles start, start + stride, ...: after an overflow the old
+    lists and their history come back (``neighbours.rebuild_lists``); else each contact's
+    delta_t moves to its slot in the new list (``neighbours.carry_history``) and x_ref <- x."""
     cap = nb_index.shape[1]
-    start, stride = cuda.grid(1), cuda.gridsize(1)
     for i in range(start, x.shape[0], stride):
-        if status[1] == q:
+        if overflow:
             for s in range(cap):
                 nb_index[i, s] = old_index[i, s]
                 for a in range(3):
@@ -288,6 +329,18 @@ def _finish_kernel(x: Array, nb_index: Array, nb_count: Array, nb_disp: Array, o
                     break
         for a in range(3):
             x_ref[i, a] = x[i, a]
+
+
+@cuda.jit
+def _finish_kernel(x: Array, nb_index: Array, nb_count: Array, nb_disp: Array, old_index: Array,
+                   old_count: Array, old_disp: Array, x_ref: Array, status: Array, q: int
+                   ) -> None:  # fmt: skip
+    """``_finish_rows`` over all particles after a rebuild at this sub-step q (status[0]; an
+    overflow in it: status[1] = q)."""
+    if status[0] == 0 or (status[1] >= 0 and status[1] != q):
+        return
+    _finish_rows(cuda.grid(1), cuda.gridsize(1), x, nb_index, nb_count, nb_disp, old_index,
+                 old_count, old_disp, x_ref, status[1] == q)  # fmt: skip
 
 
 # ---- the forces (engine.contacts.forces) -------------------------------------------------------
@@ -397,25 +450,18 @@ def _wall_force(i: int, k: int, x: Array, u: Array, w: Array, um: Array, wm: Arr
                          doy, doz)  # fmt: skip
 
 
-@cuda.jit
-def _force_kernel(x: Array, u: Array, w: Array, um: Array, wm: Array, radius: Array,
-                  minv: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
-                  wall_disp: Array, n_obj: int, lengths: Array, periodic: Array, w_axis: Array,
-                  w_pos: Array, w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float,
-                  pipe_cz: float, law: ContactLaw, h: float, force: Array, torque: Array,
-                  status: Array) -> None:  # fmt: skip
+@cuda.jit(device=True)
+def _force_rows(start: int, stride: int, x: Array, u: Array, w: Array, um: Array, wm: Array,
+                radius: Array, minv: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
+                wall_disp: Array, n_obj: int, lengths: Array, periodic: Array, w_axis: Array,
+                w_pos: Array, w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float,
+                pipe_cz: float, law: ContactLaw, h: float, force: Array, torque: Array
+                ) -> None:  # fmt: skip
     """F_i = sum_j (F_n + F_t + dF_lub)_ij + walls, T_i = sum_j R_i (n_ij x F_t,ij) (26)-(29),
-    and the new springs, at the predicted state (``forces.compute_forces``, the same order:
-    the list, then the walls). A pair is evaluated with the lower index first, so both particles
-    get bit-identical opposite forces and copies of delta_t. Clears the rebuild flag status[0]
-    (the rebuild kernels of this sub-step are done) and counts the rebuild in status[2];
-    returns at once after an overflow."""
-    if status[1] >= 0:
-        return
-    start, stride = cuda.grid(1), cuda.gridsize(1)
-    if start == 0:
-        status[2] += status[0]
-        status[0] = 0
+    and the new springs, at the predicted state, for particles start, start + stride, ...
+    (``forces.compute_forces``, the same order: the list, then the walls). A pair is evaluated
+    with the lower index first, so both particles get bit-identical opposite forces and copies
+    of delta_t."""
     for i in range(start, x.shape[0], stride):
         fx = fy = fz = 0.0
         tx = ty = tz = 0.0
@@ -447,6 +493,78 @@ def _force_kernel(x: Array, u: Array, w: Array, um: Array, wm: Array, radius: Ar
             wall_disp[i, k, 0], wall_disp[i, k, 1], wall_disp[i, k, 2] = r[6], r[7], r[8]
         force[i, 0], force[i, 1], force[i, 2] = fx, fy, fz
         torque[i, 0], torque[i, 1], torque[i, 2] = tx, ty, tz
+
+
+@cuda.jit
+def _force_kernel(x: Array, u: Array, w: Array, um: Array, wm: Array, radius: Array,
+                  minv: Array, nb_index: Array, nb_count: Array, nb_disp: Array,
+                  wall_disp: Array, n_obj: int, lengths: Array, periodic: Array, w_axis: Array,
+                  w_pos: Array, w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float,
+                  pipe_cz: float, law: ContactLaw, h: float, force: Array, torque: Array,
+                  status: Array) -> None:  # fmt: skip
+    """``_force_rows`` over all particles, one thread each. Clears the rebuild flag status[0]
+    (the rebuild kernels of this sub-step are done) and counts the rebuild in status[2];
+    returns at once after an overflow."""
+    if status[1] >= 0:
+        return
+    start = cuda.grid(1)
+    if start == 0:
+        status[2] += status[0]
+        status[0] = 0
+    _force_rows(start, cuda.gridsize(1), x, u, w, um, wm, radius, minv, nb_index, nb_count,
+                nb_disp, wall_disp, n_obj, lengths, periodic, w_axis, w_pos, w_sign, n_planes,
+                pipe_r, pipe_cy, pipe_cz, law, h, force, torque)  # fmt: skip
+
+
+@cuda.jit
+def _stage_kernel(x: Array, u: Array, w: Array, dv: Array, dw: Array, force: Array,
+                  torque: Array, xp: Array, up: Array, wp: Array, um: Array, wm: Array,
+                  fnew: Array, tnew: Array, radius: Array, minv: Array, iinv: Array,
+                  x_ref: Array, lengths: Array, periodic: Array, ncell: Array, cell_of: Array,
+                  cell_start: Array, cell_order: Array, nb_index: Array, nb_count: Array,
+                  nb_disp: Array, old_index: Array, old_count: Array, old_disp: Array,
+                  nb_need: Array, wall_disp: Array, n_obj: int, w_axis: Array, w_pos: Array,
+                  w_sign: Array, n_planes: int, pipe_r: float, pipe_cy: float, pipe_cz: float,
+                  law: ContactLaw, h: float, lim2: float, reach_pp: float, skin: float,
+                  pairs: bool, n_sub: int, status: Array) -> None:  # fmt: skip
+    """All n_sub sub-steps of (34)-(36) in one launch of one block (``ONE_BLOCK_MAX``), its
+    threads striding over the particles, with a barrier (``cuda.syncthreads``) wherever the
+    launches of the multi-kernel path end: the predictor; then per sub-step the list rebuild
+    when status[0] is raised (the serial sort on thread 0, ``_scan_rows``, ``_finish_rows``;
+    after an overflow the kernel stops there, status[1] = q), ``_force_rows``, ``_update_rows``.
+    The same arithmetic as the multi-kernel path, without its five launches per sub-step."""
+    start, stride = cuda.threadIdx.x, cuda.blockDim.x
+    _update_rows(start, stride, x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew,
+                 minv, iinv, h, x_ref, lengths, periodic, lim2, status, False, True)  # fmt: skip
+    cuda.syncthreads()
+    for q in range(n_sub):
+        rebuild = pairs and status[0] != 0
+        cuda.syncthreads()
+        if rebuild:
+            if start == 0:
+                _sort_cells(xp, lengths, ncell, cell_of, cell_start, cell_order)
+            cuda.syncthreads()
+            _scan_rows(start, stride, xp, radius, lengths, periodic, ncell, reach_pp, skin,
+                       cell_of, cell_start, cell_order, nb_index, nb_count, nb_disp, old_index,
+                       old_count, old_disp, nb_need, status, q)  # fmt: skip
+            cuda.syncthreads()
+            overflow = status[1] >= 0
+            _finish_rows(start, stride, xp, nb_index, nb_count, nb_disp, old_index, old_count,
+                         old_disp, x_ref, overflow)  # fmt: skip
+            if overflow:
+                return
+            if start == 0:
+                status[2] += 1
+        if start == 0:
+            status[0] = 0
+        _force_rows(start, stride, xp, up, wp, um, wm, radius, minv, nb_index, nb_count,
+                    nb_disp, wall_disp, n_obj, lengths, periodic, w_axis, w_pos, w_sign,
+                    n_planes, pipe_r, pipe_cy, pipe_cz, law, h, fnew, tnew)  # fmt: skip
+        cuda.syncthreads()
+        _update_rows(start, stride, x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew,
+                     tnew, minv, iinv, h, x_ref, lengths, periodic, lim2, status, True,
+                     q < n_sub - 1)  # fmt: skip
+        cuda.syncthreads()
 
 
 # ---- the host side ------------------------------------------------------------------------------
@@ -565,6 +683,14 @@ def _substeps(d: _Device, law: ContactLaw, h: float, n_sub: int, skin: float, pa
     radius, minv, iinv = scal[:, 0], scal[:, 1], scal[:, 2]
     xp, up, wp, um, wm, fnew, tnew = (sc[k] for k in range(7))
     lim2 = 0.25 * skin * skin
+    if n <= ONE_BLOCK_MAX:
+        _stage_kernel[1, one_block_threads()](
+            x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew, radius, minv, iinv,
+            x_ref, d.lengths, d.periodic, d.ncell, d.cell_of, d.cell_start, d.cell_order,
+            d.nb_index, d.nb_count, d.nb_disp, d.old_index, d.old_count, d.old_disp, d.nb_need,
+            d.wall_disp, d.n_obj, d.w_axis, d.w_pos, d.w_sign, d.n_planes, *d.pipe, law, h, lim2,
+            law.reach, skin, pairs, n_sub, st)  # fmt: skip
+        return
     update = (x, u, w, dv, dw, force, torque, xp, up, wp, um, wm, fnew, tnew, minv, iinv, h,
               x_ref, d.lengths, d.periodic, lim2, st)  # fmt: skip
     _update_kernel[blocks, threads](*update, False, True)
