@@ -3,43 +3,55 @@ section 7 on the device: ``advance`` has the signature and the semantics of the 
 ``engine.contacts.integration.advance`` (host NumPy ``Particles`` and ``ContactState`` in, updated
 in place out), so a particle model swaps one import.
 
-One call uploads the particle and contact state once, runs all n_sub sub-steps on the device and
-downloads once at the end. A sub-step is five launches on one stream, one thread per particle
-(grid-stride loops, ``launch``), with no host synchronisation between them:
+One call uploads the particle and contact state once (the per-particle arrays as one packed
+transfer), runs all n_sub sub-steps on the device without a host synchronisation, and downloads
+once at the end. The work of a sub-step, one thread per particle (``*_rows``):
 
-- ``_sort_kernel`` (one thread) and ``_scan_kernel``, ``_finish_kernel``: the Verlet lists rebuilt
-  at the predicted positions when a particle moved more than skin / 2 since the last build
-  (the device flag ``status[0]``, raised by the predictor; without it the three return at once):
-  the counting sort of ``neighbours.sort_into_cells``, each particle's scan of ``neighbours._scan``
-  in the same cell order (so the lists, and the order of every force sum, are the CPU's), and the
-  history carried over as in ``neighbours.carry_history``. A list that does not fit marks the
-  sub-step in ``status[1]``; every later launch of the call then returns at once, and the host
-  grows the lists (``ContactState.grow``) and goes on from that sub-step, as ``_run_substeps``.
-- ``_force_kernel``: the contact and lubrication forces (26)-(29) from each particle's list and
-  the walls, in the order of ``forces.compute_forces`` (the same sums, bit for bit on the
-  simulator).
-- ``_update_kernel``: the corrector (34)-(36) of the sub-step and the predictor of the next.
+- the Verlet lists rebuilt at the predicted positions when a particle moved more than skin / 2
+  since the last build (the device flag ``status[0]``, raised by the predictor): the counting
+  sort of ``neighbours.sort_into_cells`` on one thread (``_sort_cells``), each particle's scan of
+  ``neighbours._scan`` in the same cell order (``_scan_rows``: the lists, and so the order of
+  every force sum, are the CPU's), and the history carried over as in
+  ``neighbours.carry_history`` (``_finish_rows``). A list that does not fit puts its sub-step in
+  ``status[1]``, the old lists come back and the device stops; the host grows the lists
+  (``ContactState.grow``) and goes on from that sub-step, as ``integration._run_substeps`` does;
+- the contact and lubrication forces (26)-(29) from each particle's list and the walls, in the
+  order of ``forces.compute_forces`` (``_force_rows``);
+- the corrector (34)-(36) of the sub-step and the predictor of the next (``_update_rows``).
 
-The force laws (17')-(25), (27) are not ported: the kernels call the ``@njit`` scalar functions of
+Two launch shapes run the same rows: up to ``ONE_BLOCK_MAX`` particles a whole stage is one
+launch of one block (``_stage_kernel``, ``cuda.syncthreads`` between the parts); above it, five
+launches per sub-step over as many blocks as needed (``_sort_kernel``, ``_scan_kernel``,
+``_finish_kernel``, which return at once unless a rebuild is due, ``_force_kernel``,
+``_update_kernel``). A sub-step's work per thread is a few pairs, so for hundreds of spheres one
+block is as fast as many, and case 3's 50 sub-steps cost 1 launch a stage instead of 250.
+
+The force laws (17')-(25), (27) are not ported: the rows call the ``@njit`` scalar functions of
 ``engine.contacts.laws`` (``contact_force``, ``lubrication_force``, ``cutoff``,
-``pipe_curvature``) and ``neighbours`` (``min_image``, ``neighbour_cell``, ``cell_coord``).
-Numba's CUDA target compiles a CPU dispatcher called from a kernel as a device function of the
-same Python source (``CUDATypingContext.resolve_value_type``, numba and numba-cuda alike); under
-the simulator they are plain calls of the CPU code. Only the glue that reads arrays (the pair and
-wall geometry of ``forces.pair_force``, ``forces.wall_force``, the list scan, the updates) is
-written here as device functions, since a CPU function cannot take a simulator array.
+``pipe_curvature``) and ``neighbours`` (``min_image``, ``neighbour_cell``, ``cell_coord``) as
+they are. Numba's CUDA target compiles a CPU dispatcher called from a kernel as a device function
+of the same Python source (``CUDATypingContext.resolve_value_type``, in numba's built-in target
+and in numba-cuda); under the simulator they are plain calls of the CPU code. Checked without a
+GPU: every kernel here compiles to PTX for sm_90 with numba-cuda 0.30.4 (``cuda.compile_ptx``),
+and ptxas gives ``_stage_kernel`` 118 registers a thread, no spills (so at most 512 threads a
+block; ``ONE_BLOCK_THREADS`` = 256). Only the glue that reads arrays (the pair and wall geometry
+of ``forces.pair_force``, ``forces.wall_force``, the list scan, the updates) is written here as
+device functions: a CPU function cannot take a simulator array.
 
 What stays on the host, and why: the set-up of each call (``ContactState.prepare``: buffer sizes,
-the cell grid, 1/m and 1/I; the law record ``laws.law_parameters``), a few microseconds of NumPy,
-and the growth of the lists after an overflow (rare; it costs one extra download and upload).
-Device buffers are allocated per call (about twenty small arrays).
+the cell grid, 1/m and 1/I; the record ``laws.law_parameters``; the fluid increments), a few
+microseconds of NumPy on arrays the caller holds on the host anyway, and the growth of the lists
+after an overflow (rare: one more download and upload). The device buffers are kept per
+``ContactState`` while the sizes hold. A call moves 8 small arrays up and 4 down (7 after a
+rebuild).
 
-What to measure on a real GPU (benchmarks/gpu_check.sh): that the retargeted ``laws`` functions
-compile for the device (the simulator cannot show it), the device advance against the host one to
-1e-12 (the GPU contracts multiply-adds, so not bit for bit), and the time of one stage of case 3
-(352 spheres, 50 sub-steps: 250 launches, about 1-2 ms of launch latency; the host takes about
-12 ms on one core). The single-thread counting sort costs O(n + cells) serial device work per
-rebuild: fine for hundreds of spheres, worth a parallel sort at tens of thousands.
+What to measure on a real GPU (benchmarks/gpu_check.sh; ``PIPEBED_TEST_GPU=1`` runs
+tests/test_cuda_contacts.py there): the device advance against the host one to 1e-12 (the GPU
+fuses multiply-adds, so not bit for bit as on the simulator), the time of one stage of case 3
+(352 spheres, 50 sub-steps; the host takes about 12 ms on one core) on both launch shapes, and
+from that the ``ONE_BLOCK_MAX`` where five launches a sub-step start to pay. The serial sort is
+O(n + cells) device work per rebuild: fine for thousands of spheres, worth a parallel sort
+beyond.
 """
 
 from __future__ import annotations
