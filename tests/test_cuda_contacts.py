@@ -59,8 +59,7 @@ DT = 1.0e-4
 def path(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Each test on both device paths: a stage as one launch of one block (``_stage_kernel``),
     and as five launches per sub-step."""
-    if request.param == "launches":
-        monkeypatch.setattr(dev, "ONE_BLOCK_MAX", 0)
+    monkeypatch.setattr(dev, "ONE_BLOCK_MAX", 10**9 if request.param == "one block" else 0)
     return request.param
 
 
