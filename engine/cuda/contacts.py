@@ -589,9 +589,10 @@ build, and (radius, 1/m, 1/I)."""
 class _Device:
     """The device buffers of one ``ContactState`` (kept between calls while the sizes hold):
     the particle pack, the predictor's scratch (xp, up, wp, um, wm, F^q, T^q), the lists and
-    their springs, the cell sort, the geometry (``fgeo``: lengths, pipe radius and centre, plane
-    positions and signs; ``igeo``: periodic flags, cells per axis, plane axes) and the status
-    (0: rebuild due, 1: sub-step of a list overflow or -1, 2: lists rebuilt in this call)."""
+    their springs, the cell sort, the geometry (``fgeo``: lengths, plane positions and signs;
+    ``igeo``: periodic flags, cells per axis, plane axes; the pipe's radius and centre go to the
+    kernels as numbers, ``pipe``) and the status (0: rebuild due, 1: sub-step of a list
+    overflow or -1, 2: rebuilds in this call)."""
 
     def __init__(self, n: int, capacity: int, n_obj: int, n_cells: int, n_planes: int) -> None:
         self.shape = (n, capacity, n_obj, n_cells, n_planes)
