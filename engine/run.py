@@ -95,7 +95,7 @@ def _domain_attrs(sim: Simulation) -> dict[str, Any]:
 
 CONTINUABLE = ("t_end", "t_star_end", "steps", "checkpoint_interval")
 """The ``run`` keys a resumed store may change: a finished (or stopped) run continues to a later
-end; every other key is the scene the store was run with."""
+end; every other key but ``numerics.device`` is the scene the store was run with."""
 
 
 def continues(stored: Scene, scene: Scene) -> bool:
@@ -104,6 +104,7 @@ def continues(stored: Scene, scene: Scene) -> bool:
         data = s.model_dump()
         for key in CONTINUABLE:
             data["run"].pop(key, None)
+        data["numerics"].pop("device", None)  # a checkpoint resumes on either device
         return data
     return fixed(stored) == fixed(scene)
 

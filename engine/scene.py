@@ -214,6 +214,9 @@ class Numerics(Model):
     markers: Annotated[int, Field(ge=4)] | None = None
     marker_retraction: NonNegativeFloat | None = None
     forcing_iterations: Annotated[int, Field(ge=1, le=10)] | None = None
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Where the step runs: the CPU (Numba) or one NVIDIA GPU (Numba's CUDA target, engine/cuda);
+    "cuda" is refused where this process has no usable GPU (engine/scene_rules.check_device)."""
 
     @model_validator(mode="after")
     def _one_resolution(self) -> Numerics:

@@ -52,6 +52,7 @@ def check(scene: Scene) -> None:
     check_flow(scene, errors)
     check_species(scene, errors)
     check_particles(scene, errors)
+    check_device(scene, errors)
     if not errors:
         check_resolution(scene, errors)
     if errors:
@@ -142,6 +143,22 @@ def check_particles(scene: Scene, errors: SceneErrors) -> None:
         cells.add(c, i)
         centres.append(c)
         radii.append(r)
+
+def check_device(scene: Scene, errors: SceneErrors) -> None:
+    """``numerics.device = "cuda"`` needs Numba's CUDA target with a GPU (or its simulator) and
+    CuPy (engine/cuda/device.py says which is missing)."""
+    if scene.numerics.device != "cuda":
+        return
+    from .cuda.device import unavailable_reason  # imports numba.cuda: only for a cuda scene
+
+    reason = unavailable_reason()
+    if reason is not None:
+        errors.append((("numerics", "device"), f"device 'cuda' cannot run here: {reason}"))
+    elif sum(scene.random_counts()) + len(scene.particles) > 0:
+        errors.append((("numerics", "device"),
+                       "device 'cuda' runs particle-free scenes only so far (the particles "
+                       "on the GPU are not wired in yet); use device 'cpu'"))
+
 
 def check_resolution(scene: Scene, errors: SceneErrors) -> None:
     d = scene.derived()

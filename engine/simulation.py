@@ -40,7 +40,17 @@ class SimulationError(RuntimeError):
 
 
 class Simulation:
-    """A scene on its grid, with its fields, particles and the models it needs."""
+    """A scene on its grid, with its fields, particles and the models it needs.
+
+    ``Simulation(scene)`` of a scene with ``numerics.device = "cuda"`` is an
+    ``engine.cuda.simulation.DeviceSimulation``: the same step on the device."""
+
+    def __new__(cls, scene: Scene) -> Simulation:
+        if cls is Simulation and scene.numerics.device == "cuda":
+            from .cuda.simulation import DeviceSimulation
+
+            return super().__new__(DeviceSimulation)
+        return super().__new__(cls)
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
@@ -127,12 +137,16 @@ class Simulation:
                        state=self.contacts.state)
                 self.models.append("settled_start")
         overrides = scene.numerics.markers
-        self.particle_model = ParticleModel(
+        self.particle_model = self._particle_model_class()(
             grid, self.particles, rho_f=scene.fluid.density, nu=scene.fluid.kinematic_viscosity,
             gravity=scene.gravity, n_markers=overrides, retraction=d.marker_retraction,
             forcing_iterations=d.forcing_iterations, contacts=self.contacts,
             solid_masks=None if self.wall is None else pipe_solid_masks(self.wall),
             slip_time=d.dt / 3.0)
+
+    def _particle_model_class(self) -> type[ParticleModel]:
+        """The IBM model of the particles (engine.cuda's on the device)."""
+        return ParticleModel
 
     def _initial_flow(self) -> None:
         """The developed laminar profile (the paper's shock start), or rest without a flow."""
@@ -165,7 +179,7 @@ class Simulation:
         dt = d.dt
         if self.scene.numerics.dt is None:
             cfl = self.scene.numerics.cfl or self.scene.numerics.preset.cfl
-            speed = self._speed if self._speed is not None else max_speed(self.u, self.v, self.w)
+            speed = self._speed if self._speed is not None else self._max_speed()
             if self.particles is not None and len(self.particles):
                 speed = max(speed, float(np.abs(self.particles.velocity).sum(axis=1).max()))
             if speed > 0.0:
@@ -179,7 +193,7 @@ class Simulation:
     def step(self) -> None:
         """Advance one time step of three RK3 stages (the cost of each part in ``timers``)."""
         if self._speed_ref is None:
-            self._speed_ref = max(self.derived.velocity_scale, max_speed(self.u, self.v, self.w))
+            self._speed_ref = max(self.derived.velocity_scale, self._max_speed())
         self._keep_previous()
         dt = self.dt = self.time_step()
         for k in range(3):
@@ -215,13 +229,17 @@ class Simulation:
             model.stage(self.u, self.v, self.w, k, zeta_dt)
             clock = lap(model.name, clock)
 
+    def _max_speed(self) -> float:
+        """max(|u| + |v| + |w|) of the fluid (NaN if a value is not finite)."""
+        return max_speed(self.u, self.v, self.w)
+
     def _lap(self, part: str, since: float) -> float:
         now = perf_counter()
         self.timers[part] = self.timers.get(part, 0.0) + now - since
         return now
 
     def _guard(self) -> None:
-        speed = self._speed = max_speed(self.u, self.v, self.w)  # reused by the next time_step
+        speed = self._speed = self._max_speed()  # reused by the next time_step
         limit = 1e3 * self._speed_ref
         bad = None
         if not math.isfinite(speed):
