@@ -37,6 +37,12 @@ CHANNEL = {"fluid": {"density": 1000.0, "kinematic_viscosity": 1e-5},
            "flow": {"bulk_velocity": 0.1}, "gravity": [0.0, 0.0, 0.0],
            "numerics": {"dx": 3.75e-4, "dt": 2e-4}, "run": {"steps": 4}}
 """A duct of 8 x 16 x 12 cells walled in y and z: the DCT-II transforms and the wall ghosts."""
+CLOSED = {"fluid": {"density": 1000.0, "kinematic_viscosity": 1e-5},
+          "domain": {"kind": "box", "size": [3e-3, 4.5e-3, 4.5e-3],
+                     "walls": ["x-", "x+", "y-", "y+", "z-", "z+"]},
+          "gravity": [0.0, 0.0, 0.0], "numerics": {"dx": 3.75e-4, "dt": 2e-4},
+          "run": {"steps": 4}}
+"""A closed box of 8 x 12 x 12 cells without a flow: Neumann lines along x, no flow control."""
 
 
 def scene(base: dict, device_name: str = "cpu", **numerics: object) -> Scene:
@@ -191,7 +197,7 @@ def test_projection_matches(shape, walls):
 
 
 # ---- whole steps -------------------------------------------------------------------------------
-@pytest.mark.parametrize("base", [PIPE, CHANNEL], ids=["pipe", "duct"])
+@pytest.mark.parametrize("base", [PIPE, CHANNEL, CLOSED], ids=["pipe", "duct", "closed"])
 def test_steps_match_the_cpu_path(base):
     cpu, dev = Simulation(scene(base)), Simulation(scene(base, "cuda"))
     state = perturbed_state(cpu)
@@ -203,11 +209,11 @@ def test_steps_match_the_cpu_path(base):
         assert dev.dt == pytest.approx(cpu.dt, rel=TOL)
     for name in ("u", "v", "w", "p"):
         close(getattr(cpu, name), getattr(dev, name))
-    assert dev.pressure_gradient() == pytest.approx(cpu.pressure_gradient(), rel=1e-10)
+    assert dev.pressure_gradient() == pytest.approx(cpu.pressure_gradient(), rel=1e-10, abs=0)
     assert dev.flow_rate() == pytest.approx(cpu.flow_rate(), rel=TOL)
     assert dev.kinetic_energy() == pytest.approx(cpu.kinetic_energy(), rel=TOL)
-    assert set(dev.timers) == {"advection_diffusion", "pressure", "correction"} | (
-        {"wall_forcing"} if base is PIPE else set())
+    assert set(dev.timers) == {"advection_diffusion", "pressure"} | (
+        {"wall_forcing"} if base is PIPE else set()) | ({"correction"} if "flow" in base else set())
 
 
 def test_checkpoints_resume_on_either_device():
