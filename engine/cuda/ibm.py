@@ -23,6 +23,7 @@ from pipebed.engine.cuda.rigid import (
     PACK_TORQUE,
     PACK_VELOCITY,
     PACK_WIDTH,
+    Array,
     coupling,
     free_motion,
 )
@@ -159,11 +160,11 @@ class CudaParticleModel(StageModel):
     def _place_markers(self) -> None:
         kern.place_markers[kern.launch(self._m)](self._pack, self._owner, self._offset, self._X)
 
-    def _interpolate(self, u: Any, v: Any, w: Any, out: Any) -> None:
+    def _interpolate(self, u: Array, v: Array, w: Array, out: Array) -> None:
         kern.interpolate[kern.launch(3 * self._m)](u, v, w, self._X, self.dx, self._origin,
                                                    self._periodic, out)
 
-    def _integrals(self, u: Any, v: Any, w: Any, momentum: Any, angular: Any) -> None:
+    def _integrals(self, u: Array, v: Array, w: Array, momentum: Array, angular: Array) -> None:
         """(32), (33) at the positions in ``pack``: plane sums, then one sum per particle."""
         n_threads = self._n * 3 * self._partial.shape[2]
         kern.integrals_planes[kern.launch(n_threads)](u, v, w, self._pack, self._radius,
@@ -172,7 +173,7 @@ class CudaParticleModel(StageModel):
         kern.integrals_reduce[kern.launch(self._n)](self._partial, self.dx, momentum, angular)
 
     # ---- StageModel --------------------------------------------------------------------------
-    def begin_stage(self, u: Any, v: Any, w: Any) -> None:
+    def begin_stage(self, u: Array, v: Array, w: Array) -> None:
         """The fluid velocity at the markers as the stage begins (u^{k-1}, before the
         predictor), from which ``stage`` relaxes the slip (``ParticleModel.begin_stage``)."""
         if self._n == 0:
@@ -181,7 +182,7 @@ class CudaParticleModel(StageModel):
         self._place_markers()
         self._interpolate(u, v, w, self._U_from)
 
-    def stage(self, u: Any, v: Any, w: Any, k: int, zeta_dt: float) -> None:
+    def stage(self, u: Array, v: Array, w: Array, k: int, zeta_dt: float) -> None:
         """RK stage k (0, 1, 2) of length zeta_dt = zeta_k dt on the device fields u, v, w:
         forcing (13), (14), (8) in place (with the ghost images refreshed), coupling (3), (4)
         with (30)-(33), then the particles advance over the stage (``ParticleModel.stage``)."""

@@ -23,7 +23,13 @@ import math
 
 from numba import cuda
 
-from pipebed.engine.cuda.rigid import PACK_FIXED, PACK_OMEGA, PACK_POSITION, PACK_VELOCITY
+from pipebed.engine.cuda.rigid import (
+    PACK_FIXED,
+    PACK_OMEGA,
+    PACK_POSITION,
+    PACK_VELOCITY,
+    Array,
+)
 
 THREADS = 128
 """Threads per block of every kernel here."""
@@ -77,15 +83,15 @@ def _last_fluid(n: int, org: float, periodic: int) -> int:
 
 
 @cuda.jit(device=True)
-def _plane(f, i: int, j0: int, j1: int, j2: int, k0: int, k1: int, k2: int,  # noqa: ANN001
-           b0: float, b1: float, b2: float, c0: float, c1: float, c2: float) -> float:
+def _plane(f: Array, i: int, j0: int, j1: int, j2: int, k0: int, k1: int, k2: int, b0: float,
+           b1: float, b2: float, c0: float, c1: float, c2: float) -> float:
     return (b0 * (c0 * f[i, j0, k0] + c1 * f[i, j0, k1] + c2 * f[i, j0, k2])
             + b1 * (c0 * f[i, j1, k0] + c1 * f[i, j1, k1] + c2 * f[i, j1, k2])
             + b2 * (c0 * f[i, j2, k0] + c1 * f[i, j2, k1] + c2 * f[i, j2, k2]))
 
 
 @cuda.jit(device=True)
-def _select(u, v, w, c: int):  # noqa: ANN001, ANN202
+def _select(u: Array, v: Array, w: Array, c: int) -> Array:
     """Component c of the velocity."""
     if c == 0:
         return u
@@ -96,7 +102,7 @@ def _select(u, v, w, c: int):  # noqa: ANN001, ANN202
 
 # ---- markers ----------------------------------------------------------------------------------
 @cuda.jit
-def place_markers(pack, owner, offset, X) -> None:  # noqa: ANN001
+def place_markers(pack: Array, owner: Array, offset: Array, X: Array) -> None:
     """Marker positions from the rigid motion, X_l = x_c(owner_l) + R_r e_l (e_l the unit
     points of (15), (16); ``kernels.place_markers``). One thread per marker."""
     ml = cuda.grid(1)
@@ -108,7 +114,8 @@ def place_markers(pack, owner, offset, X) -> None:  # noqa: ANN001
 
 
 @cuda.jit
-def interpolate(u, v, w, X, dx: float, origin, periodic, out) -> None:  # noqa: ANN001
+def interpolate(u: Array, v: Array, w: Array, X: Array, dx: float, origin: Array, periodic: Array,
+                out: Array) -> None:
     """Velocity at the markers (section 5, first step; ``kernels.interpolate``):
 
         U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3
@@ -129,8 +136,8 @@ def interpolate(u, v, w, X, dx: float, origin, periodic, out) -> None:  # noqa: 
 
 
 @cuda.jit
-def marker_forces(U, U_from, relax: float, offset, owner, pack, inv_zdt: float, F,  # noqa: ANN001
-                  F_total, first_iteration: int) -> None:
+def marker_forces(U: Array, U_from: Array, relax: float, offset: Array, owner: Array, pack: Array,
+                  inv_zdt: float, F: Array, F_total: Array, first_iteration: int) -> None:
     """Marker force (13), (14) of one multi-direct forcing iteration (``kernels.marker_forces``):
 
         U_d = u_c + w_c x (X_l - x_c)                                             (13)
@@ -173,7 +180,8 @@ def marker_forces(U, U_from, relax: float, offset, owner, pack, inv_zdt: float, 
 
 # ---- spreading and the ghost images -----------------------------------------------------------
 @cuda.jit
-def spread(u, v, w, X, F, dV, scale: float, dx: float, origin, periodic) -> None:  # noqa: ANN001
+def spread(u: Array, v: Array, w: Array, X: Array, F: Array, dV: Array, scale: float, dx: float,
+           origin: Array, periodic: Array) -> None:
     """Add scale * f to the fields, the marker forces spread with the same kernel (8):
 
         f_c[ijk] = sum_l F_lc delta_h(x_c[ijk] - X_l) dV_l
@@ -224,8 +232,8 @@ def _image(i: int, n: int, org: float, periodic: int) -> tuple[int, float]:
 
 
 @cuda.jit(device=True)
-def _refresh_point(f, i: int, j: int, k: int, o0: float, o1: float, o2: float,  # noqa: ANN001
-                   periodic) -> None:  # noqa: ANN001
+def _refresh_point(f: Array, i: int, j: int, k: int, o0: float, o1: float, o2: float,
+                   periodic: Array) -> None:
     nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
     gi, si = _image(i, nx, o0, periodic[0])
     gj, sj = _image(j, ny, o1, periodic[1])
@@ -248,7 +256,8 @@ def _refresh_point(f, i: int, j: int, k: int, o0: float, o1: float, o2: float,  
 
 
 @cuda.jit
-def refresh_ghosts(u, v, w, X, dx: float, origin, periodic) -> None:  # noqa: ANN001
+def refresh_ghosts(u: Array, v: Array, w: Array, X: Array, dx: float, origin: Array,
+                   periodic: Array) -> None:
     """After ``spread``, in a launch of its own: the ghost images (docs/conventions.md) of the
     boundary points the markers wrote, so that the ghosts stay valid (``kernels.refresh_ghosts``,
     for the three components at once). One thread per marker and component; threads only read
@@ -291,8 +300,8 @@ def _axis_share(x: float, dx: float, org: float, n: int, periodic: int,
 
 
 @cuda.jit(device=True)
-def _mask_share(solid, comp: int, y: float, z: float, dx: float, o1: float,  # noqa: ANN001
-                o2: float, n1: int, n2: int, p1: int, p2: int, h1: int,
+def _mask_share(solid: Array, comp: int, y: float, z: float, dx: float, o1: float, o2: float,
+                n1: int, n2: int, p1: int, p2: int, h1: int,
                 h2: int) -> tuple[float, float, float, bool]:
     """Cross-section share of component ``comp``'s stencil on the points not solid, with its
     first moments, and whether any weighted point is solid (``integrals._mask_share``)."""
@@ -329,8 +338,8 @@ def _mask_share(solid, comp: int, y: float, z: float, dx: float, o1: float,  # n
 
 
 @cuda.jit
-def kept_shares(X, dx: float, shape, origin, periodic, solid, near, use_solid: int,  # noqa: ANN001
-                kept, kept_moment) -> None:  # noqa: ANN001
+def kept_shares(X: Array, dx: float, shape: Array, origin: Array, periodic: Array, solid: Array,
+                near: Array, use_solid: int, kept: Array, kept_moment: Array) -> None:
     """Share of each marker's force that ``spread`` gives to fluid points that keep it, and its
     first moment, per component (``integrals.kept_shares``, for (30), (31)): the interior points
     spread writes, less those ``solid`` (uint8 (3, ny + 2, nz + 2), the points inside the pipe
@@ -368,7 +377,8 @@ def kept_shares(X, dx: float, shape, origin, periodic, solid, near, use_solid: i
 
 
 @cuda.jit
-def marker_moments(F, dV, offset, first, kept, kept_moment, force, torque) -> None:  # noqa: ANN001
+def marker_moments(F: Array, dV: Array, offset: Array, first: Array, kept: Array,
+                   kept_moment: Array, force: Array, torque: Array) -> None:
     """IBM integrals per particle p of the forcing the fluid receives (``integrals.
     marker_moments``; kappa_lc = kept[l, c], m_lc = kept_moment[l, c]):
 
@@ -453,8 +463,8 @@ def plane_count(radius_max: float, dx: float) -> int:
 
 
 @cuda.jit
-def integrals_planes(u, v, w, pack, radius, dx: float, origin, periodic,  # noqa: ANN001
-                     partial) -> None:  # noqa: ANN001
+def integrals_planes(u: Array, v: Array, w: Array, pack: Array, radius: Array, dx: float,
+                     origin: Array, periodic: Array, partial: Array) -> None:
     """The sums of (32), (33) on one grid plane i of one component c of one particle p
     (``integrals.internal_integrals``, its loop body for one i): partial[p, c, q] =
     (sum u alpha, sum rx u alpha, sum ry u alpha, sum rz u alpha) over the points of plane
@@ -539,7 +549,7 @@ def integrals_planes(u, v, w, pack, radius, dx: float, origin, periodic,  # noqa
 
 
 @cuda.jit
-def integrals_reduce(partial, dx: float, momentum, angular) -> None:  # noqa: ANN001
+def integrals_reduce(partial: Array, dx: float, momentum: Array, angular: Array) -> None:
     """Fluid momentum and angular momentum (per unit density) inside each sphere from the plane
     sums of ``integrals_planes``:
 

@@ -12,8 +12,12 @@ it fetched (``engine.cuda.ibm.CudaParticleModel``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from numba import cuda
+
+Array = Any
+"""A numba device array (under the CUDA simulator, its NumPy-backed stand-in)."""
 
 PACK_POSITION = 0
 PACK_VELOCITY = 3
@@ -28,9 +32,9 @@ PACK_WIDTH = 22
 
 
 @cuda.jit
-def coupling(pack, momentum, angular, momentum_prev, angular_prev, ibm_force,  # noqa: ANN001
-             ibm_torque, rho_f: float, zeta_dt: float, mass, volume, inertia,  # noqa: ANN001
-             gravity) -> None:  # noqa: ANN001
+def coupling(pack: Array, momentum: Array, angular: Array, momentum_prev: Array,
+             angular_prev: Array, ibm_force: Array, ibm_torque: Array, rho_f: float, zeta_dt: float,
+             mass: Array, volume: Array, inertia: Array, gravity: Array) -> None:
     """The fluid terms of (3), (4) over the stage of length zeta_k dt (``engine.ibm.model.
     ParticleModel.stage``), I, L the internal integrals (32), (33) and the IBM sums (30), (31):
 
@@ -69,7 +73,7 @@ def _mod(x: float, length: float) -> float:
 
 
 @cuda.jit
-def free_motion(pack, zeta_dt: float, lengths, periodic) -> None:  # noqa: ANN001
+def free_motion(pack: Array, zeta_dt: float, lengths: Array, periodic: Array) -> None:
     """The particle update without contacts (``engine.contacts.free_motion``): the trapezoidal
     rule (34), (35) with the stage increments du, dw of ``coupling`` spread evenly over the
     stage, in closed form
