@@ -43,21 +43,20 @@ def coupling(pack: Array, momentum: Array, angular: Array, momentum_prev: Array,
         du = zeta_k dt (F_h + (m_p - rho_f V_p) g) / m_p,   dw = zeta_k dt T_h / I_p
 
     (du = dw = 0 for a fixed sphere) into ``pack``; then I_{k-1} <- I_k, L_{k-1} <- L_k.
-    One thread per particle."""
-    p = cuda.grid(1)
-    if p >= pack.shape[0]:
-        return
-    still = pack[p, PACK_FIXED] != 0.0
-    for a in range(3):
-        force = rho_f * ((momentum[p, a] - momentum_prev[p, a]) / zeta_dt - ibm_force[p, a])
-        torque = rho_f * ((angular[p, a] - angular_prev[p, a]) / zeta_dt - ibm_torque[p, a])
-        momentum_prev[p, a] = momentum[p, a]
-        angular_prev[p, a] = angular[p, a]
-        weight = (mass[p] - rho_f * volume[p]) * gravity[a]
-        pack[p, PACK_FORCE + a] = force
-        pack[p, PACK_TORQUE + a] = torque
-        pack[p, PACK_DV + a] = 0.0 if still else zeta_dt * (force + weight) / mass[p]
-        pack[p, PACK_DW + a] = 0.0 if still else zeta_dt * torque / inertia[p]
+    One index per
+    particle (grid-stride)."""
+    for p in range(cuda.grid(1), pack.shape[0], cuda.gridsize(1)):
+        still = pack[p, PACK_FIXED] != 0.0
+        for a in range(3):
+            force = rho_f * ((momentum[p, a] - momentum_prev[p, a]) / zeta_dt - ibm_force[p, a])
+            torque = rho_f * ((angular[p, a] - angular_prev[p, a]) / zeta_dt - ibm_torque[p, a])
+            momentum_prev[p, a] = momentum[p, a]
+            angular_prev[p, a] = angular[p, a]
+            weight = (mass[p] - rho_f * volume[p]) * gravity[a]
+            pack[p, PACK_FORCE + a] = force
+            pack[p, PACK_TORQUE + a] = torque
+            pack[p, PACK_DV + a] = 0.0 if still else zeta_dt * (force + weight) / mass[p]
+            pack[p, PACK_DW + a] = 0.0 if still else zeta_dt * torque / inertia[p]
 
 
 @cuda.jit(device=True)
@@ -80,16 +79,15 @@ def free_motion(pack: Array, zeta_dt: float, lengths: Array, periodic: Array) ->
 
         x += zeta_k dt (u + du / 2),   u += du,   w += dw
 
-    (free particles only), positions wrapped along the periodic axes. One thread per particle."""
-    p = cuda.grid(1)
-    if p >= pack.shape[0]:
-        return
-    if pack[p, PACK_FIXED] == 0.0:
+    (free particles only), positions wrapped along the periodic axes. One index per
+    particle (grid-stride)."""
+    for p in range(cuda.grid(1), pack.shape[0], cuda.gridsize(1)):
+        if pack[p, PACK_FIXED] == 0.0:
+            for a in range(3):
+                dv = pack[p, PACK_DV + a]
+                pack[p, PACK_POSITION + a] += zeta_dt * (pack[p, PACK_VELOCITY + a] + 0.5 * dv)
+                pack[p, PACK_VELOCITY + a] += dv
+                pack[p, PACK_OMEGA + a] += pack[p, PACK_DW + a]
         for a in range(3):
-            dv = pack[p, PACK_DV + a]
-            pack[p, PACK_POSITION + a] += zeta_dt * (pack[p, PACK_VELOCITY + a] + 0.5 * dv)
-            pack[p, PACK_VELOCITY + a] += dv
-            pack[p, PACK_OMEGA + a] += pack[p, PACK_DW + a]
-    for a in range(3):
-        if periodic[a]:
-            pack[p, PACK_POSITION + a] = _mod(pack[p, PACK_POSITION + a], lengths[a])
+            if periodic[a]:
+                pack[p, PACK_POSITION + a] = _mod(pack[p, PACK_POSITION + a], lengths[a])
