@@ -232,7 +232,10 @@ def test_kept_shares_and_reaction(kind: str) -> None:
                                          model._use_solid, dkept, dmoment)
         _close(dkept, kept, 1.0)
         _close(dmoment, moment, DX)
-    assert kept.min() < 0.5  # the scattered markers do lose weight at the walls
+        if markers is X:  # sphere 1's markers, next to the wall, lose kernel weight there
+            near_wall = kept[model.first[1]:].min()
+            assert near_wall < 0.8 and kept[:model.first[1]].min() > 1.0 - 1e-12
+    assert kept.min() < 0.5  # and so do the scattered markers
     rng = np.random.default_rng(8)
     F = rng.normal(size=X.shape)
     ibm.kept_shares(X, DX, model._shape, model.origin, model.periodic, model._solid,
