@@ -154,10 +154,6 @@ def check_device(scene: Scene, errors: SceneErrors) -> None:
     reason = unavailable_reason()
     if reason is not None:
         errors.append((("numerics", "device"), f"device 'cuda' cannot run here: {reason}"))
-    elif sum(scene.random_counts()) + len(scene.particles) > 0:
-        errors.append((("numerics", "device"),
-                       "device 'cuda' runs particle-free scenes only so far (the particles "
-                       "on the GPU are not wired in yet); use device 'cpu'"))
 
 
 def check_resolution(scene: Scene, errors: SceneErrors) -> None:

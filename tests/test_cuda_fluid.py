@@ -63,6 +63,22 @@ def random_fields(grid: Grid, walled: np.ndarray, seed: int = 1) -> list[np.ndar
     return out
 
 
+def with_spheres(base: dict, collisions: bool) -> dict:
+    """``base`` with two spheres of 4 cells (gravity on): one free near the wall, one free
+    across the periodic seam x = 0; ``collisions`` on needs the pipe long enough for the contact
+    search (the contacts then run on the host)."""
+    data = {**base, "gravity": [0.0, 0.0, -9.81],
+            "species": [{"name": "s", "diameter": 1.5e-3, "density": 2500.0}],
+            "particles": [{"species": "s", "position": [1.5e-3, 3e-3, 1.9e-3],
+                           "velocity": [0.01, 0.0, -0.01]},
+                          {"species": "s", "position": [0.2e-3, 3.4e-3, 3.8e-3],
+                           "angular_velocity": [0.0, 5.0, 0.0]}],
+            "collisions": {"enabled": collisions}}
+    if collisions:
+        data["domain"] = {**base["domain"], "length": 8.25e-3}
+    return data
+
+
 def perturbed_state(sim: Simulation, amplitude: float = 0.02, seed: int = 3) -> dict:
     """The state of ``sim`` with a random perturbation of u, v, w (ghosts filled): a flow with
     every component non-zero for the step to act on."""
@@ -107,16 +123,6 @@ def test_cuda_is_refused_with_its_reason_and_key_path(monkeypatch, missing, reas
         scene(PIPE, "cuda")
     assert format_errors(exc.value) == [f"numerics.device: device 'cuda' cannot run here: {reason}"]
     scene(PIPE)
-
-
-def test_cuda_with_particles_is_refused_until_the_device_particles_are_wired():
-    data = {**PIPE, "species": [{"name": "s", "diameter": 1.5e-3, "density": 2500.0}],
-            "particles": [{"species": "s", "position": [1.5e-3, 3e-3, 3e-3]}]}
-    with pytest.raises(ValidationError) as exc:
-        scene(data, "cuda", dx=1.875e-4)
-    assert format_errors(exc.value) == [
-        "numerics.device: device 'cuda' runs particle-free scenes only so far (the particles "
-        "on the GPU are not wired in yet); use device 'cpu'"]
 
 
 # ---- each kernel against its CPU twin --------------------------------------------------------
@@ -238,6 +244,42 @@ def test_checkpoints_resume_on_either_device():
         assert b.flow.gx_step == pytest.approx(whole.flow.gx_step, rel=1e-10)
 
 
+def test_steps_with_two_spheres_match_the_cpu_path():
+    """The whole stage with the device IBM (engine/cuda/ibm.py) in its column: two spheres in
+    the pipe, free motion on the device; 2 steps match the CPU path to 1e-12 (fields, particle
+    state and the hydrodynamic force)."""
+    data = with_spheres(PIPE, collisions=False)
+    cpu, dev = Simulation(scene(data)), Simulation(scene(data, "cuda"))
+    assert [m.name for m in dev.forcings] == ["wall_forcing", "particles"]
+    for _ in range(2):
+        cpu.step()
+        dev.step()
+    for name in ("u", "v", "w", "p"):
+        close(getattr(cpu, name), getattr(dev, name))
+    for name in ("position", "velocity", "angular_velocity"):
+        close(getattr(cpu.particles, name), getattr(dev.particles, name))
+    close(cpu.particle_model.hydrodynamic_force, dev.particle_model.hydrodynamic_force, 1e-10)
+    assert "particles" in dev.timers
+
+
+def test_a_checkpoint_with_spheres_and_contacts_resumes_on_the_other_device():
+    """Two spheres with collisions (the contact sub-steps on the host): 1 CPU step then 1 cuda
+    step equals 2 CPU steps, the particle state and contact history travelling in the
+    checkpoint."""
+    data = with_spheres(PIPE, collisions=True)
+    whole = Simulation(scene(data))
+    whole.run_steps(2)
+    a = Simulation(scene(data))
+    a.step()
+    b = Simulation(scene(data, "cuda"))
+    b.load_state({k: np.array(v, copy=True) for k, v in a.state_arrays().items()})
+    b.step()
+    for name in ("u", "v", "w", "p"):
+        close(getattr(whole, name), getattr(b, name))
+    for name in ("position", "velocity", "angular_velocity"):
+        close(getattr(whole.particles, name), getattr(b.particles, name))
+
+
 @pytest.mark.filterwarnings("ignore:invalid value encountered")
 def test_a_failed_step_restores_the_device_state():
     """The guard's undo on the device: a non-finite field puts back the state of the step's
@@ -253,3 +295,13 @@ def test_a_failed_step_restores_the_device_state():
         sim.step()
     assert sim.step_count == 0
     np.testing.assert_array_equal(sim.v, before)
+
+
+def test_a_store_run_on_one_device_resumes_on_the_other():
+    """``pipebed run --resume`` takes the stored scene with numerics.device changed (and
+    nothing else but the end of the run)."""
+    from pipebed.engine.run import continues
+
+    assert continues(scene(PIPE), scene(PIPE, "cuda"))
+    assert continues(scene(PIPE, "cuda"), scene(PIPE))
+    assert not continues(scene(PIPE), scene(PIPE, "cuda", cfl=0.4))
