@@ -9,8 +9,12 @@ the process has no usable GPU.
 
 from __future__ import annotations
 
+import sys
+import types
+
 import numpy as np
 import pytest
+import scipy.fft
 from pydantic import ValidationError
 
 from pipebed.engine import boundary, fluid, pressure
@@ -123,6 +127,61 @@ def test_cuda_is_refused_with_its_reason_and_key_path(monkeypatch, missing, reas
         scene(PIPE, "cuda")
     assert format_errors(exc.value) == [f"numerics.device: device 'cuda' cannot run here: {reason}"]
     scene(PIPE)
+
+
+@pytest.fixture
+def gpu_arrays(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The GPU's array handling, under the simulator: fields and kernel arguments as Numba
+    device arrays (the simulator's), a stand-in ``cupy`` whose ``asarray`` views one without a
+    copy, and scipy.fft as ``cupyx.scipy.fft``; the kernels still simulated."""
+    if not device.simulator():
+        pytest.skip("the real device runs the real branches")
+    from numba.cuda.simulator.cudadrv.devicearray import FakeCUDAArray
+
+    def asarray(a: object) -> np.ndarray:
+        return a._ary if isinstance(a, FakeCUDAArray) else np.asarray(a)
+
+    cupy = types.SimpleNamespace(asarray=asarray, asnumpy=np.array,
+                                 ascontiguousarray=np.ascontiguousarray)
+    cupyx = types.ModuleType("cupyx")
+    cupyx.scipy = types.SimpleNamespace(fft=scipy.fft)
+    monkeypatch.setitem(sys.modules, "cupy", cupy)
+    monkeypatch.setitem(sys.modules, "cupyx", cupyx)
+    monkeypatch.setitem(sys.modules, "cupyx.scipy", cupyx.scipy)
+    monkeypatch.setitem(sys.modules, "cupyx.scipy.fft", scipy.fft)
+    monkeypatch.setattr(device, "simulator", lambda: False)
+    monkeypatch.setattr(device, "unavailable_reason", lambda: None)
+    monkeypatch.setattr(dboundary, "_SPARE", [])
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered")
+def test_the_gpu_array_branches_match_the_cpu_path(gpu_arrays):
+    """Two spheres in the pipe for 2 steps with the fields as Numba device arrays and the
+    checkpoint copied back from them; a failed step's undo on them (a duct)."""
+    from numba.cuda.simulator.cudadrv.devicearray import FakeCUDAArray
+
+    from pipebed.engine.simulation import SimulationError
+
+    data = with_spheres(PIPE, collisions=False)
+    cpu, dev = Simulation(scene(data)), Simulation(scene(data, "cuda"))
+    assert isinstance(dev.fields.u, FakeCUDAArray)
+    for _ in range(2):
+        cpu.step()
+        dev.step()
+    state = dev.state_arrays()
+    for name in ("u", "v", "w", "p"):
+        assert isinstance(state[name], np.ndarray)
+        close(getattr(cpu, name), state[name])
+    close(cpu.particles.position, dev.particles.position)
+    duct = Simulation(scene(CHANNEL, "cuda"))
+    state = perturbed_state(duct)
+    state["w"][3, 4, 5] = np.nan
+    duct.load_state(state)
+    with pytest.raises(SimulationError, match="not finite"):
+        duct.step()
+    assert duct.step_count == 0
+    for name in ("u", "v", "w", "p"):
+        np.testing.assert_array_equal(getattr(duct, name), state[name])
 
 
 # ---- each kernel against its CPU twin --------------------------------------------------------

@@ -1,10 +1,12 @@
 """The device: Numba's CUDA target (or its simulator), the array module and the transforms.
 
-On a GPU the fields are CuPy arrays (the kernels take them through ``__cuda_array_interface__``)
-and the y-z transforms of the projection are ``cupyx.scipy.fft`` (cuFFT). Under Numba's CUDA
-simulator (``NUMBA_ENABLE_CUDASIM=1``, no GPU) the "device" arrays are NumPy arrays and
-``scipy.fft`` stands in for the transforms: the same kinds (DCT-II, r2c) as engine/pressure.py,
-so the two paths agree to round-off.
+On a GPU the fields and every kernel argument are Numba device arrays (a launch with them is
+cheaper than with foreign ``__cuda_array_interface__`` objects, which Numba converts argument by
+argument at each launch); ``as_xp`` views one as a CuPy array, without a copy, for the y-z
+transforms of the projection (``cupyx.scipy.fft``, cuFFT) and the reductions (``max``, ``sum``).
+Under Numba's CUDA simulator (``NUMBA_ENABLE_CUDASIM=1``, no GPU) the "device" arrays are NumPy
+arrays and ``scipy.fft`` stands in for the transforms: the same kinds (DCT-II, r2c) as
+engine/pressure.py, so the two paths agree to round-off.
 
 Every kernel of engine/cuda is a grid-stride loop over its index range, so any launch covers it:
 on a GPU ``launch(n)`` gives enough blocks of ``THREADS`` threads for one index each; under the
@@ -28,7 +30,8 @@ SIMULATOR_THREADS = 8
 
 
 def simulator() -> bool:
-    """True under Numba's CUDA simulator (NUMBA_ENABLE_CUDASIM=1, read when numba is imported)."""
+    """True under Numba's CUDA simulator (NUMBA_ENABLE_CUDASIM=1, read when numba is imported):
+    then NumPy arrays and scipy.fft stand in for the device arrays and cuFFT."""
     return bool(config.ENABLE_CUDASIM)
 
 
@@ -80,14 +83,28 @@ def fft() -> ModuleType:
     return cupyx.scipy.fft
 
 
+def as_xp(a: Any) -> Any:
+    """The device array ``a`` as an array of ``xp()`` (a CuPy view on a GPU, no copy)."""
+    return a if simulator() else xp().asarray(a)
+
+
 def to_device(a: np.ndarray) -> Any:
-    """A device copy of the host array ``a``."""
-    return np.array(a, copy=True) if simulator() else xp().asarray(a)
+    """A device copy of the host array ``a`` (a Numba device array on a GPU)."""
+    if simulator():
+        return np.array(a, copy=True)
+    return cuda.to_device(np.ascontiguousarray(a))
 
 
 def to_host(a: Any, out: np.ndarray | None = None) -> np.ndarray:
-    """A host copy of the device array ``a`` (into ``out`` when given)."""
-    host = np.array(a, copy=True) if simulator() else xp().asnumpy(a)
+    """A host copy of the device array ``a`` (Numba's or CuPy's; into ``out`` when given)."""
+    if isinstance(a, np.ndarray):
+        host = np.array(a, copy=True)
+    elif hasattr(a, "copy_to_host"):
+        if out is not None and out.flags.c_contiguous and out.shape == a.shape:
+            return a.copy_to_host(out)
+        host = a.copy_to_host()
+    else:
+        host = xp().asnumpy(a)
     if out is None:
         return host
     out[...] = host
@@ -95,17 +112,35 @@ def to_host(a: Any, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def upload(dst: Any, src: np.ndarray) -> None:
-    """Copy the host array ``src`` into the device array ``dst``."""
-    dst[...] = src if simulator() else xp().asarray(src)
+    """Copy the host array ``src`` into the device array ``dst`` (same shape)."""
+    if isinstance(dst, np.ndarray):
+        dst[...] = src
+    else:
+        dst.copy_to_device(np.ascontiguousarray(src, dtype=dst.dtype))
+
+
+def copy(dst: Any, src: Any) -> None:
+    """dst[...] = src between two arrays on the same side (host or device)."""
+    if isinstance(dst, np.ndarray):
+        np.copyto(dst, src)
+    else:
+        dst.copy_to_device(src)
+
+
+def empty_like(a: Any) -> Any:
+    if isinstance(a, np.ndarray):
+        return np.empty_like(a)
+    return cuda.device_array_like(a)
 
 
 def zeros(shape: tuple[int, ...], dtype: Any = np.float64) -> Any:
-    return xp().zeros(shape, dtype=dtype)
+    return to_device(np.zeros(shape, dtype=dtype))
 
 
 def launch(n: int) -> tuple[int, int]:
-    """(blocks, threads) of a grid-stride kernel over n indices."""
-    if simulator():
+    """(blocks, threads) of a grid-stride kernel over n indices (a few threads when the kernels
+    are simulated)."""
+    if config.ENABLE_CUDASIM:
         return 1, SIMULATOR_THREADS
     return max(1, min(MAX_BLOCKS, -(-n // THREADS))), THREADS
 

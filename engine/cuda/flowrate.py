@@ -16,7 +16,7 @@ from numba import cuda
 
 from ..flowrate import FlowRateControl
 from .boundary import fill_ghosts
-from .device import launch, to_device, xp
+from .device import as_xp, launch, to_device, zeros
 
 
 @cuda.jit
@@ -48,12 +48,12 @@ class DeviceFlowRate(FlowRateControl):
     def __init__(self, host: FlowRateControl) -> None:
         self.__dict__.update(host.__dict__)
         self.d_fj, self.d_fk = to_device(host.fj), to_device(host.fk)
-        self.sums = xp().zeros(host.fj.size)
+        self.sums = zeros(host.fj.size)
 
     def flow_rate(self, u: Any) -> float:
         """Q of the device field u."""
         line_sums[launch(self.sums.size)](u, self.d_fj, self.d_fk, self.sums)
-        return float(xp().sum(self.sums)) * self.dx * self.dx / (u.shape[0] - 2)
+        return float(as_xp(self.sums).sum()) * self.dx * self.dx / (u.shape[0] - 2)
 
     def correct(self, u: Any, zeta_dt: float) -> None:
         delta = (self.target - self.flow_rate(u)) / self.discrete_area

@@ -15,7 +15,7 @@ from typing import Any
 
 from numba import cuda
 
-from .device import launch, xp
+from .device import as_xp, launch, zeros
 
 
 @cuda.jit
@@ -123,8 +123,8 @@ class MaxSpeed:
     along x, then the device's max over the lines (one number back to the host)."""
 
     def __init__(self, shape: tuple[int, int, int]) -> None:
-        self.lines = xp().zeros(shape[1:])
+        self.lines = zeros(shape[1:])
 
     def __call__(self, u: Any, v: Any, w: Any) -> float:
         line_max_speed[launch(self.lines.size)](u, v, w, self.lines)
-        return float(xp().max(self.lines))
+        return float(as_xp(self.lines).max())

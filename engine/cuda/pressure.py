@@ -28,7 +28,7 @@ from ..boundary import PRESSURE
 from ..grid import Grid
 from ..pressure import PoissonSolver
 from .boundary import fill_along
-from .device import fft, launch, to_device, to_host, xp
+from .device import as_xp, fft, launch, to_device, to_host, xp, zeros
 
 
 @cuda.jit
@@ -145,13 +145,13 @@ class DevicePoisson:
                                                              host.fact))
         else:
             self.eig = to_device(np.ascontiguousarray(host.eig))
-        self.rhs = xp().zeros(grid.shape)
+        self.rhs = zeros(grid.shape)
 
     def solve(self, rhs: Any) -> Any:
-        """phi (unpadded, a new device array) with lap phi = rhs, mean zero."""
+        """phi (unpadded, a new array of ``xp()``) with lap phi = rhs, mean zero."""
         walled, periodic = self.axes
         tr = fft()
-        hat = rhs
+        hat = as_xp(rhs)
         if walled:
             hat = tr.dctn(hat, type=2, axes=walled)
         if periodic:
@@ -162,7 +162,7 @@ class DevicePoisson:
             n_lines = hat.shape[1] * hat.shape[2]
             solve_lines[launch(n_lines)](hat, self.inv, self.z, self.gamma, self.fact,
                                          self.grid.dx**2, self.host.cyclic)
-            hat[:, 0, 0] = to_device(line)
+            hat[:, 0, 0] = xp().asarray(line)
         else:
             divide[launch(hat.size)](hat, self.eig)
         if periodic:

@@ -131,15 +131,15 @@ class DeviceSimulation(Simulation):
         (the models' kinematics, host arrays), so that a failing step can be undone."""
         now = self._kinematics()
         if self._previous is None:
-            self._previous = {k: _module(v).empty_like(v) for k, v in now.items()}
+            self._previous = {k: device.empty_like(v) for k, v in now.items()}
         for k, v in now.items():
-            _module(v).copyto(self._previous[k], v)
+            device.copy(self._previous[k], v)
         self._previous_clock = (self.t, self.step_count)
 
     def _restore_previous(self) -> None:
         self._speed = None
         for k, v in self._kinematics().items():
-            _module(v).copyto(v, self._previous[k])
+            device.copy(v, self._previous[k])
         self.t, self.step_count = self._previous_clock
 
     def flow_rate(self) -> float:
@@ -151,7 +151,3 @@ class DeviceSimulation(Simulation):
         for name in FIELDS:
             device.upload(getattr(self.fields, name), np.asarray(state[name]))
 
-
-def _module(a: Any) -> Any:
-    """NumPy for a host array, the device's array module otherwise."""
-    return np if isinstance(a, np.ndarray) else device.xp()
