@@ -18,7 +18,9 @@
 # It installs the wheels and the project (--no-deps), runs the CUDA tests on the real device
 # (PIPEBED_TEST_GPU=1), then benchmarks/bench_gpu.py: the pipe-order check, the Stokes-array K and
 # paper case 3 at 16 cells per large diameter for 200 steps (ns/cell/step by part, the t* = 300
-# estimate). Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
+# estimate), all with numerics.device = "cuda" (the spheres' IBM on the device, contacts on the
+# host). Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
+# Time caps: tests 180 s, pipe order 100 s, Stokes 60 s, case 3 90 s, installing about 20 s.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-gpu_check.out}"
