@@ -20,8 +20,16 @@
 # paper case 3 at 16 cells per large diameter for 200 steps (ns/cell/step by part, the t* = 300
 # estimate), all with numerics.device = "cuda" (the spheres' IBM on the device, contacts on the
 # host). Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
-# Time caps: tests 180 s, pipe order 100 s, Stokes 60 s, case 3 90 s, installing about 20 s.
+# Time caps: tests 200 s (the CPU kernels they compare with compile first), pipe order 90 s,
+# Stokes 60 s, case 3 90 s, installing about 20 s: 7.7 minutes at most.
+#
+# `bash benchmarks/gpu_check.sh --dry-run` runs the same plumbing here without a GPU: Numba's CUDA
+# simulator, no CuPy, the checks at tiny sizes (case 3 fluid-only on 6 x 38 x 38 cells, 2 steps);
+# the pipe-order and Stokes checks, thousands of steps, are left out. PYTHON names the
+# interpreter (default python3; here e.g. PYTHON=.venv/bin/python).
 set -uo pipefail
+dry=0
+[ "${1:-}" = "--dry-run" ] && dry=1
 cd "$(dirname "$0")/.."
 out="${OUT:-gpu_check.out}"
 mkdir -p "$out"
@@ -29,45 +37,57 @@ log="$out/gpu_check.log"
 say() { echo "== $(date -u +%H:%M:%S) $*" | tee -a "$log"; }
 export PYTHONUNBUFFERED=1 NUMBA_NUM_THREADS="${NUMBA_NUM_THREADS:-16}"
 export NUMBA_CACHE_DIR="$PWD/.cache/numba"
+py="${PYTHON:-python3}"
 
 say "install"
-site=/tmp/site
+site=$(mktemp -d /tmp/pipebed_site.XXXXXX)
+trap 'rm -rf "$site"' EXIT
 if [ -d .whl ]; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    "$py" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
         --target "$site" .whl/*.whl 2>&1 | tee -a "$log" || exit 1
 fi
-python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-cache-dir \
+"$py" -m pip install -q --no-index --no-deps --no-build-isolation --no-cache-dir \
     --target "$site/project" . 2>&1 | tee -a "$log" \
     || { say "the project did not build: using the checkout"; mkdir -p "$site/project"; }
 export PYTHONPATH="$site/project:$site:$PWD"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$log"
-python3 - <<'EOF' 2>&1 | tee -a "$log" || exit 1
-import cupy
+if [ $dry = 1 ]; then
+    export NUMBA_ENABLE_CUDASIM=1
+    gpu_test=0
+else
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$log"
+    gpu_test=1
+fi
+"$py" - <<'EOF' 2>&1 | tee -a "$log" || exit 1
 import numba
 from numba import cuda
 
 import pipebed
-from pipebed.engine.cuda.device import unavailable_reason
+from pipebed.engine.cuda.device import simulator, unavailable_reason, xp
 
-print("pipebed", pipebed.__version__, "numba", numba.__version__, "cupy", cupy.__version__)
-print("device:", cuda.get_current_device().name, "| refusal:", unavailable_reason())
+name = "the simulator" if simulator() else cuda.get_current_device().name
+print("pipebed", pipebed.__version__, "numba", numba.__version__, "arrays", xp().__name__,
+      getattr(xp(), "__version__", ""), "| device:", name, "| refusal:", unavailable_reason())
 assert unavailable_reason() is None
 EOF
 
 say "CUDA tests on the device"
 tests=(tests/test_cuda_fluid.py)
 [ -f tests/test_cuda_particles.py ] && tests+=(tests/test_cuda_particles.py)
-PIPEBED_TEST_GPU=1 timeout 180 python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 \
-    | tee -a "$log"
+PIPEBED_TEST_GPU=$gpu_test timeout 200 "$py" -m pytest -q -p no:cacheprovider "${tests[@]}" \
+    2>&1 | tee -a "$log"
 
 bench() {
     local name=$1 limit=$2
     shift 2
     say "bench_gpu.py $name $*"
-    timeout "$limit" python3 benchmarks/bench_gpu.py "$name" --device cuda --json \
+    timeout "$limit" "$py" benchmarks/bench_gpu.py "$name" --device cuda --json \
         "$out/$name.json" "$@" 2>&1 | tee -a "$log"
 }
-bench pipe-order 100
-bench stokes 60 --cells 16
-bench case3 90 --cells 16 --steps 200
+if [ $dry = 1 ]; then
+    bench case3 300 --cells 4 --steps 2 --fluid-only --set domain.length=1e-3
+else
+    bench pipe-order 90
+    bench stokes 60 --cells 16
+    bench case3 90 --cells 16 --steps 200
+fi
 say "done"
