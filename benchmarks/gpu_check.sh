@@ -19,9 +19,11 @@
 # (PIPEBED_TEST_GPU=1), then benchmarks/bench_gpu.py: the pipe-order check, the Stokes-array K and
 # paper case 3 at 16 cells per large diameter for 200 steps (ns/cell/step by part, the t* = 300
 # estimate), all with numerics.device = "cuda" (the spheres' IBM on the device, contacts on the
-# host). Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
-# Time caps: tests 200 s (the CPU kernels they compare with compile first), pipe order 90 s,
-# Stokes 60 s, case 3 90 s, installing about 20 s: 7.7 minutes at most.
+# host); then case 3's fluid alone on the GPU (200 steps) and on the CPU (5 steps) for the ratio.
+# Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
+# Time caps (for a hang, not the plan): tests 170 s (the CPU kernels they compare with compile
+# first), pipe order 70 s, Stokes 50 s, case 3 80 s, its fluid alone on the GPU and on the CPU
+# 30 s each, installing about 20 s: 7.5 minutes at most.
 #
 # `bash benchmarks/gpu_check.sh --dry-run` runs the same plumbing here without a GPU: Numba's CUDA
 # simulator, no CuPy, the checks at tiny sizes (case 3 fluid-only on 6 x 38 x 38 cells, 2 steps);
@@ -73,21 +75,26 @@ EOF
 say "CUDA tests on the device"
 tests=(tests/test_cuda_fluid.py)
 [ -f tests/test_cuda_particles.py ] && tests+=(tests/test_cuda_particles.py)
-PIPEBED_TEST_GPU=$gpu_test timeout 200 "$py" -m pytest -q -p no:cacheprovider "${tests[@]}" \
+PIPEBED_TEST_GPU=$gpu_test timeout 170 "$py" -m pytest -q -p no:cacheprovider "${tests[@]}" \
     2>&1 | tee -a "$log"
 
-bench() {
-    local name=$1 limit=$2
-    shift 2
-    say "bench_gpu.py $name $*"
-    timeout "$limit" "$py" benchmarks/bench_gpu.py "$name" --device cuda --json \
-        "$out/$name.json" "$@" 2>&1 | tee -a "$log"
+bench() {  # bench LABEL CHECK LIMIT_S ARGS...: figures into $out/LABEL.json
+    local label=$1 check=$2 limit=$3
+    shift 3
+    say "bench_gpu.py $check $* ($label)"
+    timeout "$limit" "$py" benchmarks/bench_gpu.py "$check" --device cuda --json \
+        "$out/$label.json" "$@" 2>&1 | tee -a "$log"
 }
 if [ $dry = 1 ]; then
-    bench case3 300 --cells 4 --steps 2 --fluid-only --set domain.length=1e-3
+    bench case3_fluid case3 300 --cells 4 --steps 2 --fluid-only --set domain.length=1e-3
+    bench case3_fluid_cpu case3 120 --cells 4 --steps 2 --fluid-only --set domain.length=1e-3 \
+        --device cpu
 else
-    bench pipe-order 90
-    bench stokes 60 --cells 16
-    bench case3 90 --cells 16 --steps 200
+    bench pipe_order pipe-order 70
+    bench stokes stokes 50 --cells 16
+    bench case3 case3 80 --cells 16 --steps 200
+    # the fluid step alone on the GPU and on this machine's 16 CPU cores, for their ratio
+    bench case3_fluid case3 30 --cells 16 --steps 200 --fluid-only
+    bench case3_fluid_cpu case3 30 --cells 16 --steps 5 --fluid-only --device cpu
 fi
 say "done"

@@ -44,7 +44,7 @@ def _ghost(f: Any, a0: int, a1: int, axis: int, component: int, walled: int) -> 
         f[hi] = -f[hi1]
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def ghosts_along(f0: Any, f1: Any, f2: Any, f3: Any, c0: int, c1: int, c2: int, c3: int,
                  count: int, axis: int, walled: int) -> None:
     """The ghosts along ``axis`` of the first ``count`` fields (components c0..c3, -1: p) on

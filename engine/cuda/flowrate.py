@@ -19,7 +19,7 @@ from .boundary import fill_ghosts
 from .device import as_xp, launch, to_device, zeros
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def line_sums(u: Any, fj: Any, fk: Any, out: Any) -> None:
     """out[m] = sum over i of u[i, fj_m, fk_m], the fluid line m along x."""
     nx = u.shape[0] - 2
@@ -30,7 +30,7 @@ def line_sums(u: Any, fj: Any, fk: Any, out: Any) -> None:
         out[m] = s
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def add_uniform(u: Any, fj: Any, fk: Any, delta: float) -> None:
     """u += delta at every fluid point of every cross-section."""
     nx = u.shape[0] - 2

@@ -18,7 +18,7 @@ from numba import cuda
 from .device import as_xp, launch, zeros
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def predictor_kernel(u: Any, v: Any, w: Any, p: Any, us: Any, vs: Any, ws: Any,
                      ru: Any, rv: Any, rw: Any, nu: float, dx: float, dt: float, alpha: float,
                      beta: float, zeta: float, gx: float) -> None:
@@ -100,7 +100,7 @@ def predictor(u: Any, v: Any, w: Any, p: Any, us: Any, vs: Any, ws: Any, ru: Any
                                 zeta, gx)
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def line_max_speed(u: Any, v: Any, w: Any, out: Any) -> None:
     """out[j, k] = max over i of |u| + |v| + |w| on the interior line (j, k) (NaN once a value
     is not finite), as engine/fluid.max_speed."""

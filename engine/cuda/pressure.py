@@ -31,7 +31,7 @@ from .boundary import fill_along
 from .device import as_xp, fft, launch, to_device, to_host, xp, zeros
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def divergence_kernel(u: Any, v: Any, w: Any, dx: float, scale: float, out: Any) -> None:
     """out[c] = scale ((u_i - u_{i-1}) + (v_j - v_{j-1}) + (w_k - w_{k-1})) / dx, the right-hand
     side of (9) with scale = 1 / (zeta_k dt)."""
@@ -47,7 +47,7 @@ def divergence_kernel(u: Any, v: Any, w: Any, dx: float, scale: float, out: Any)
                             + w[i + 1, j + 1, k + 1] - w[i + 1, j + 1, k])
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def solve_lines(d: Any, inv: Any, z: Any, gamma: Any, fact: Any, h2: float,
                 cyclic: bool) -> None:
     """In place along axis 0, one thread per line (j, k) but (0, 0): Thomas elimination of
@@ -73,7 +73,7 @@ def solve_lines(d: Any, inv: Any, z: Any, gamma: Any, fact: Any, h2: float,
                 d[i, j, k] -= s * z[i, j, k]
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def divide(hat: Any, eig: Any) -> None:
     """hat / eig on the spectral grid (0 where eig = 0: the mean of phi)."""
     n0, n1, n2 = hat.shape
@@ -85,7 +85,7 @@ def divide(hat: Any, eig: Any) -> None:
         hat[i, j, k] = hat[i, j, k] / e if e != 0.0 else 0.0
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def correct_kernel(u: Any, v: Any, w: Any, p: Any, phi: Any, wx: int, wy: int, wz: int,
                    dx: float, zeta_dt: float) -> None:
     """(10) and (11) on the interior line (i, j) along z, and its z ghosts: phi unpadded, its

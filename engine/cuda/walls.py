@@ -23,7 +23,7 @@ from .boundary import fill_velocity_ghosts
 from .device import launch, to_device, zeros
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def wall_targets(u: Any, v: Any, w: Any, comp: Any, j_nb: Any, k_nb: Any, weight: Any,
                  buffer: Any) -> None:
     """buffer[i - 1, m] = U = weight_m u*[i, j_nb_m, k_nb_m] of component comp_m, (7)."""
@@ -42,7 +42,7 @@ def wall_targets(u: Any, v: Any, w: Any, comp: Any, j_nb: Any, k_nb: Any, weight
         buffer[i, m] = weight[m] * value
 
 
-@cuda.jit
+@cuda.jit(cache=True)
 def wall_write(u: Any, v: Any, w: Any, comp: Any, j: Any, k: Any, buffer: Any, solid_comp: Any,
                solid_j: Any, solid_k: Any) -> None:
     """u** = U: the interpolated points from ``buffer``, the points inside the wall to 0."""
