@@ -12,8 +12,8 @@ the simulator; along x, for every pair of wavenumbers (m_y, m_z) but (0, 0), the
 
 solved by Thomas elimination (cyclic by Sherman-Morrison when x is periodic) in a kernel, one
 thread per line, with the host solver's factors copied to the device once; the singular pair
-(0, 0) on the host (its n values, by the host solver's transform along x); then (10), (11) and the
-ghosts of u, v, w, p in the correction kernel. Grids with two or fewer cells along x transform
+(0, 0) on the host (its n values, by the host solver's transform along x); then (10), (11) in the
+correction kernel and the ghosts of u, v, w, p. Grids with two or fewer cells along x transform
 all three axes and divide by the eigenvalues, as on the host.
 """
 
@@ -88,45 +88,25 @@ def divide(hat: Any, eig: Any) -> None:
 @cuda.jit(cache=True)
 def correct_kernel(u: Any, v: Any, w: Any, p: Any, phi: Any, wx: int, wy: int, wz: int,
                    dx: float, zeta_dt: float) -> None:
-    """(10) and (11) on the interior line (i, j) along z, and its z ghosts: phi unpadded, its
-    neighbour past the last cell cell 0 (periodic) or the last cell itself (walled, the even
-    mirror of (9)'s Neumann condition), as engine/pressure.correct."""
+    """(10) and (11) at every interior cell: u -= zeta_k dt (phi_{+1} - phi) / dx along each
+    axis, p += phi; phi unpadded, its neighbour past the last cell cell 0 (periodic) or the last
+    cell itself (walled, the even mirror of (9)'s Neumann condition), as engine/pressure.correct.
+    One cell an index, k fastest (coalesced); the ghosts follow, z, y, x."""
     nx, ny, nz = phi.shape
     f = zeta_dt / dx
-    for line in range(cuda.grid(1), nx * ny, cuda.gridsize(1)):
-        i = line // ny
-        j = line - i * ny
+    n_yz = ny * nz
+    for cell in range(cuda.grid(1), nx * n_yz, cuda.gridsize(1)):
+        i = cell // n_yz
+        j = (cell - i * n_yz) // nz
+        k = cell - i * n_yz - j * nz
         ip = i + 1 if i + 1 < nx else (nx - 1 if wx else 0)
         jp = j + 1 if j + 1 < ny else (ny - 1 if wy else 0)
-        for k in range(nz):
-            kp = k + 1 if k + 1 < nz else (nz - 1 if wz else 0)
-            c = phi[i, j, k]
-            u[i + 1, j + 1, k + 1] -= f * (phi[ip, j, k] - c)
-            v[i + 1, j + 1, k + 1] -= f * (phi[i, jp, k] - c)
-            w[i + 1, j + 1, k + 1] -= f * (phi[i, j, kp] - c)
-            p[i + 1, j + 1, k + 1] += c
-        _ghost_z(u, i + 1, j + 1, 0, wz)
-        _ghost_z(v, i + 1, j + 1, 1, wz)
-        _ghost_z(w, i + 1, j + 1, 2, wz)
-        _ghost_z(p, i + 1, j + 1, PRESSURE, wz)
-
-
-@cuda.jit(device=True)
-def _ghost_z(f: Any, i: int, j: int, component: int, walled: int) -> None:
-    nz = f.shape[2] - 2
-    if walled == 0:
-        f[i, j, 0] = f[i, j, nz]
-        f[i, j, nz + 1] = f[i, j, 1]
-    elif component == 2:
-        f[i, j, 0] = 0.0
-        f[i, j, nz] = 0.0
-        f[i, j, nz + 1] = 0.0
-    elif component == PRESSURE:
-        f[i, j, 0] = f[i, j, 1]
-        f[i, j, nz + 1] = f[i, j, nz]
-    else:
-        f[i, j, 0] = -f[i, j, 1]
-        f[i, j, nz + 1] = -f[i, j, nz]
+        kp = k + 1 if k + 1 < nz else (nz - 1 if wz else 0)
+        c = phi[i, j, k]
+        u[i + 1, j + 1, k + 1] -= f * (phi[ip, j, k] - c)
+        v[i + 1, j + 1, k + 1] -= f * (phi[i, jp, k] - c)
+        w[i + 1, j + 1, k + 1] -= f * (phi[i, j, kp] - c)
+        p[i + 1, j + 1, k + 1] += c
 
 
 class DevicePoisson:
@@ -173,12 +153,12 @@ class DevicePoisson:
 
     def project(self, u: Any, v: Any, w: Any, p: Any, zeta_dt: float) -> None:
         """Make (u, v, w) discretely divergence-free, (9)-(11): ghosts of u, v, w filled on
-        entry, those of u, v, w and p on exit (z in the correction, then y, then x)."""
+        entry, those of u, v, w and p on exit (z, y, x after the correction: the values of
+        engine/pressure.correct, which fills them in its pass)."""
         g = self.grid
         divergence_kernel[launch(g.n_cells)](u, v, w, g.dx, 1.0 / zeta_dt, self.rhs)
         phi = self.solve(self.rhs)
         wx, wy, wz = (int(a) for a in self.walled)
-        correct_kernel[launch(g.shape[0] * g.shape[1])](u, v, w, p, phi, wx, wy, wz, g.dx,
-                                                         zeta_dt)
-        for axis in (1, 0):
+        correct_kernel[launch(g.n_cells)](u, v, w, p, phi, wx, wy, wz, g.dx, zeta_dt)
+        for axis in (2, 1, 0):
             fill_along((u, v, w, p), (0, 1, 2, PRESSURE), axis, self.walled)
