@@ -21,7 +21,8 @@ from .device import as_xp, launch, to_device, zeros
 
 @cuda.jit(cache=True)
 def line_sums(u: Any, fj: Any, fk: Any, out: Any) -> None:
-    """out[m] = sum over i of u[i, fj_m, fk_m], the fluid line m along x."""
+    """out[m] = sum over i of u[i, fj_m, fk_m], the fluid line m along x (Q = dx^2 / nx times
+    the sum over m, method.md section 3)."""
     nx = u.shape[0] - 2
     for m in range(cuda.grid(1), fj.size, cuda.gridsize(1)):
         s = 0.0
@@ -32,7 +33,7 @@ def line_sums(u: Any, fj: Any, fk: Any, out: Any) -> None:
 
 @cuda.jit(cache=True)
 def add_uniform(u: Any, fj: Any, fk: Any, delta: float) -> None:
-    """u += delta at every fluid point of every cross-section."""
+    """u += delta = (Q_target - Q) / A_d at every fluid point of every cross-section."""
     nx = u.shape[0] - 2
     n = fj.size
     for idx in range(cuda.grid(1), nx * n, cuda.gridsize(1)):

@@ -45,7 +45,8 @@ def wall_targets(u: Any, v: Any, w: Any, comp: Any, j_nb: Any, k_nb: Any, weight
 @cuda.jit(cache=True)
 def wall_write(u: Any, v: Any, w: Any, comp: Any, j: Any, k: Any, buffer: Any, solid_comp: Any,
                solid_j: Any, solid_k: Any) -> None:
-    """u** = U: the interpolated points from ``buffer``, the points inside the wall to 0."""
+    """u** = u* + zeta_k dt G = U, (7) with (12): the interpolated points from ``buffer``, the
+    points inside the wall to U = 0."""
     nx = u.shape[0] - 2
     n = comp.size
     total = n + solid_comp.size
