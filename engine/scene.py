@@ -19,7 +19,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from .scene_rules import (
@@ -31,6 +38,7 @@ from .scene_rules import (
     MIN_CELLS_PER_DIAMETER,
     RANDOM_CLOSE_PACKING,
     RANDOM_PLACEMENT_LIMIT,
+    THIS_HOST,
     VISCOUS_LIMIT,
     check,
     fail,
@@ -222,6 +230,10 @@ class Numerics(Model):
     """The fluid fields' type (u, v, w, p, the stage stores and the pressure solve); particles,
     contacts and the store stay float64. None: ``DEFAULT_PRECISION``."""
     device: Literal["cpu", "cuda"] = "cpu"
+    """Where the step runs: the CPU (Numba) or one NVIDIA GPU (Numba's CUDA target, engine/cuda);
+    "cuda" is refused where this process has no usable GPU (engine/scene_rules.check_device),
+    unless the scene is validated with the context ``{THIS_HOST: False}`` (a job server whose
+    GPUs may be on other hosts: it checks its own GPU count instead)."""
 
     @model_validator(mode="after")
     def _one_resolution(self) -> Numerics:
@@ -286,8 +298,8 @@ class Scene(Model):
 
     # ---- cross-field rules -----------------------------------------------------------------
     @model_validator(mode="after")
-    def _physics(self) -> Scene:
-        check(self)
+    def _physics(self, info: ValidationInfo) -> Scene:
+        check(self, this_host=(info.context or {}).get(THIS_HOST, True))
         return self
 
     # ---- geometry helpers ------------------------------------------------------------------

@@ -46,12 +46,19 @@ MAX_SCENE_ERRORS = 20
 """A scene's errors are reported up to this many; the rest are counted in one last error."""
 
 
-def check(scene: Scene) -> None:
-    """Every cross-field rule; the resolution only once the rest holds (it derives the grid)."""
+THIS_HOST = "this_host"
+"""Validation context key: False leaves out what only the host that runs the scene can tell
+(whether it has a GPU for ``numerics.device = "cuda"``)."""
+
+
+def check(scene: Scene, this_host: bool = True) -> None:
+    """Every cross-field rule; the resolution only once the rest holds (it derives the grid).
+    ``this_host``: also whether this process can run the scene's device."""
     errors = SceneErrors()
     check_flow(scene, errors)
     check_species(scene, errors)
     check_particles(scene, errors)
+    check_device(scene, errors, this_host)
     if not errors:
         check_resolution(scene, errors)
     if errors:
@@ -142,6 +149,24 @@ def check_particles(scene: Scene, errors: SceneErrors) -> None:
         cells.add(c, i)
         centres.append(c)
         radii.append(r)
+
+def check_device(scene: Scene, errors: SceneErrors, this_host: bool = True) -> None:
+    """``numerics.device = "cuda"`` runs the fluid in float64 and needs (``this_host``) Numba's
+    CUDA target with a GPU (or its simulator) and CuPy (engine/cuda/device.py says which is
+    missing)."""
+    if scene.numerics.device != "cuda":
+        return
+    if scene.numerics.precision == "float32":
+        errors.append((("numerics", "precision"), "float32 fields run on the CPU only; the "
+                       "'cuda' device steps in float64: leave numerics.precision out"))
+    if not this_host:
+        return
+    from .cuda.device import unavailable_reason  # imports numba.cuda: only for a cuda scene
+
+    reason = unavailable_reason()
+    if reason is not None:
+        errors.append((("numerics", "device"), f"device 'cuda' cannot run here: {reason}"))
+
 
 def check_resolution(scene: Scene, errors: SceneErrors) -> None:
     d = scene.derived()

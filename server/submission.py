@@ -17,7 +17,7 @@ from pydantic import ValidationError
 
 from pipebed.engine import Scene
 from pipebed.engine.derived import Derived
-from pipebed.engine.scene import parse_text
+from pipebed.engine.scene import THIS_HOST, parse_text
 from pipebed.server import limits
 from pipebed.server.config import Settings
 from pipebed.server.db.jobstore import JobStore
@@ -110,7 +110,9 @@ def validated_scene(data: Any, within: tuple[Any, ...] = ()) -> Submitted:
     if not isinstance(data, dict):
         raise rejected((), "a scene is a JSON object or a TOML document", within=within)
     try:
-        scene = Scene.model_validate(data)
+        # Whether a GPU is at hand is the executor's to say (its GPUs may be on Dask workers):
+        # ``limits.exceeded`` refuses a cuda scene on a server without any.
+        scene = Scene.model_validate(data, context={THIS_HOST: False})
         derived = scene.derived()
     except ValidationError as exc:
         raise RequestValidationError(_validation_errors(exc, within)) from exc

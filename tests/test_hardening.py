@@ -196,6 +196,28 @@ def test_a_gpu_job_is_refused_by_a_server_without_gpus(tmp_path: Path):
     assert detail["path"] == "numerics.device" and "no GPU" in detail["msg"]
 
 
+def test_a_server_with_gpus_elsewhere_queues_a_gpu_job(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch):
+    """The server's own host may have no GPU (they are on Dask workers): it queues the job for
+    a GPU slot, while ``pipebed check`` on that host refuses the same scene with the reason."""
+    from pipebed.engine.cuda import device
+    from pipebed.engine.scene import Scene, format_errors
+
+    monkeypatch.setattr(device, "unavailable_reason", lambda: "no CUDA GPU is visible")
+    scene = small_scene()
+    scene["numerics"] = {**scene.get("numerics", {}), "device": "cuda"}
+    response = post(client(tmp_path, gpus=1), scene)
+    assert response.status_code == 201, response.text
+    with pytest.raises(ValidationError) as refused:
+        Scene.model_validate(scene)
+    assert format_errors(refused.value) == [
+        "numerics.device: device 'cuda' cannot run here: no CUDA GPU is visible"]
+    scene["numerics"]["precision"] = "float32"
+    response = post(client(tmp_path / "b", gpus=1), scene)
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["path"] == "numerics.precision"
+
+
 def test_full_data_directory_answers_507(tmp_path: Path):
     http = client(tmp_path, disk_reserve_bytes=2**62)
     response = post(http, small_scene())
