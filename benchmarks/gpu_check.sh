@@ -18,8 +18,8 @@
 # It installs the wheels and the project (--no-deps), runs the CUDA tests on the real device
 # (PIPEBED_TEST_GPU=1), then benchmarks/bench_gpu.py: the pipe-order check, the Stokes-array K and
 # paper case 3 at 16 cells per large diameter for 200 steps (ns/cell/step by part, the t* = 300
-# estimate), all with numerics.device = "cuda" (the spheres' IBM on the device, contacts on the
-# host); then case 3's fluid alone on the GPU (200 steps) and on the CPU (5 steps) for the ratio.
+# estimate), all with numerics.device = "cuda" (the spheres' IBM and contacts on the device);
+# then case 3's fluid alone on the GPU (200 steps) and on the CPU (5 steps) for the ratio.
 # Everything it prints is also in $OUT (or ./gpu_check.out), with the figures as JSON.
 # Time caps (for a hang, not the plan): tests 170 s (the CPU kernels they compare with compile
 # first), pipe order 70 s, Stokes 50 s, case 3 80 s, its fluid alone on the GPU and on the CPU
@@ -74,7 +74,7 @@ EOF
 
 say "CUDA tests on the device"
 tests=(tests/test_cuda_fluid.py)
-[ -f tests/test_cuda_particles.py ] && tests+=(tests/test_cuda_particles.py)
+tests+=(tests/test_cuda_particles.py tests/test_cuda_contacts.py)
 PIPEBED_TEST_GPU=$gpu_test timeout 170 "$py" -m pytest -q -p no:cacheprovider "${tests[@]}" \
     2>&1 | tee -a "$log"
 

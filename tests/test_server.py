@@ -417,6 +417,26 @@ def test_server_restart_mid_job(tmp_path: Path):
     assert zarr.open_group(str(store), mode="r").attrs["status"] == "finished"
 
 
+def test_a_gpu_job_runs_on_its_gpu_slot_beside_a_cpu_job(tmp_path: Path):
+    """One CPU worker and one GPU (PIPEBED_GPUS=1; the CUDA simulator of tests/conftest.py
+    stands in for the device): the two jobs run at once, and the GPU job's results are the CPU
+    job's to round-off."""
+    srv = ServerProcess(tmp_path / "data", workers=1, env={"PIPEBED_GPUS": "1"}).start()
+    gpu_scene = tiny_scene(steps=3, name="on-gpu")
+    gpu_scene["numerics"] = {**gpu_scene["numerics"], "device": "cuda"}
+    with srv.http() as http:
+        cpu_job = submit(http, tiny_scene(steps=3, name="on-cpu"))
+        gpu_job = submit(http, gpu_scene)
+        for job_id in (cpu_job, gpu_job):
+            info = wait_for(http, job_id, finished)
+            assert info["status"] == "successful", info["message"]
+    srv.stop()
+    assert srv.db(gpu_job)["device"] == "cuda" and srv.db(cpu_job)["device"] == "cpu"
+    on_cpu, on_gpu = final_data(srv.store(cpu_job)), final_data(srv.store(gpu_job))
+    for name, value in on_cpu.items():
+        np.testing.assert_allclose(on_gpu[name], value, rtol=1e-10, atol=1e-12, err_msg=name)
+
+
 def test_dask_local_cluster_runs_a_job(tmp_path: Path):
     from distributed import LocalCluster
 
