@@ -6,53 +6,27 @@ the middle of a stage with lists that overflow and grow, a dozen spheres in a sh
 (two fixed), and the contact-free update; each on both device paths (one launch of one block
 per stage, and five launches per sub-step).
 
-Without a GPU (CI) everything runs under Numba's CUDA simulator: this module switches it on
-before numba.cuda is first imported, unless PIPEBED_TEST_GPU=1 asks for the real device.
+Without a GPU (CI) everything runs under Numba's CUDA simulator, which tests/conftest.py switches
+on unless PIPEBED_TEST_GPU=1 asks for the real device.
 """
 
 from __future__ import annotations
 
-import os
+from collections.abc import Callable
 
-if os.environ.get("PIPEBED_TEST_GPU") != "1":
-    os.environ["NUMBA_ENABLE_CUDASIM"] = "1"
-    from numba.core import config
+import numpy as np
+import pytest
 
-    config.reload_config()
-
-from collections.abc import Callable  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from numba import cuda  # noqa: E402
-
-from pipebed.engine.contacts import integration as host  # noqa: E402
-from pipebed.engine.contacts.state import ContactState  # noqa: E402
-from pipebed.engine.rigid import ContactParams, Geometry, Particles  # noqa: E402
-
-
-def _unusable() -> str | None:
-    try:
-        if cuda.is_available():
-            return None
-    except Exception as exc:  # a broken driver or toolkit: the reason, not an error
-        return f"numba.cuda cannot start ({type(exc).__name__}: {exc})"
-    return ("numba.cuda sees no GPU and the simulator is off (numba.cuda was imported before "
-            "NUMBA_ENABLE_CUDASIM=1 was set)")
-
-
-REASON = _unusable()
-pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
-
-if REASON is None:
-    from pipebed.engine.cuda import contacts as dev
+from pipebed.engine.contacts import integration as host
+from pipebed.engine.contacts.state import ContactState
+from pipebed.engine.cuda import contacts as dev
+from pipebed.engine.rigid import ContactParams, Geometry, Particles
 
 TOL = 1e-12
 R = 1.0e-3
 RHO = 2500.0
 DT = 1.0e-4
 """Fluid step: a dry collision lasts 8 DT (``ContactParams.stretch_steps``)."""
-
 
 
 @pytest.fixture(autouse=True, params=["one block", "launches"])

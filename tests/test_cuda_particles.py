@@ -4,53 +4,29 @@ engine/cuda/ibm.py) against the CPU path (engine/ibm), kernel by kernel and one 
 cells with two spheres (one across a periodic boundary, one near the wall), to 1e-12 relative to
 the scale of each quantity (the atomics of spreading reorder sums).
 
-Without a GPU (CI) everything runs under Numba's CUDA simulator: this module switches it on
-before numba.cuda is first imported, unless PIPEBED_TEST_GPU=1 asks for the real device.
+Without a GPU (CI) everything runs under Numba's CUDA simulator, which tests/conftest.py switches
+on unless PIPEBED_TEST_GPU=1 asks for the real device.
 """
 
 from __future__ import annotations
 
-import os
+from dataclasses import dataclass
+from typing import Any
 
-if os.environ.get("PIPEBED_TEST_GPU") != "1":
-    os.environ["NUMBA_ENABLE_CUDASIM"] = "1"
-    from numba.core import config
+import numpy as np
+import pytest
+from numba import cuda
 
-    config.reload_config()
-
-from dataclasses import dataclass  # noqa: E402
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from numba import cuda  # noqa: E402
-
-from pipebed.engine import ibm  # noqa: E402
-from pipebed.engine.contacts.integration import free_motion as cpu_free_motion  # noqa: E402
-from pipebed.engine.contacts.state import ContactSetup, ContactState  # noqa: E402
-from pipebed.engine.domain import Domain  # noqa: E402
-from pipebed.engine.grid import Grid  # noqa: E402
-from pipebed.engine.rigid import ContactParams, Particles  # noqa: E402
-from pipebed.engine.walls import PipeWall  # noqa: E402
-
-
-def _unusable() -> str | None:
-    try:
-        if cuda.is_available():
-            return None
-    except Exception as exc:  # a broken driver or toolkit: the reason, not an error
-        return f"numba.cuda cannot start ({type(exc).__name__}: {exc})"
-    return ("numba.cuda sees no GPU and the simulator is off (numba.cuda was imported before "
-            "NUMBA_ENABLE_CUDASIM=1 was set)")
-
-
-REASON = _unusable()
-pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
-
-if REASON is None:
-    from pipebed.engine.cuda import ibm_kernels as kern
-    from pipebed.engine.cuda import rigid as drigid
-    from pipebed.engine.cuda.ibm import CudaParticleModel
+from pipebed.engine import ibm
+from pipebed.engine.contacts.integration import free_motion as cpu_free_motion
+from pipebed.engine.contacts.state import ContactSetup, ContactState
+from pipebed.engine.cuda import ibm_kernels as kern
+from pipebed.engine.cuda import rigid as drigid
+from pipebed.engine.cuda.ibm import CudaParticleModel
+from pipebed.engine.domain import Domain
+from pipebed.engine.grid import Grid
+from pipebed.engine.rigid import ContactParams, Particles
+from pipebed.engine.walls import PipeWall
 
 DX = 0.1
 RADIUS = 0.2
