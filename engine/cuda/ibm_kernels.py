@@ -3,11 +3,13 @@
 Each kernel is the device twin of a CPU kernel of ``engine.ibm.kernels`` / ``engine.ibm.integrals``
 with the same arithmetic, term for term: the conventions (padded staggered fields, ``origin``,
 ``periodic``, the 3-point kernel of Roma et al. 1999, the ghost images) are those of
-``engine.ibm.kernels``. Only the order of some sums differs: spreading adds with
-``cuda.atomic.add`` (float64) in whatever order the threads arrive, instead of the CPU's
-race-free colouring by slabs, and the internal integrals (32), (33) sum per plane of the grid and
-then over the planes. Results agree with the CPU to rounding (tests/test_cuda_particles.py,
-1e-12 relative to the field scale).
+``engine.ibm.kernels``, whose scalar functions ``stencil`` (the kernel's indices and weights) and
+``_image`` (a ghost's index and sign) the kernels call as they are: Numba's CUDA target compiles
+an ``@njit`` function called from a kernel as a device function. Only the order of some sums
+differs: spreading adds with ``cuda.atomic.add`` (float64) in whatever order the threads arrive,
+instead of the CPU's race-free colouring by slabs, and the internal integrals (32), (33) sum per
+plane of the grid and then over the planes. Results agree with the CPU to rounding
+(tests/test_cuda_particles.py, 1e-12 relative to the field scale).
 
 Every kernel is a grid-stride loop over its indices: one per marker (``place_markers``,
 ``marker_forces``, ``kept_shares``), per marker and component (``interpolate``, ``spread``,
@@ -31,6 +33,8 @@ from pipebed.engine.cuda.rigid import (
     PACK_VELOCITY,
     Array,
 )
+from pipebed.engine.ibm.kernels import _image
+from pipebed.engine.ibm.kernels import stencil as _stencil
 
 THREADS = 128
 """Threads per block of every kernel here on a GPU."""
@@ -47,39 +51,6 @@ def launch(n: int) -> tuple[int, int]:
 
 
 # ---- the regularised delta function and the stencils (engine.ibm.kernels) ----------------------
-@cuda.jit(device=True)
-def _roma(r: float) -> float:
-    """phi(r) of Roma, Peskin & Berger (1999), r in grid spacings (``engine.ibm.kernels``)."""
-    a = abs(r)
-    if a <= 0.5:
-        return (1.0 + math.sqrt(max(0.0, 1.0 - 3.0 * a * a))) / 3.0
-    if a <= 1.5:
-        b = 1.0 - a
-        return (5.0 - 3.0 * a - math.sqrt(max(0.0, 1.0 - 3.0 * b * b))) / 6.0
-    return 0.0
-
-
-@cuda.jit(device=True)
-def _stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
-             hi: int) -> tuple[int, int, int, float, float, float]:
-    """Indices and weights of the 3-point kernel along one axis (``kernels.stencil``): wrapped
-    into 1..n along a periodic axis, else weight 0 and clamped outside lo..hi."""
-    s = x / dx - org
-    c = int(math.floor(s + 0.5))
-    w0, w1, w2 = _roma(s - c + 1.0), _roma(s - c), _roma(s - c - 1.0)
-    i0, i1, i2 = c - 1, c, c + 1
-    if periodic:
-        i0, i1, i2 = (i0 - 1) % n + 1, (i1 - 1) % n + 1, (i2 - 1) % n + 1
-    else:
-        if i0 < lo or i0 > hi:
-            i0, w0 = min(max(i0, lo), hi), 0.0
-        if i1 < lo or i1 > hi:
-            i1, w1 = min(max(i1, lo), hi), 0.0
-        if i2 < lo or i2 > hi:
-            i2, w2 = min(max(i2, lo), hi), 0.0
-    return i0, i1, i2, w0, w1, w2
-
-
 @cuda.jit(device=True)
 def _last_fluid(n: int, org: float, periodic: int) -> int:
     """Last interior index holding fluid (``kernels.last_fluid``)."""
@@ -209,24 +180,6 @@ def spread(u: Array, v: Array, w: Array, X: Array, F: Array, dV: Array, scale: f
                 cuda.atomic.add(f, (i, j, k0), ab * c0)
                 cuda.atomic.add(f, (i, j, k1), ab * c1)
                 cuda.atomic.add(f, (i, j, k2), ab * c2)
-
-
-@cuda.jit(device=True)
-def _image(i: int, n: int, org: float, periodic: int) -> tuple[int, float]:
-    """Ghost image of interior index i along one axis and its sign (``kernels._image``)."""
-    if periodic:
-        if i == 1:
-            return n + 1, 1.0
-        if i == n:
-            return 0, 1.0
-        return -1, 0.0
-    if org == 0.0:
-        return -1, 0.0
-    if i == 1:
-        return 0, -1.0
-    if i == n:
-        return n + 1, -1.0
-    return -1, 0.0
 
 
 @cuda.jit(device=True)
