@@ -9,6 +9,8 @@ p kinematic (p / rho_f), G_x the uniform body force of the flow-rate control (x 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numba import njit, prange
 
@@ -23,14 +25,16 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
               us: np.ndarray, vs: np.ndarray, ws: np.ndarray,
               ru: np.ndarray, rv: np.ndarray, rw: np.ndarray,
               nu: float, dx: float, dt: float, alpha: float, beta: float, zeta: float,
-              gx: float) -> None:
+              gx: float, k_first: np.ndarray, k_last: np.ndarray) -> None:
     """Write u* of (5) into (us, vs, ws) and replace the stored rhs^{k-2} (ru, rv, rw) by rhs^{k-1}.
 
-    Reads u, v, w, p with filled ghosts; writes the interior 1..n of every output. The
-    arithmetic is in the fields' type (the scalars and constants are cast to it once), so that
-    float32 fields are stepped in float32 without conversions in the loop.
+    Reads u, v, w, p with filled ghosts; writes the cells k_first[j] <= k <= k_last[j] of every
+    row (i, j) of the interior (``RowExtent``: all of 1..n in a box; in the pipe the cells where
+    any component is fluid, the others being held at U = 0 by the wall's forcing (7), which
+    writes them next). The arithmetic is in the fields' type (the scalars and constants are cast
+    to it once), so that float32 fields are stepped in float32 without conversions in the loop.
     """
-    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    nx, ny = u.shape[0] - 2, u.shape[1] - 2
     real = u.dtype.type
     h = real(0.5)
     six = real(6.0)
@@ -43,7 +47,7 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
     gx = real(gx)
     for i in prange(1, nx + 1):
         for j in range(1, ny + 1):
-            for k in range(1, nz + 1):
+            for k in range(k_first[j], k_last[j] + 1):
                 uc = u[i, j, k]
                 vc = v[i, j, k]
                 wc = w[i, j, k]
@@ -101,6 +105,34 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
                 ws[i, j, k] = wc + dt * (alpha * r + beta * rw[i, j, k]
                                          - zeta * (p[i, j, k + 1] - p[i, j, k]) * idx)
                 rw[i, j, k] = r
+
+
+@dataclass(frozen=True)
+class RowExtent:
+    """The cells the predictor steps: k_first[j] <= k <= k_last[j] of each row (i, j) of the
+    interior, j in 0..ny+1 (rows with k_first > k_last are skipped)."""
+
+    k_first: np.ndarray
+    k_last: np.ndarray
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(k_first, k_last), the predictor's last two arguments."""
+        return self.k_first, self.k_last
+
+    @classmethod
+    def whole(cls, shape: tuple[int, int, int]) -> RowExtent:
+        """Every interior cell of a grid of ``shape`` (nx, ny, nz)."""
+        ny, nz = shape[1], shape[2]
+        return cls(np.ones(ny + 2, dtype=np.int64), np.full(ny + 2, nz, dtype=np.int64))
+
+
+@njit(parallel=True, cache=True)
+def copy_field(dst: np.ndarray, src: np.ndarray) -> None:
+    """dst = src, plane by plane over the threads (half the time of one-threaded ``np.copyto``
+    on two cores)."""
+    for i in prange(src.shape[0]):
+        dst[i] = src[i]
 
 
 @njit(parallel=True, cache=True)

@@ -24,7 +24,7 @@ from . import rk3
 from .boundary import fill_velocity_ghosts
 from .contacts import ContactSetup, ContactState
 from .flowrate import FlowRateControl
-from .fluid import kinetic_energy, max_speed, predictor
+from .fluid import RowExtent, copy_field, kinetic_energy, max_speed, predictor
 from .grid import Grid
 from .ibm import ParticleModel, pipe_solid_masks
 from .model import StageModel
@@ -63,6 +63,7 @@ class Simulation:
         self._rhs = [grid.zeros() for _ in range(3)]
         self.pressure = PoissonSolver(grid)
         self.wall = PipeWall(grid, d.domain) if d.domain.kind == "pipe" else None
+        self._rows = self.wall.rows if self.wall is not None else RowExtent.whole(grid.shape)
         self.flow = self._flow_control() if scene.flow is not None else None
         self.models = list(d.models)
         self.particles: Particles | None = None
@@ -215,7 +216,7 @@ class Simulation:
         us, vs, ws = self._star
         predictor(self.u, self.v, self.w, self.p, us, vs, ws, *self._rhs,
                   self.scene.fluid.kinematic_viscosity, self.grid.dx, dt,
-                  rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx)
+                  rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx, *self._rows.bounds)
         self._star = [self.u, self.v, self.w]
         self.u, self.v, self.w = us, vs, ws
         fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
@@ -265,13 +266,13 @@ class Simulation:
         if self._previous is None:
             self._previous = {k: np.empty_like(v) for k, v in self._kinematics().items()}
         for k, v in self._kinematics().items():
-            np.copyto(self._previous[k], v)
+            copy_field(self._previous[k], v)
         self._previous_clock = (self.t, self.step_count)
 
     def _restore_previous(self) -> None:
         self._speed = None
         for k, v in self._kinematics().items():
-            np.copyto(v, self._previous[k])
+            copy_field(v, self._previous[k])
         self.t, self.step_count = self._previous_clock
 
     def _kinematics(self) -> dict[str, np.ndarray]:

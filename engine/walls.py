@@ -22,6 +22,7 @@ from numba import njit, prange
 
 from .boundary import fill_velocity_ghosts
 from .domain import Domain
+from .fluid import RowExtent
 from .grid import Grid
 from .model import StageModel
 
@@ -70,6 +71,25 @@ def forcing_points(grid: Grid, component: int, radius: float, centre: tuple[floa
                          sj + one, sk + one, fj + one, fk + one)
 
 
+def fluid_rows(grid: Grid, points: list[ForcingPoints]) -> RowExtent:
+    """The cells of each row (i, j) between the first and the last where any of the three
+    components is not inside the wall: the predictor steps those; outside them every
+    component is solid and (7) sets it to U = 0 whatever the predictor wrote."""
+    ny, nz = grid.shape[1], grid.shape[2]
+    solid = np.ones((ny + 2, nz + 2), dtype=bool)
+    for pts in points:
+        one = np.zeros((ny + 2, nz + 2), dtype=bool)
+        one[pts.solid_j, pts.solid_k] = True
+        solid &= one
+    solid[:, 0] = solid[:, -1] = True
+    fluid = ~solid
+    fluid[0] = fluid[-1] = False
+    any_fluid = fluid.any(axis=1)
+    k_first = np.where(any_fluid, fluid.argmax(axis=1), 1)
+    k_last = np.where(any_fluid, nz + 1 - fluid[:, ::-1].argmax(axis=1), 0)
+    return RowExtent(k_first.astype(np.int64), k_last.astype(np.int64))
+
+
 @njit(parallel=True, cache=True)
 def force_wall(f: np.ndarray, j: np.ndarray, k: np.ndarray, j_nb: np.ndarray, k_nb: np.ndarray,
                weight: np.ndarray, solid_j: np.ndarray, solid_k: np.ndarray,
@@ -95,6 +115,7 @@ class PipeWall(StageModel):
         self.radius = domain.radius
         self.centre = domain.centre
         self.points = [forcing_points(grid, c, self.radius, self.centre) for c in range(3)]
+        self.rows = fluid_rows(grid, self.points)
         self.buffers = [np.zeros((grid.shape[0], p.j.size), dtype=grid.dtype)
                         for p in self.points]
         self.walled = np.array([not p for p in grid.periodic], dtype=np.int64)

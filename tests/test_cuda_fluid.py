@@ -210,7 +210,8 @@ def test_predictor_matches():
     d_star = [device.zeros(grid.padded) for _ in range(3)]
     d_rhs = [device.to_device(a) for a in rhs]
     star = [grid.zeros() for _ in range(3)]
-    fluid.predictor(u, v, w, p, *star, *rhs, *args)
+    rows = fluid.RowExtent.whole(grid.shape)
+    fluid.predictor(u, v, w, p, *star, *rhs, *args, *rows.bounds)
     dfluid.predictor(*d_in, *d_star, *d_rhs, *args)
     for h, d in zip(star + rhs, d_star + d_rhs, strict=True):
         close(h[1:-1, 1:-1, 1:-1], device.to_host(d)[1:-1, 1:-1, 1:-1])

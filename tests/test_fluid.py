@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pipebed.engine.fluid import RowExtent
 from pipebed.engine.reference import (
     fitted_order,
     pipe_profile_error,
@@ -104,3 +105,28 @@ def test_line_solver_matches_the_transforms_and_projects_to_round_off(walls):
     div = np.empty(grid.shape)
     divergence(u, v, w, grid.dx, 1.0, div)
     assert np.abs(div).max() * grid.dx < 1e-12
+
+
+def test_the_predictor_skips_only_cells_inside_the_wall_for_all_three_components(scenes_dir):
+    """In the pipe the predictor steps the rows' cells between the first and the last that is
+    fluid for some component; (7) then sets all the others to U = 0, so the step is bit for bit
+    the step over every cell (spheres, contacts and the flow-rate control included)."""
+    scene = Scene.from_file(scenes_dir / "first.toml")
+    skipping, whole = Simulation(scene), Simulation(scene)
+    whole._rows = RowExtent.whole(whole.grid.shape)
+    rows = skipping._rows
+    ny, nz = skipping.grid.shape[1:]
+    stepped = np.zeros((ny + 2, nz + 2), dtype=bool)
+    for j in range(ny + 2):
+        stepped[j, rows.k_first[j]:rows.k_last[j] + 1] = True
+    for pts in skipping.wall.points:
+        solid = np.zeros_like(stepped)
+        solid[pts.solid_j, pts.solid_k] = True
+        assert not (~stepped[1:-1, 1:-1] & ~solid[1:-1, 1:-1]).any()
+    solid_u = skipping.wall.points[0].solid_j.size / (ny * nz)
+    assert 1.0 - stepped[1:-1, 1:-1].mean() > 0.9 * solid_u  # nearly all outside the circle
+    for sim in (skipping, whole):
+        sim.run_steps(3)
+    for name in ("u", "v", "w", "p"):
+        np.testing.assert_array_equal(getattr(skipping, name), getattr(whole, name), name)
+    np.testing.assert_array_equal(skipping.particles.position, whole.particles.position)
