@@ -251,15 +251,36 @@ class Simulation:
                      if np.abs(getattr(self, n)).max() > limit / 3.0] or ["u, v, w"]
             bad = (f"the fluid velocity field {', '.join(names)} runs away (|u|+|v|+|w| = "
                    f"{speed:.3e} m/s > {limit:.3e})")
-        elif self.particles is not None and not np.isfinite(self.particles.position).all():
-            bad = "a particle position is not finite"
-        elif speed * self.dt / self.grid.dx > 2.0 * CFL_LIMIT:
+        elif self.particles is not None and len(self.particles):
+            bad = self._particle_trouble(limit)
+        if bad is None and speed * self.dt / self.grid.dx > 2.0 * CFL_LIMIT:
             bad = (f"the CFL number {speed * self.dt / self.grid.dx:.2f} is far beyond the "
                    f"stability limit {CFL_LIMIT:.2f}: lower numerics.dt or give numerics.cfl")
         if bad:
             message = f"step {self.step_count}, t = {self.t:.6e} s: {bad}"
             self._restore_previous()
             raise SimulationError(message)
+
+    def _particle_trouble(self, limit: float) -> str | None:
+        """What is wrong with the spheres after a step, if anything: a position that is not
+        finite, a velocity above ``limit`` (|u|+|v|+|w|, m/s), a centre outside the pipe."""
+        p = self.particles
+        bad = ~np.isfinite(p.position).all(axis=1) | ~np.isfinite(p.velocity).all(axis=1)
+        if bad.any():
+            return f"the position or velocity of particle {int(np.argmax(bad))} is not finite"
+        speed = np.abs(p.velocity).sum(axis=1)
+        if speed.max() > limit:
+            i = int(np.argmax(speed))
+            return (f"the velocity of particle {i} runs away (|u|+|v|+|w| = {speed[i]:.3e} m/s "
+                    f"> {limit:.3e})")
+        if self.wall is not None:
+            r = np.hypot(p.position[:, 1] - self.wall.centre[0],
+                         p.position[:, 2] - self.wall.centre[1])
+            if r.max() > self.wall.radius:
+                i = int(np.argmax(r))
+                return (f"particle {i} left the pipe: its centre is {r[i]:.3e} m from the axis, "
+                        f"the radius is {self.wall.radius:.3e} m (lower numerics.dt)")
+        return None
 
     def _keep_previous(self) -> None:
         """Copy the state at the start of the step, so a failing step can be undone."""

@@ -313,6 +313,26 @@ def test_guard_stops_a_blow_up_and_keeps_the_state_before(scenes_dir, tmp_path):
     np.testing.assert_array_equal(np.isnan(sim.v), np.isnan(v_before))
 
 
+def test_guard_stops_a_runaway_sphere_and_one_that_left_the_pipe(scenes_dir):
+    """A sphere's velocity is checked like the fluid's (before, a sphere at 1e30 m/s stepped on
+    with finite fields, the time step shrinking to nothing), and its centre must stay inside."""
+    from pipebed.engine import Simulation, SimulationError
+
+    sim = Simulation(Scene.from_file(scenes_dir / "first.toml"))
+    sim.step()
+    sim.particles.velocity[3] = 1e30
+    position = sim.particles.position.copy()
+    with pytest.raises(SimulationError, match=r"step 2, .* velocity of particle 3 runs away"):
+        sim.step()
+    assert sim.step_count == 1
+    np.testing.assert_array_equal(sim.particles.position, position)
+    sim.particles.velocity[3] = 0.0
+    sim.particles.position[5, 1] = sim.wall.centre[0] + 1.01 * sim.wall.radius
+    assert "particle 5 left the pipe" in sim._particle_trouble(1.0)
+    sim.particles.position[5, 1] = np.nan
+    assert "particle 5 is not finite" in sim._particle_trouble(1.0)
+
+
 def test_adapted_time_step_still_stops_at_the_scene_end_time(scenes_dir, tmp_path):
     """With the CFL-adapted dt below its cap (the start-up of spheres at rest in a developed flow
     is faster than 2 U_b), the run takes more steps than the estimate and ends exactly at
