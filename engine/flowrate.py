@@ -20,29 +20,34 @@ import numpy as np
 from numba import njit, prange
 
 from .boundary import fill_ghosts
+from .fluid import RowExtent
 from .model import StageModel
 from .rk3 import ZETA
 
 
 @njit(parallel=True, cache=True)
-def flow_rate(u: np.ndarray, fj: np.ndarray, fk: np.ndarray, dx: float) -> float:
-    """Q = mean over i of sum_{(j,k) fluid} u[i, j, k] dx^2."""
+def flow_rate(u: np.ndarray, k_first: np.ndarray, k_last: np.ndarray, dx: float) -> float:
+    """Q = mean over i of sum_{(j,k) fluid} u[i, j, k] dx^2, the fluid of row (i, j) being
+    k_first[j] <= k <= k_last[j]."""
     nx = u.shape[0] - 2
     total = 0.0
     for i in prange(1, nx + 1):
         s = 0.0
-        for m in range(fj.size):
-            s += u[i, fj[m], fk[m]]
+        for j in range(k_first.size):
+            for k in range(k_first[j], k_last[j] + 1):
+                s += u[i, j, k]
         total += s
     return total * dx * dx / nx
 
 
 @njit(parallel=True, cache=True)
-def add_uniform(u: np.ndarray, fj: np.ndarray, fk: np.ndarray, delta: float) -> None:
+def add_uniform(u: np.ndarray, k_first: np.ndarray, k_last: np.ndarray, delta: float) -> None:
+    """u += delta at the fluid points, rows as in ``flow_rate``."""
     nx = u.shape[0] - 2
     for i in prange(1, nx + 1):
-        for m in range(fj.size):
-            u[i, fj[m], fk[m]] += delta
+        for j in range(k_first.size):
+            for k in range(k_first[j], k_last[j] + 1):
+                u[i, j, k] += delta
 
 
 class FlowRateControl(StageModel):
@@ -54,6 +59,7 @@ class FlowRateControl(StageModel):
     def __init__(self, fluid_j: np.ndarray, fluid_k: np.ndarray, dx: float, area: float,
                  bulk_velocity: float, walled: np.ndarray) -> None:
         self.fj, self.fk, self.dx = fluid_j, fluid_k, dx
+        self.rows = RowExtent.of_points(fluid_j, fluid_k)
         self.walled = walled
         self.discrete_area = fluid_j.size * dx * dx
         self.target = bulk_velocity * area
@@ -72,10 +78,10 @@ class FlowRateControl(StageModel):
         self.gx, self.gx_step = (float(x) for x in state["gx"])
 
     def correct(self, u: np.ndarray, zeta_dt: float) -> None:
-        delta = (self.target - flow_rate(u, self.fj, self.fk, self.dx)) / self.discrete_area
-        add_uniform(u, self.fj, self.fk, delta)
+        delta = (self.target - flow_rate(u, *self.rows.bounds, self.dx)) / self.discrete_area
+        add_uniform(u, *self.rows.bounds, delta)
         fill_ghosts(u, 0, self.walled)
         self.gx += delta / zeta_dt
 
     def flow_rate(self, u: np.ndarray) -> float:
-        return flow_rate(u, self.fj, self.fk, self.dx)
+        return flow_rate(u, *self.rows.bounds, self.dx)

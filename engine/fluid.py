@@ -109,8 +109,8 @@ def predictor(u: np.ndarray, v: np.ndarray, w: np.ndarray, p: np.ndarray,
 
 @dataclass(frozen=True)
 class RowExtent:
-    """The cells the predictor steps: k_first[j] <= k <= k_last[j] of each row (i, j) of the
-    interior, j in 0..ny+1 (rows with k_first > k_last are skipped)."""
+    """Cells of a cross-section by rows: k_first[j] <= k <= k_last[j] of row j (padded
+    indices; a row with k_first > k_last has none). The predictor reads rows 1..ny of it."""
 
     k_first: np.ndarray
     k_last: np.ndarray
@@ -119,6 +119,21 @@ class RowExtent:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(k_first, k_last), the predictor's last two arguments."""
         return self.k_first, self.k_last
+
+    @classmethod
+    def of_points(cls, j: np.ndarray, k: np.ndarray, rows: int | None = None) -> RowExtent:
+        """Rows 0..rows-1 (default max(j)) holding the cross-section points (j, k), listed row by
+        row with k rising and without gaps (as ``np.nonzero`` lists a convex set): a loop over
+        the rows and k_first..k_last visits the points in their order."""
+        first = np.ones(int(j.max(initial=0)) + 1 if rows is None else rows, dtype=np.int64)
+        last = np.zeros_like(first)
+        rows, start, count = np.unique(j, return_index=True, return_counts=True)
+        first[rows], last[rows] = k[start], k[start] + count - 1
+        if not (np.array_equal(np.sort(j, kind="stable"), j)
+                and np.array_equal(np.repeat(first[rows], count) + np.arange(j.size)
+                                   - np.repeat(start, count), k)):
+            raise ValueError("cross-section points: each row must be one run of k")
+        return cls(first, last)
 
     @classmethod
     def whole(cls, shape: tuple[int, int, int]) -> RowExtent:

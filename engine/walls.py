@@ -40,6 +40,7 @@ class ForcingPoints:
     solid_k: np.ndarray
     fluid_j: np.ndarray
     fluid_k: np.ndarray
+    fluid_rows: RowExtent
 
 
 def forcing_points(grid: Grid, component: int, radius: float, centre: tuple[float, float]
@@ -68,7 +69,8 @@ def forcing_points(grid: Grid, component: int, radius: float, centre: tuple[floa
     fj, fk = np.nonzero(~solid)
     one = np.int64(1)
     return ForcingPoints(jj + one, kk + one, j_nb + one, k_nb + one, t / (t + grid.dx),
-                         sj + one, sk + one, fj + one, fk + one)
+                         sj + one, sk + one, fj + one, fk + one,
+                         RowExtent.of_points(fj + one, fk + one, ny + 2))
 
 
 def fluid_rows(grid: Grid, points: list[ForcingPoints]) -> RowExtent:
@@ -92,17 +94,22 @@ def fluid_rows(grid: Grid, points: list[ForcingPoints]) -> RowExtent:
 
 @njit(parallel=True, cache=True)
 def force_wall(f: np.ndarray, j: np.ndarray, k: np.ndarray, j_nb: np.ndarray, k_nb: np.ndarray,
-               weight: np.ndarray, solid_j: np.ndarray, solid_k: np.ndarray,
+               weight: np.ndarray, fluid_first: np.ndarray, fluid_last: np.ndarray,
                buffer: np.ndarray) -> None:
-    """u** = U at the forcing points of every cross-section i, eqs (7), (12)."""
-    nx = f.shape[0] - 2
+    """u** = U at the forcing points of every cross-section i, eqs (7), (12): the interpolated
+    points, then U = 0 at every point of row (i, j) outside its fluid run
+    fluid_first[j]..fluid_last[j] (inside the wall)."""
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
     for i in prange(1, nx + 1):
         for m in range(j.size):
             buffer[i - 1, m] = weight[m] * f[i, j_nb[m], k_nb[m]]
         for m in range(j.size):
             f[i, j[m], k[m]] = buffer[i - 1, m]
-        for m in range(solid_j.size):
-            f[i, solid_j[m], solid_k[m]] = 0.0
+        for jj in range(1, ny + 1):
+            for kk in range(1, min(fluid_first[jj], nz + 1)):
+                f[i, jj, kk] = 0.0
+            for kk in range(max(fluid_last[jj] + 1, 1), nz + 1):
+                f[i, jj, kk] = 0.0
 
 
 class PipeWall(StageModel):
@@ -123,8 +130,8 @@ class PipeWall(StageModel):
     def force(self, u: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
         """u** = U in place, (7) and (12); the ghost layers of u, v, w refilled."""
         for f, pts, buf in zip((u, v, w), self.points, self.buffers, strict=True):
-            force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, pts.solid_j,
-                       pts.solid_k, buf)
+            force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, *pts.fluid_rows.bounds,
+                       buf)
         fill_velocity_ghosts(u, v, w, self.walled)
 
     def stage(self, u: np.ndarray, v: np.ndarray, w: np.ndarray, k: int, zeta_dt: float) -> None:

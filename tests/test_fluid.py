@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pipebed.engine.flowrate import add_uniform
 from pipebed.engine.fluid import RowExtent
 from pipebed.engine.reference import (
     fitted_order,
@@ -17,6 +18,7 @@ from pipebed.engine.reference import (
 )
 from pipebed.engine.scene import Scene
 from pipebed.engine.simulation import Simulation
+from pipebed.engine.walls import force_wall
 
 
 def test_taylor_green_spatial_order_and_divergence():
@@ -130,3 +132,29 @@ def test_the_predictor_skips_only_cells_inside_the_wall_for_all_three_components
     for name in ("u", "v", "w", "p"):
         np.testing.assert_array_equal(getattr(skipping, name), getattr(whole, name), name)
     np.testing.assert_array_equal(skipping.particles.position, whole.particles.position)
+
+
+def test_the_wall_forcing_and_the_flow_rate_by_rows_are_those_of_the_point_lists(scenes_dir):
+    """(7) and the flow-rate correction walk the cross-section by rows of fluid (k_first..k_last
+    per row) instead of lists of points: the same points, the same values."""
+    sim = Simulation(Scene.from_file(scenes_dir / "first.toml"))
+    rng = np.random.default_rng(4)
+    for pts in sim.wall.points:
+        f = rng.standard_normal(sim.grid.padded)
+        expected = f.copy()
+        targets = pts.weight * expected[1:-1][:, pts.j_nb, pts.k_nb]
+        expected[1:-1, pts.j, pts.k] = targets
+        expected[1:-1, pts.solid_j, pts.solid_k] = 0.0
+        force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, *pts.fluid_rows.bounds,
+                   np.zeros((sim.grid.shape[0], pts.j.size)))
+        np.testing.assert_array_equal(f, expected)
+    flow, u = sim.flow, rng.standard_normal(sim.grid.padded)
+    listed = u[1:-1][:, flow.fj, flow.fk].sum() * sim.grid.dx**2 / sim.grid.shape[0]
+    assert flow.flow_rate(u) == pytest.approx(listed, rel=1e-13)
+    shifted = u.copy()
+    add_uniform(shifted, *flow.rows.bounds, 0.25)
+    expected = u.copy()
+    expected[1:-1, flow.fj, flow.fk] += 0.25
+    np.testing.assert_array_equal(shifted, expected)
+    with pytest.raises(ValueError, match="one run of k"):
+        RowExtent.of_points(np.array([1, 1]), np.array([2, 4]))
