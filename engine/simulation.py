@@ -206,7 +206,8 @@ class Simulation:
     def stage(self, k: int, dt: float) -> None:
         """RK3 stage k (0, 1, 2) of a step of length dt. Every operator that writes velocities
         leaves their ghost layers filled, so each reader (the divergence of (9) first of all)
-        sees the field it acts on; the predictor's are filled here."""
+        sees the field it acts on; the predictor's are filled here, or by the pipe wall's
+        forcing (7), which reads none of them."""
         zeta_dt = rk3.ZETA[k] * dt
         gx = self.flow.gx if self.flow is not None else 0.0
         lap = self._lap
@@ -219,7 +220,8 @@ class Simulation:
                   rk3.ALPHA[k], rk3.BETA[k], rk3.ZETA[k], gx, *self._rows.bounds)
         self._star = [self.u, self.v, self.w]
         self.u, self.v, self.w = us, vs, ws
-        fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
+        if self.wall is None:  # else the pipe wall's forcing, next, fills them after its pass
+            fill_velocity_ghosts(self.u, self.v, self.w, self.walled)
         clock = lap("advection_diffusion", clock)
         for model in self.forcings:
             model.stage(self.u, self.v, self.w, k, zeta_dt)

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pipebed.engine.boundary import fill_velocity_ghosts
 from pipebed.engine.flowrate import add_uniform
 from pipebed.engine.fluid import RowExtent
 from pipebed.engine.reference import (
@@ -148,6 +149,16 @@ def test_the_wall_forcing_and_the_flow_rate_by_rows_are_those_of_the_point_lists
         force_wall(f, pts.j, pts.k, pts.j_nb, pts.k_nb, pts.weight, *pts.fluid_rows.bounds,
                    np.zeros((sim.grid.shape[0], pts.j.size)))
         np.testing.assert_array_equal(f, expected)
+    fields = [rng.standard_normal(sim.grid.padded) for _ in range(3)]
+    fill_velocity_ghosts(*fields, sim.walled)
+    stale = [f.copy() for f in fields]
+    for f in stale:  # the predictor leaves its ghosts to the wall: (7) must not read them
+        for a in range(3):
+            np.moveaxis(f, a, 0)[[0, -1]] = np.nan
+    sim.wall.force(*fields)
+    sim.wall.force(*stale)
+    for f, g in zip(fields, stale, strict=True):
+        np.testing.assert_array_equal(f, g)
     flow, u = sim.flow, rng.standard_normal(sim.grid.padded)
     listed = u[1:-1][:, flow.fj, flow.fk].sum() * sim.grid.dx**2 / sim.grid.shape[0]
     assert flow.flow_rate(u) == pytest.approx(listed, rel=1e-13)
