@@ -18,8 +18,9 @@ cyclic when x is periodic (Sherman-Morrison), with phi_0 = phi_1 and phi_{n+1} =
 walled, solved directly (Thomas) with the elimination factors computed once. The pair (0, 0),
 singular, is solved by a transform along x with its mean set to zero.
 
-The transforms are pyFFTW's (FFTW plans built once per solver, on aligned buffers the solver
-keeps, with Numba's thread count on large grids, ``CELLS_PER_FFTW_THREAD``): REDFT10 (DCT-II)
+The transforms are pyFFTW's (FFTW plans built once per solver with FFTW_MEASURE from saved
+wisdom, ``PLANNER``, on aligned buffers the solver keeps, with Numba's thread count on large
+grids, ``CELLS_PER_FFTW_THREAD``): REDFT10 (DCT-II)
 along walled axes in place, r2c along periodic ones, and back with c2r and REDFT01 (DCT-III).
 FFTW does not normalise; the factor 1 / prod(2 n_walled n_periodic) is folded into the lines
 (their h^2) or the eigenvalues, so the result is scipy.fft's (``norm="backward"``) to round-off.
@@ -32,12 +33,15 @@ memory traffic of the lines, which read the factors once per solve), the (0, 0) 
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Mapping
 from typing import Literal
 
 import numpy as np
 import scipy.fft as sfft
 from numba import get_num_threads, njit, prange
 
+from . import wisdom
 from .boundary import PRESSURE, ghost_x, ghost_y, ghost_z
 from .grid import Grid
 
@@ -46,12 +50,21 @@ try:
 except ImportError:  # the scipy.fft transforms do the work
     pyfftw = None
 
-PLANNER = "FFTW_ESTIMATE"
-"""FFTW's planner flag. ESTIMATE picks the same plan in every process, so a run resumed from its
-checkpoint repeats the interrupted one bit for bit. MEASURE times candidate plans and so picks by
-the machine's load: the same r2c transform of 160 x 96 x 96 gave different round-off in one of
-three fresh processes (tests/test_pressure.py); its transforms were up to 1.0-1.5x faster in a
-probe (planning 0.2-5 s). Plans from saved wisdom would give both: not done."""
+PLANNER = "FFTW_MEASURE"
+"""FFTW's planner flag. MEASURE times candidate plans: at 320 x 96 x 96 on two threads its r2c
+and c2r over y-z took 3.1 + 3.0 ms against ESTIMATE's 4.5 + 8.4 (planning 0.1-0.5 s, once per
+process and transform; PATIENT was no faster; docs/performance.md). Timing picks by the
+machine's load, so two fresh processes may pick different plans and round off differently (seen
+in one of three). The plans therefore come from saved wisdom (engine/wisdom.py): a fresh run
+imports the machine's wisdom file, and a resumed run rebuilds its plans from the wisdom its
+checkpoint holds, the interrupted run's, so it repeats that run bit for bit
+(tests/test_pressure.py)."""
+
+LINE_BLOCK = 8
+"""Consecutive j that one iteration of ``_solve_lines``'s parallel loop sweeps together: each
+step along x then reads LINE_BLOCK * (nz / 2 + 1) contiguous values instead of one row. At
+320 x 96 x 96 (two threads, data fresh from memory) a solve of the lines took 11.8 ms with 1,
+5.5 ms with 8 and 5.5-6.1 ms with 6 to 48 (docs/performance.md)."""
 
 CELLS_PER_FFTW_THREAD = 2**19
 """FFTW gets one thread per this many cells, up to Numba's count: on the shared 2-core machine a
@@ -137,24 +150,34 @@ def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarra
         d'_i = (h2 d_i - d'_{i-1}) inv_i,   phi_{n-1} = d'_{n-1},   phi_i = d'_i - inv_i phi_{i+1},
 
     then, when cyclic, phi -= (phi_0 + phi_{n-1} / gamma) fact z (Sherman-Morrison, z the
-    solution for the corner vector (gamma, 0, ..., 0, 1)); ``s`` (ny, nz) is scratch."""
+    solution for the corner vector (gamma, 0, ..., 0, 1)); ``s`` (ny, nz) is scratch.
+
+    Axis 0 is the slowest: one parallel iteration sweeps ``LINE_BLOCK`` consecutive j at once,
+    i outside, so that each step along i reads a contiguous run of the block's rows (the same
+    operations in the same order per line as one j at a time: the same bits)."""
     n, ny, nz = d.shape
-    for j in prange(ny):
-        k0 = 1 if j == 0 else 0
-        for k in range(k0, nz):
-            d[0, j, k] = h2 * d[0, j, k] * inv[0, j, k]
+    for c in prange((ny + LINE_BLOCK - 1) // LINE_BLOCK):
+        ja = c * LINE_BLOCK
+        je = min(ny, ja + LINE_BLOCK)
+        for j in range(ja, je):
+            for k in range(1 if j == 0 else 0, nz):
+                d[0, j, k] = h2 * d[0, j, k] * inv[0, j, k]
         for i in range(1, n):
-            for k in range(k0, nz):
-                d[i, j, k] = (h2 * d[i, j, k] - d[i - 1, j, k]) * inv[i, j, k]
+            for j in range(ja, je):
+                for k in range(1 if j == 0 else 0, nz):
+                    d[i, j, k] = (h2 * d[i, j, k] - d[i - 1, j, k]) * inv[i, j, k]
         for i in range(n - 2, -1, -1):
-            for k in range(k0, nz):
-                d[i, j, k] -= inv[i, j, k] * d[i + 1, j, k]
+            for j in range(ja, je):
+                for k in range(1 if j == 0 else 0, nz):
+                    d[i, j, k] -= inv[i, j, k] * d[i + 1, j, k]
         if cyclic:
-            for k in range(k0, nz):
-                s[j, k] = (d[0, j, k] + d[n - 1, j, k] / gamma[j, k]) * fact[j, k]
+            for j in range(ja, je):
+                for k in range(1 if j == 0 else 0, nz):
+                    s[j, k] = (d[0, j, k] + d[n - 1, j, k] / gamma[j, k]) * fact[j, k]
             for i in range(n):
-                for k in range(k0, nz):
-                    d[i, j, k] -= s[j, k] * z[i, j, k]
+                for j in range(ja, je):
+                    for k in range(1 if j == 0 else 0, nz):
+                        d[i, j, k] -= s[j, k] * z[i, j, k]
 
 
 def _complex(dtype: str | np.dtype) -> np.dtype:
@@ -166,15 +189,31 @@ class PlannedTransforms:
     """pyFFTW plans over ``axes`` of one real aligned buffer ``real`` (the solver's right-hand
     side and its result): ``forward`` is REDFT10 along ``walled`` (in place), then r2c along
     ``periodic`` into ``hat`` (``real`` itself when no axis is periodic); ``inverse`` undoes it
-    up to the factor ``scale`` = 1 / prod(2 n_walled n_periodic), left to the caller."""
+    up to the factor ``scale`` = 1 / prod(2 n_walled n_periodic), left to the caller.
+
+    Planned with ``PLANNER`` and the process's wisdom (the machine's file imported first);
+    ``wisdom`` is the process's wisdom right after planning, which rebuilds these plans
+    (``replan``, engine/wisdom.py)."""
 
     def __init__(self, shape: tuple[int, ...], walled: tuple[int, ...],
                  periodic: tuple[int, ...], threads: int, dtype: str = "float64") -> None:
-        flags = (PLANNER, "FFTW_DESTROY_INPUT")
+        self.walled, self.periodic, self.threads = walled, periodic, threads
         self.real = pyfftw.zeros_aligned(shape, dtype=dtype)
         self.hat = self.real
+        if periodic:
+            spectral = list(shape)
+            spectral[periodic[-1]] = shape[periodic[-1]] // 2 + 1
+            self.hat = pyfftw.zeros_aligned(tuple(spectral), dtype=_complex(dtype))
         self.scale = 1.0 / float(np.prod([2 * shape[a] for a in walled] +
                                          [shape[a] for a in periodic]))
+        before = wisdom.before_planning()
+        self._plan()
+        self.wisdom = wisdom.after_planning(before)
+
+    def _plan(self, *flags: str) -> None:
+        """The plans, with ``PLANNER`` and ``flags``, on the buffers (zeroed after)."""
+        flags = (PLANNER, "FFTW_DESTROY_INPUT", *flags)
+        walled, periodic, threads = self.walled, self.periodic, self.threads
         self._forward: list[pyfftw.FFTW] = []
         self._inverse: list[pyfftw.FFTW] = []
         if walled:
@@ -185,9 +224,6 @@ class PlannedTransforms:
                 self.real, self.real, axes=walled, direction=["FFTW_REDFT01"] * len(walled),
                 flags=flags, threads=threads))
         if periodic:
-            spectral = list(shape)
-            spectral[periodic[-1]] = shape[periodic[-1]] // 2 + 1
-            self.hat = pyfftw.zeros_aligned(tuple(spectral), dtype=_complex(dtype))
             self._forward.append(pyfftw.FFTW(self.real, self.hat, axes=periodic, flags=flags,
                                              threads=threads))
             self._inverse.insert(0, pyfftw.FFTW(self.hat, self.real, axes=periodic,
@@ -195,6 +231,21 @@ class PlannedTransforms:
                                                 threads=threads))
         self.real[...] = 0.0  # a measuring planner writes into the buffers
         self.hat[...] = 0.0
+
+    def replan(self, saved: wisdom.Wisdom) -> bool:
+        """Rebuild the plans from the wisdom ``saved`` alone (a checkpoint's), so that they are
+        the plans that ``saved`` was planned with; the process's wisdom is left as it was.
+        Where ``saved`` does not know these transforms (another thread count or FFTW build),
+        they are planned afresh and False is returned."""
+        with wisdom.alone(saved):
+            try:
+                self._plan("FFTW_WISDOM_ONLY")
+                self.wisdom = saved
+                return True
+            except RuntimeError:  # "No FFTW wisdom is known for this plan."
+                self._plan()
+                self.wisdom = pyfftw.export_wisdom()
+                return False
 
     def forward(self) -> np.ndarray:
         for plan in self._forward:
@@ -240,6 +291,22 @@ class PoissonSolver:
         self._scale = scale
         if not self.lines:
             self.eig = (self.eig / scale).astype(self.dtype)
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """For the checkpoint: the FFTW wisdom the plans were built with (none on scipy.fft)."""
+        return {"wisdom": wisdom.encode(self.plans.wisdom)} if self.plans is not None else {}
+
+    def load_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Rebuild the plans from a checkpoint's wisdom when it is not theirs, so that the
+        resumed run's transforms round off as the interrupted run's; a checkpoint without
+        wisdom (a device run's, or on scipy.fft) leaves the plans as they are."""
+        if self.plans is None or "wisdom" not in state:
+            return
+        saved = wisdom.decode(state["wisdom"])
+        if saved != self.plans.wisdom and (saved is None or not self.plans.replan(saved)):
+            warnings.warn("the checkpoint's FFTW wisdom does not give this run's transforms "
+                          "(another thread count or FFTW?): they were planned afresh and the "
+                          "resumed run may round off differently", stacklevel=2)
 
     def _axes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(walled, periodic) axes the transforms run along."""
@@ -299,7 +366,11 @@ class PoissonSolver:
             z[-1] = 1.0
             _solve_lines(z, inv, z, self.gamma, fact, 1.0, False, np.zeros_like(mu))
             fact = 1.0 / (1.0 + z[0] + z[-1] / self.gamma)
-        # factored in float64, kept in the fields' type
+        # factored in float64, kept in the fields' type; z decays from both ends (by the root
+        # r < 1 of r^2 - (2 + mu) r + 1 = 0 per cell), and its values below the smallest normal
+        # number are set to 0, a change below round-off that spares the slow subnormal products
+        # (in float32 beyond about 40 cells from the ends at large mu)
+        z[np.abs(z) < np.finfo(self.dtype).tiny] = 0.0
         self.inv, self.z, self.fact, self.gamma = (a.astype(self.dtype)
                                                    for a in (inv, z, fact, self.gamma))
         self._s = np.zeros(mu.shape, dtype=_complex(self.dtype) if self.cross_periodic

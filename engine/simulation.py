@@ -330,6 +330,8 @@ class Simulation:
         }
         for model in self.forcings + self.corrections:
             state.update({f"{model.name}.{k}": v for k, v in model.state_arrays().items()})
+        if isinstance(self.pressure, PoissonSolver):  # the FFTW wisdom of its plans
+            state.update({f"pressure.{k}": v for k, v in self.pressure.state_arrays().items()})
         return state
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
@@ -342,3 +344,6 @@ class Simulation:
             prefix = f"{model.name}."
             model.load_state({k.removeprefix(prefix): v for k, v in state.items()
                               if k.startswith(prefix)})
+        if isinstance(self.pressure, PoissonSolver):
+            self.pressure.load_state({k.removeprefix("pressure."): v for k, v in state.items()
+                                      if k.startswith("pressure.")})

@@ -6,11 +6,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipebed.engine import pressure
+from pipebed.engine import pressure, wisdom
 from pipebed.engine.boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
 from pipebed.engine.grid import Grid
 from pipebed.engine.pressure import PoissonSolver, correct, divergence
@@ -128,13 +129,139 @@ print(hashlib.sha1(plans.forward().tobytes()).hexdigest())
 """
 
 
+def in_fresh_process(script: str, *args: str, wisdom_file: Path | str) -> list[str]:
+    """The words ``script`` prints, run in a new interpreter on one thread with
+    ``wisdom_file`` as the machine's wisdom file."""
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1", wisdom.ENV: str(wisdom_file)}
+    return subprocess.run([sys.executable, "-c", script, *args], check=True,
+                          capture_output=True, text=True, env=env).stdout.split()
+
+
 @pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
-def test_planned_transforms_give_the_same_bits_in_every_process():
-    """A resumed run repeats the interrupted one bit for bit only if its transforms round off the
-    same way: the plans are chosen without timing (FFTW_ESTIMATE). With FFTW_MEASURE the same
-    transform gave different round-off in one of three fresh processes on the loaded machine,
-    none of eight when it was quieter: this catches a timed planner only sometimes."""
-    runs = [subprocess.run([sys.executable, "-c", PLANNED], check=True, capture_output=True,
-                           text=True, env={**os.environ, "NUMBA_NUM_THREADS": "1"}).stdout
-            for _ in range(4)]
-    assert len(set(runs)) == 1, runs
+def test_fresh_processes_plan_alike_through_the_machines_wisdom_file(tmp_path):
+    """The planner times candidate plans (FFTW_MEASURE), which gave different round-off in one
+    of three fresh processes on the loaded machine: the first process writes the machine's
+    wisdom file and the others plan from it, so every one rounds off the same way."""
+    assert pressure.PLANNER == "FFTW_MEASURE"
+    path = tmp_path / "fftw-wisdom"
+    runs = [in_fresh_process(PLANNED, wisdom_file=path) for _ in range(4)]
+    assert len({tuple(r) for r in runs}) == 1, runs
+    assert wisdom.read_file(path) is not None
+
+
+RESUMED = """
+import hashlib
+import sys
+import numpy as np
+from pipebed.engine import pressure
+from pipebed.engine.boundary import fill_velocity_ghosts
+from pipebed.engine.scene import Scene
+from pipebed.engine.simulation import Simulation
+mode, checkpoint, pressure.PLANNER = sys.argv[1:]
+sim = Simulation(Scene.model_validate({
+    "fluid": {"density": 1000.0, "kinematic_viscosity": 1e-6},
+    "domain": {"kind": "pipe", "diameter": 5e-3, "length": 1.2e-2, "box_width": 6e-3},
+    "flow": {"bulk_velocity": 0.18}, "gravity": [0, 0, 0],
+    "numerics": {"dx": 2.5e-4, "dt": 3e-4}, "run": {"steps": 4}}))
+def fields():
+    return hashlib.sha1(b"".join(getattr(sim, f).tobytes() for f in "uvwp")).hexdigest()
+def transform():  # the round-off of the forward transforms as planned
+    plans = sim.pressure.plans
+    plans.real[...] = np.random.default_rng(0).standard_normal(plans.real.shape)
+    return hashlib.sha1(plans.forward().tobytes()).hexdigest()
+if mode == "whole":  # 4 steps from a random flow (a phi to solve for), the checkpoint after 2
+    rng = np.random.default_rng(1)
+    for f in (sim.u, sim.v, sim.w):
+        f[1:-1, 1:-1, 1:-1] += 0.01 * rng.standard_normal(sim.grid.shape)
+    fill_velocity_ghosts(sim.u, sim.v, sim.w, sim.walled)
+    sim.run_steps(2)
+    np.savez(checkpoint, **sim.state_arrays())
+    sim.run_steps(2)
+    print(fields(), transform())
+if mode == "resume":  # the last 2 steps from the checkpoint, on the machine's plans first
+    own = transform()
+    with np.load(checkpoint) as data:
+        sim.load_state({k: data[k] for k in data.files})
+    sim.run_steps(2)
+    print(fields(), own)
+"""
+
+
+@pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
+def test_a_run_resumed_in_a_fresh_process_plans_from_its_checkpoints_wisdom(tmp_path):
+    """The pipe (48 x 24 x 24) run 4 steps in one process, and resumed after 2 from its
+    checkpoint in another, whose machine wisdom file holds other plans of the same transforms
+    (FFTW_PATIENT's or FFTW_EXHAUSTIVE's, made in a third process ("plan"), which a measuring
+    planner takes; made again until their round-off differs from the first process's plans):
+    the resumed run rebuilds its plans from the checkpoint's wisdom and ends bit for bit where
+    the unbroken run ended."""
+    checkpoint = tmp_path / "checkpoint.npz"
+    whole, transform = in_fresh_process(RESUMED, "whole", str(checkpoint), "FFTW_MEASURE",
+                                        wisdom_file=tmp_path / "first")
+    for attempt in range(6):
+        foreign = tmp_path / f"other-{attempt}"
+        in_fresh_process(RESUMED, "plan", str(checkpoint),
+                         ("FFTW_PATIENT", "FFTW_EXHAUSTIVE")[attempt % 2], wisdom_file=foreign)
+        resumed, own = in_fresh_process(RESUMED, "resume", str(checkpoint), "FFTW_MEASURE",
+                                        wisdom_file=foreign)
+        assert resumed == whole
+        if own != transform:  # the other plans do round off differently
+            break
+    assert own != transform, "no plan other than the first process's was found to resume on"
+
+
+@pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
+def test_the_wisdom_file_is_replaced_atomically_and_a_corrupt_or_foreign_one_is_ignored(
+        tmp_path, monkeypatch):
+    path = tmp_path / "fftw-wisdom"
+    known = pressure.pyfftw.export_wisdom()
+    wisdom.write_file(path, known)
+    assert wisdom.read_file(path) == known
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left
+    path.write_bytes(b"pipebed fftw wisdom: another machine\n" + b"\0".join(known))
+    assert wisdom.read_file(path) is None
+    path.write_bytes(b"\xff\x00 not wisdom")
+    assert wisdom.read_file(path) is None
+    path.write_bytes(wisdom.machine() + b"\n(fftw-3 garbage\0(\0)")  # FFTW refuses the texts
+    monkeypatch.setenv(wisdom.ENV, str(path))
+    monkeypatch.setattr(wisdom, "_read", False)  # as in a fresh process: it reads the file first
+    grid = Grid((8, 22, 26), 0.1)
+    with wisdom.alone((b"", b"", b"")):  # and knows no wisdom before
+        solver = PoissonSolver(grid)
+        assert wisdom.read_file(path) == pressure.pyfftw.export_wisdom()  # replaced by good
+    phi = solver.solve(random_rhs(grid))
+    reference = PoissonSolver(grid, backend="scipy").solve(random_rhs(grid))
+    np.testing.assert_allclose(phi, reference, rtol=0, atol=1e-12 * np.abs(phi).max())
+
+
+def entries(known: wisdom.Wisdom) -> list[bytes]:
+    """The lines of wisdom texts, sorted (FFTW exports its table in no fixed order)."""
+    return sorted(b"".join(known).splitlines())
+
+
+@pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
+def test_a_checkpoints_wisdom_rebuilds_the_plans_or_warns_where_it_cannot():
+    """Wisdom that is the plans' own changes nothing; another's rebuilds them from it alone
+    (the process's wisdom left as it was); wisdom that does not know the transforms warns and
+    plans afresh; a checkpoint without wisdom (a device run's) keeps the plans."""
+    grid = Grid((12, 14, 10), 0.1, ("y-", "y+"))
+    solver = PoissonSolver(grid)
+    rhs = random_rhs(grid)
+    phi = solver.solve(rhs)
+    state = solver.state_arrays()
+    plans = solver.plans._forward
+    solver.load_state(state)
+    assert solver.plans._forward is plans
+    solver.load_state({})
+    assert solver.plans._forward is plans
+    process = pressure.pyfftw.export_wisdom()
+    other = PoissonSolver(grid)
+    other.plans.wisdom = pressure.pyfftw.export_wisdom()[:2] + (b"",)
+    other.load_state(state)
+    assert other.plans.wisdom == solver.plans.wisdom
+    assert other.plans._forward is not plans
+    assert entries(pressure.pyfftw.export_wisdom()) == entries(process)
+    np.testing.assert_array_equal(other.solve(rhs), phi)
+    with pytest.warns(UserWarning, match="planned afresh"):
+        other.load_state({"wisdom": wisdom.encode((b"", b"", b""))})
+    np.testing.assert_allclose(other.solve(rhs), phi, rtol=0, atol=1e-12 * np.abs(phi).max())
