@@ -8,12 +8,14 @@ float64 field of the grid's cells, taken in the same run (the yardstick of issue
 loaded machine inflates numerator and denominator alike. Per grid (nx x ny x nz) it prints:
 
 1. the particle-free pipe's step (three RK3 stages, seamless wall, flow-rate control) with the
-   pressure solver on scipy.fft (before) and on planned pyFFTW transforms (after), the two
-   simulations stepped in turn, by part (``Simulation.timers``), ``--stat`` over ``--steps``
-   rounds of one step each;
-2. one projection (9)-(11) split into its passes, for both backends and for the pipe's box as it
-   is (periodic in y and z: complex transforms) and as walled in y and z (real DCTs and real
-   lines, lever 1), rounds alternated, ``--stat`` over ``--repeat``;
+   pressure solver on scipy.fft, on pyFFTW as it was before the saved wisdom (FFTW_ESTIMATE
+   plans, the lines one j at a time: "fftw before") and on pyFFTW now (FFTW_MEASURE plans from
+   wisdom, the lines in blocks of ``LINE_BLOCK`` j), the simulations stepped in turn, by part
+   (``Simulation.timers``), ``--stat`` over ``--steps`` rounds of one step each;
+2. one projection (9)-(11) split into its passes, for these solvers on the pipe's box as it is
+   (periodic in y and z: complex transforms), and on scipy.fft and pyFFTW for the box walled in
+   y and z (real DCTs and real lines, lever 1), rounds alternated, ``--stat`` over
+   ``--repeat``;
 3. the passes that fusing the correction took out, timed alone: the padded copy of phi and its
    ghost fill that the correction read before, and the ghost fills of u, v, w, p that now run
    inside the correction's pass.
@@ -22,6 +24,7 @@ loaded machine inflates numerator and denominator alike. Per grid (nx x ny x nz)
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -29,14 +32,42 @@ import numpy as np
 from bench_fluid import scene_for
 from numba import get_num_threads
 
+from pipebed.engine import pressure, wisdom
 from pipebed.engine.boundary import PRESSURE, fill_ghosts, fill_velocity_ghosts
 from pipebed.engine.grid import Grid
 from pipebed.engine.pressure import PoissonSolver, _solve_lines, correct, divergence
 from pipebed.engine.simulation import Simulation
 
-BACKENDS = ("scipy", "fftw")
 BOXES = {"periodic y-z": (), "walled y-z": ("y-", "y+", "z-", "z+")}
 STATISTIC: Callable[[list[float]], float] = np.median
+
+
+def fftw_before(grid: Grid) -> PoissonSolver:
+    """The pyFFTW solver as it was before the saved wisdom: FFTW_ESTIMATE plans, made without
+    the process's wisdom (which an estimating planner would take) and without writing the
+    machine's wisdom file, and the lines one j at a time."""
+    wisdom.before_planning()  # the machine's file read now, not inside the block below
+    planner, path = pressure.PLANNER, os.environ.get(wisdom.ENV)
+    pressure.PLANNER, os.environ[wisdom.ENV] = "FFTW_ESTIMATE", ""
+    try:
+        with wisdom.alone((b"", b"", b"")):
+            solver = PoissonSolver(grid, backend="fftw")
+    finally:
+        pressure.PLANNER = planner
+        if path is None:
+            del os.environ[wisdom.ENV]
+        else:
+            os.environ[wisdom.ENV] = path
+    solver.line_block = 1
+    return solver
+
+
+SOLVERS: dict[str, Callable[[Grid], PoissonSolver]] = {
+    "scipy": lambda grid: PoissonSolver(grid, backend="scipy"),
+    "fftw before": fftw_before,
+    "fftw": lambda grid: PoissonSolver(grid, backend="fftw"),
+}
+WALLED_SOLVERS = ("scipy", "fftw")
 
 
 def copy_time(shape: tuple[int, int, int], repeat: int) -> float:
@@ -52,17 +83,18 @@ def copy_time(shape: tuple[int, int, int], repeat: int) -> float:
 
 
 def step_parts(shape: tuple[int, int, int], steps: int) -> dict[str, dict[str, float]]:
-    """Seconds per step by part of the pipe, per backend, the simulations stepped in turn."""
+    """Seconds per step by part of the pipe, per solver, the simulations stepped in turn."""
     nx, ny, _ = shape
     sims = {}
-    for backend in BACKENDS:
+    for name, solver in SOLVERS.items():
         sim = Simulation(scene_for(ny, nx, True))
-        sim.pressure = PoissonSolver(sim.grid, backend=backend)
+        sim.pressure = solver(sim.grid)
         sim.run_steps(2)  # compile, plan and warm up
-        sims[backend] = sim
-    rounds: dict[str, list[dict[str, float]]] = {b: [] for b in BACKENDS}
+        sims[name] = sim
+    rounds: dict[str, list[dict[str, float]]] = {b: [] for b in SOLVERS}
+    names = list(SOLVERS)
     for r in range(steps):
-        for backend in BACKENDS[:: 1 if r % 2 == 0 else -1]:  # either one first, in turn
+        for backend in names[:: 1 if r % 2 == 0 else -1]:  # the order reversed in turn
             sim = sims[backend]
             sim.timers.clear()
             start = time.perf_counter()
@@ -120,7 +152,7 @@ def solve_split(solver: PoissonSolver, repeat: int) -> list[dict[str, float]]:
         t1 = time.perf_counter()
         line = solver._x_line(hat[:, 0, 0] * solver._scale)
         _solve_lines(hat, solver.inv, solver.z, solver.gamma, solver.fact, solver._h2,
-                     solver.cyclic, solver._s)
+                     solver.cyclic, solver._s, solver.line_block)
         hat[:, 0, 0] = line
         t2 = time.perf_counter()
         if solver.plans is not None:
@@ -175,14 +207,17 @@ def main() -> None:
             return f"{seconds * per_cell:6.1f} ns/cell {seconds / copy:6.1f} copies"
 
         steps = step_parts(shape, args.steps)  # type: ignore[arg-type]
-        print("  pipe step (3 stages), rounds of one step:  scipy | fftw | ratio")
+        print("  pipe step (3 stages), rounds of one step:  " + " | ".join(SOLVERS) +
+              " | fftw / fftw before")
         for part in steps["scipy"]:
-            a, b = steps["scipy"][part], steps["fftw"][part]
-            print(f"    {part:20s} {show(a)} | {show(b)} | {b / a:.2f}")
+            cells = " | ".join(show(steps[name][part]) for name in SOLVERS)
+            ratio = steps["fftw"][part] / steps["fftw before"][part]
+            print(f"    {part:20s} {cells} | {ratio:.2f}")
 
         rng = np.random.default_rng(2)
-        solvers = {(box, backend): PoissonSolver(Grid(shape, 1.0, walls), backend=backend)
-                   for box, walls in BOXES.items() for backend in BACKENDS}
+        solvers = {(box, name): make(Grid(shape, 1.0, walls))
+                   for box, walls in BOXES.items() for name, make in SOLVERS.items()
+                   if walls == () or name in WALLED_SOLVERS}
         fields = {box: velocity_fields(Grid(shape, 1.0, walls)) for box, walls in BOXES.items()}
         for (box, _), s in solvers.items():  # compile the kernels on each dtype and warm up
             projection_parts(s, fields[box], rng)

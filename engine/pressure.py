@@ -61,8 +61,9 @@ checkpoint holds, the interrupted run's, so it repeats that run bit for bit
 (tests/test_pressure.py)."""
 
 LINE_BLOCK = 8
-"""Consecutive j that one iteration of ``_solve_lines``'s parallel loop sweeps together: each
-step along x then reads LINE_BLOCK * (nz / 2 + 1) contiguous values instead of one row. At
+"""Consecutive j that one iteration of ``_solve_lines``'s parallel loop sweeps together
+(``PoissonSolver.line_block``): each step along x then reads LINE_BLOCK * (nz / 2 + 1)
+contiguous values instead of one row. At
 320 x 96 x 96 (two threads, data fresh from memory) a solve of the lines took 11.8 ms with 1,
 5.5 ms with 8 and 5.5-6.1 ms with 6 to 48 (docs/performance.md)."""
 
@@ -143,7 +144,7 @@ def _divide(hat: np.ndarray, eig: np.ndarray) -> None:
 
 @njit(parallel=True, cache=True)
 def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarray,
-                 fact: np.ndarray, h2: float, cyclic: bool, s: np.ndarray) -> None:
+                 fact: np.ndarray, h2: float, cyclic: bool, s: np.ndarray, block: int) -> None:
     """In place along axis 0, for every (j, k) but (0, 0): Thomas elimination of
     phi_{i-1} + b_i phi_i + phi_{i+1} = h2 d_i with the factors inv_i = 1 / (b_i - inv_{i-1})
 
@@ -152,13 +153,14 @@ def _solve_lines(d: np.ndarray, inv: np.ndarray, z: np.ndarray, gamma: np.ndarra
     then, when cyclic, phi -= (phi_0 + phi_{n-1} / gamma) fact z (Sherman-Morrison, z the
     solution for the corner vector (gamma, 0, ..., 0, 1)); ``s`` (ny, nz) is scratch.
 
-    Axis 0 is the slowest: one parallel iteration sweeps ``LINE_BLOCK`` consecutive j at once,
-    i outside, so that each step along i reads a contiguous run of the block's rows (the same
-    operations in the same order per line as one j at a time: the same bits)."""
+    Axis 0 is the slowest: one parallel iteration sweeps ``block`` consecutive j at once (i
+    outside), so that each step along i reads a contiguous run of ``block`` rows, not one row
+    75 KB from the next (``LINE_BLOCK``); each line sees the same operations in the same order
+    for any ``block``, so the same bits."""
     n, ny, nz = d.shape
-    for c in prange((ny + LINE_BLOCK - 1) // LINE_BLOCK):
-        ja = c * LINE_BLOCK
-        je = min(ny, ja + LINE_BLOCK)
+    for c in prange((ny + block - 1) // block):
+        ja = c * block
+        je = min(ny, ja + block)
         for j in range(ja, je):
             for k in range(1 if j == 0 else 0, nz):
                 d[0, j, k] = h2 * d[0, j, k] * inv[0, j, k]
@@ -272,6 +274,7 @@ class PoissonSolver:
         self.periodic_axes = tuple(a for a in range(3) if grid.periodic[a])
         self.wall_axes = tuple(a for a in range(3) if not grid.periodic[a])
         self.lines = grid.shape[0] > 2 and (lines is None or lines)
+        self.line_block = LINE_BLOCK
         if self.lines:
             self._factor_lines()
         else:
@@ -364,7 +367,7 @@ class PoissonSolver:
         if self.cyclic:
             z[0] = self.gamma
             z[-1] = 1.0
-            _solve_lines(z, inv, z, self.gamma, fact, 1.0, False, np.zeros_like(mu))
+            _solve_lines(z, inv, z, self.gamma, fact, 1.0, False, np.zeros_like(mu), LINE_BLOCK)
             fact = 1.0 / (1.0 + z[0] + z[-1] / self.gamma)
         # factored in float64, kept in the fields' type; z decays from both ends (by the root
         # r < 1 of r^2 - (2 + mu) r + 1 = 0 per cell), and its values below the smallest normal
@@ -431,7 +434,7 @@ class PoissonSolver:
             line = self._x_line(hat[:, 0, 0].astype(np.result_type(hat.dtype, np.float64))
                                 * self._scale)
             _solve_lines(hat, self.inv, self.z, self.gamma, self.fact, self._h2, self.cyclic,
-                         self._s)
+                         self._s, self.line_block)
             hat[:, 0, 0] = line
         else:
             hat = np.ascontiguousarray(hat)

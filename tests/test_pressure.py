@@ -87,6 +87,29 @@ def test_without_pyfftw_the_solver_falls_back_to_scipy(monkeypatch):
     assert np.abs(div).max() * grid.dx < 1e-12
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_the_lines_give_the_same_bits_in_any_block_of_j_and_z_holds_no_subnormals(dtype):
+    """``_solve_lines`` sweeps blocks of consecutive j together: every block size gives the
+    bits of one j at a time. The Sherman-Morrison z decays from both ends of the cyclic lines
+    (to 1e-60 in the middle of these 120 cells at the largest mu); its values below the
+    smallest normal number are 0, no subnormal is left for the products to slow down on."""
+    grid = Grid((120, 12, 10), 0.1, (), dtype)
+    solver = PoissonSolver(grid)
+    tiny = np.finfo(dtype).tiny
+    assert not np.any((solver.z != 0) & (np.abs(solver.z) < tiny))
+    assert np.any(solver.z == 0)
+    rng = np.random.default_rng(4)
+    hat = (rng.standard_normal(solver.z.shape) + 1j * rng.standard_normal(solver.z.shape))
+    results = []
+    for block in (1, 5, 12):
+        d = hat.astype(solver._s.dtype)
+        pressure._solve_lines(d, solver.inv, solver.z, solver.gamma, solver.fact, solver._h2,
+                              solver.cyclic, solver._s, block)
+        results.append(d)
+    for d in results[1:]:
+        np.testing.assert_array_equal(d, results[0])
+
+
 @pytest.mark.parametrize("walls", WALLS)
 def test_the_correction_reads_phi_unpadded_and_fills_the_ghosts_as_fill_ghosts_does(walls):
     """(10)-(11) with phi's neighbour past the last cell taken as its ghost fill would set it
