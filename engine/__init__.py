@@ -1,5 +1,13 @@
 """pipebed engine: particle-resolved pipe flows with beds of spheres of two sizes."""
 
+import os
+
+# OpenMP's idle threads sleep at once instead of spinning: FFTW's threads (the pyfftw wheel's
+# libgomp) and Numba's take turns every stage, and a runtime still spinning holds the cores that
+# the other's next parallel region needs. Read when a runtime starts, so set before pyfftw and
+# Numba's threads load; a value the user set wins (docs/performance.md, bench_omp_wait.py).
+os.environ.setdefault("GOMP_SPINCOUNT", "0")
+
 from pipebed import __version__  # noqa: E402 (one version, pipebed/__init__.py)
 
 # The kernel cache is chosen before any kernel is defined (engine/cache.py).

@@ -288,3 +288,21 @@ def test_a_checkpoints_wisdom_rebuilds_the_plans_or_warns_where_it_cannot():
     with pytest.warns(UserWarning, match="planned afresh"):
         other.load_state({"wisdom": wisdom.encode((b"", b"", b""))})
     np.testing.assert_allclose(other.solve(rhs), phi, rtol=0, atol=1e-12 * np.abs(phi).max())
+
+
+SPIN = """
+import os
+import pipebed.engine
+print(os.environ["GOMP_SPINCOUNT"])
+"""
+
+
+def test_the_engine_lets_idle_openmp_threads_sleep_unless_told_otherwise():
+    """FFTW's and Numba's OpenMP threads take turns on the cores: the engine's import sets
+    GOMP_SPINCOUNT=0 before either runtime starts (a value set beforehand is kept)."""
+    env = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    for given, expected in ((None, "0"), ("300000", "300000")):
+        run_env = env if given is None else {**env, "GOMP_SPINCOUNT": given}
+        out = subprocess.run([sys.executable, "-c", SPIN], check=True, capture_output=True,
+                             text=True, env=run_env).stdout.split()
+        assert out == [expected]
