@@ -18,7 +18,10 @@ loaded machine inflates numerator and denominator alike. Per grid (nx x ny x nz)
    ``--repeat``;
 3. the passes that fusing the correction took out, timed alone: the padded copy of phi and its
    ghost fill that the correction read before, and the ghost fills of u, v, w, p that now run
-   inside the correction's pass.
+   inside the correction's pass;
+4. the tridiagonal lines alone (``_solve_lines``) per block of consecutive j (``--blocks``,
+   ``LINE_BLOCK``), in float64 and float32, on data fresh from memory (a 320 MB array written
+   before each round), block sizes alternated, ``--stat`` over ``--repeat`` rounds.
 """
 
 from __future__ import annotations
@@ -164,6 +167,30 @@ def solve_split(solver: PoissonSolver, repeat: int) -> list[dict[str, float]]:
     return out
 
 
+def line_blocks(shape: tuple[int, int, int], blocks: list[int],
+                repeat: int) -> dict[str, dict[int, float]]:
+    """Seconds of the lines of one solve of the pipe's box per dtype and block of j."""
+    evict = np.empty(40_000_000)
+    out = {}
+    for dtype in ("float64", "float32"):
+        solver = PoissonSolver(Grid(shape, 1.0, (), dtype))
+        np.copyto(solver.rhs, np.random.default_rng(4).standard_normal(shape))
+        spectrum = solver.plans.forward().copy()
+        times: dict[int, list[float]] = {b: [] for b in blocks}
+        for r in range(repeat + 1):
+            for block in blocks[:: 1 if r % 2 == 0 else -1]:
+                hat = solver.plans.hat
+                np.copyto(hat, spectrum)
+                evict[:] = 1.0
+                start = time.perf_counter()
+                _solve_lines(hat, solver.inv, solver.z, solver.gamma, solver.fact, solver._h2,
+                             solver.cyclic, solver._s, block)
+                if r:  # the first round compiles
+                    times[block].append(time.perf_counter() - start)
+        out[dtype] = {b: summary(t) for b, t in times.items()}
+    return out
+
+
 def summary(times: list[float]) -> float:
     """The statistic of ``--stat`` over rounds: the median, or the minimum (the least disturbed
     round, when other processes share the cores)."""
@@ -191,6 +218,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=7)
     ap.add_argument("--repeat", type=int, default=9)
     ap.add_argument("--stat", choices=("median", "min"), default="median")
+    ap.add_argument("--blocks", default="1,2,4,8,16,48", help="blocks of j for the lines")
     args = ap.parse_args()
     global STATISTIC
     STATISTIC = np.median if args.stat == "median" else np.min
@@ -250,6 +278,12 @@ def main() -> None:
         for name, label in (("phi", "padded copy of phi + its ghost fill"),
                             ("ghosts", "ghost fill of u, v, w, p (4 calls)")):
             print(f"    {label:36s} {show(summary(removed[name][1:]))}")
+
+        blocks = [int(b) for b in args.blocks.split(",")]
+        print("  the lines alone, fresh data, per block of j (LINE_BLOCK):")
+        for dtype, by_block in line_blocks(shape, blocks, args.repeat).items():  # type: ignore[arg-type]
+            for block, seconds in by_block.items():
+                print(f"    {dtype} block {block:3d}  {seconds * 1e3:6.2f} ms  {show(seconds)}")
 
 if __name__ == "__main__":
     main()

@@ -63,9 +63,10 @@ checkpoint holds, the interrupted run's, so it repeats that run bit for bit
 LINE_BLOCK = 8
 """Consecutive j that one iteration of ``_solve_lines``'s parallel loop sweeps together
 (``PoissonSolver.line_block``): each step along x then reads LINE_BLOCK * (nz / 2 + 1)
-contiguous values instead of one row. At
-320 x 96 x 96 (two threads, data fresh from memory) a solve of the lines took 11.8 ms with 1,
-5.5 ms with 8 and 5.5-6.1 ms with 6 to 48 (docs/performance.md)."""
+contiguous values instead of one row. At 320 x 96 x 96 (two threads, data fresh from memory)
+a solve of the lines took 11.8 ms with 1, 5.5 ms with 8 and 5.5-6.1 ms with 6 to 48 on the quiet
+machine; 21.2 ms with 1, 13.0 with 8 and 13.1-13.8 with 16-48 under load (bench_pressure.py,
+docs/performance.md)."""
 
 CELLS_PER_FFTW_THREAD = 2**19
 """FFTW gets one thread per this many cells, up to Numba's count: on the shared 2-core machine a
