@@ -14,6 +14,16 @@ as a second package and every row is timed for both, the two calls alternated, s
 ratio old / new comes from the same process on the same (shared, noisy) machine:
 
     NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_ibm.py [--repeat 5] [--baseline REV]
+
+With ``--steps N`` it times instead the full step of case 3 (all models: contacts,
+lubrication, pipe wall, flow-rate control) as ``Simulation`` runs it, N steps after two
+warm-up steps, and splits the particles' share of each RK stage: ``begin_stage`` (booked under
+advection_diffusion by ``Simulation.stage``), each IBM kernel of ``stage`` and the particle
+update (``engine.contacts.advance``); with ``--baseline REV`` a second ``Simulation`` runs
+the IBM and contact packages of REV (``engine/contacts/*.py`` loaded the same way), the two
+simulations stepped in turn:
+
+    NUMBA_NUM_THREADS=2 .venv/bin/python benchmarks/bench_ibm.py --steps 5 [--baseline REV]
 """
 
 from __future__ import annotations
@@ -44,26 +54,37 @@ from pipebed.engine.simulation import Simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "scenes" / "case3.toml"
-MODULES = ("kernels", "integrals", "model", "__init__")
+PACKAGES = {"ibm": ("kernels", "integrals", "model", "__init__"),
+            "contacts": ("diagnostics", "forces", "integration", "jit", "laws", "neighbours",
+                         "state", "__init__")}
+KERNELS = ("place_markers", "marker_slabs", "sort_into_slabs", "sort_by_slab", "near_boundary",
+           "kept_shares", "interpolate", "marker_forces", "spread", "refresh_ghosts",
+           "refresh_near_ghosts", "marker_moments", "internal_integrals", "advance")
 
 
-def load_baseline(rev: str) -> ModuleType:
-    """The ``engine/ibm`` package of git revision ``rev``, imported as ``ibm_<sha>`` from
-    ``.cache/ibm_baseline`` (kept, so its kernels stay in the Numba cache between runs)."""
+def load_baseline(rev: str, package: str = "ibm") -> ModuleType:
+    """The ``engine/<package>`` package (``ibm`` or ``contacts``) of git revision ``rev``,
+    imported as ``<package>_<sha>`` from ``.cache/ibm_baseline`` (kept, so its kernels stay in
+    the Numba cache between runs); an IBM baseline imports the contacts baseline of the same
+    revision."""
     sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, check=True, capture_output=True,
                          text=True).stdout.strip()
-    name = f"ibm_{sha[:10]}"
+    name = f"{package}_{sha[:10]}"
     base = ROOT / ".cache" / "ibm_baseline"
     folder = base / name
     folder.mkdir(parents=True, exist_ok=True)
-    for module in MODULES:
-        text = subprocess.run(["git", "show", f"{sha}:engine/ibm/{module}.py"], cwd=ROOT,
+    if package == "ibm":
+        load_baseline(rev, "contacts")
+    for module in PACKAGES[package]:
+        text = subprocess.run(["git", "show", f"{sha}:engine/{package}/{module}.py"], cwd=ROOT,
                               check=True, capture_output=True, text=True).stdout
         target = folder / f"{module}.py"
-        text = text.replace("pipebed.engine.ibm.", f"{name}.")
+        for pkg in PACKAGES:
+            text = text.replace(f"pipebed.engine.{pkg}.", f"{pkg}_{sha[:10]}.")
         if not target.is_file() or target.read_text() != text:
             target.write_text(text)
-    sys.path.insert(0, str(base))
+    if str(base) not in sys.path:
+        sys.path.insert(0, str(base))
     # its own Numba cache folder: the engine's is renamed whenever an engine kernel changes
     saved = config.CACHE_DIR
     config.CACHE_DIR = str(base / "numba")
@@ -71,6 +92,98 @@ def load_baseline(rev: str) -> ModuleType:
         return importlib.import_module(name)
     finally:
         config.CACHE_DIR = saved
+
+
+def _timed(module: ModuleType, name: str, spent: dict[str, float]) -> None:
+    """Replace ``module.name`` by a wrapper that adds its wall time to ``spent[name]``."""
+    fn = getattr(module, name)
+
+    def wrapper(*args: Any) -> object:
+        t0 = time.perf_counter()
+        out = fn(*args)
+        spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    setattr(module, name, wrapper)
+
+
+def full_step(pkg: ModuleType, scene: Scene) -> tuple[Simulation, dict[str, float]]:
+    """A ``Simulation`` of ``scene`` whose particles run the IBM package ``pkg`` (its model
+    module's kernels and ``advance`` wrapped by ``_timed``; ``begin_stage`` timed as well, and
+    the kernel time inside it as ``begin kernels``), and the dict of seconds spent per part."""
+    spent: dict[str, float] = {}
+    model_module = pkg.model
+    for name in KERNELS:
+        if hasattr(model_module, name):
+            _timed(model_module, name, spent)
+
+    class Sim(Simulation):
+        def _particle_model_class(self) -> Any:
+            return model_module.ParticleModel
+
+    sim = Sim(scene)
+    model = sim.particle_model
+    begin = model.begin_stage
+
+    def timed_begin(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
+        inner = sum(spent.get(k, 0.0) for k in KERNELS)
+        t0 = time.perf_counter()
+        begin(u, v, w)
+        spent["begin_stage"] = spent.get("begin_stage", 0.0) + time.perf_counter() - t0
+        spent["begin kernels"] = (spent.get("begin kernels", 0.0)
+                                  + sum(spent.get(k, 0.0) for k in KERNELS) - inner)
+
+    model.begin_stage = timed_begin  # type: ignore[method-assign]
+    return sim, spent
+
+
+def step_table(scene_path: Path, steps: int, baseline: str | None) -> None:
+    """The full case-3 step, old and new stepped in turn (``--steps``)."""
+    scene = Scene.from_file(scene_path, ["run.steps=1000000"])
+    packages = {"new": ibm} if baseline is None else {"old": load_baseline(baseline),
+                                                      "new": ibm}
+    runs = {}
+    for label, pkg in packages.items():
+        sim, spent = full_step(pkg, scene)
+        sim.run_steps(2)
+        runs[label] = (sim, spent, [0.0])
+    for sim, spent, _ in runs.values():
+        sim.timers.clear()
+        spent.clear()
+    for _ in range(steps):
+        for sim, _, wall in runs.values():
+            t0 = time.perf_counter()
+            sim.step()
+            wall[0] += time.perf_counter() - t0
+    sim = next(iter(runs.values()))[0]
+    n_cells = sim.grid.n_cells
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"numba threads {numba.get_num_threads()}, load average {os.getloadavg()[0]:.1f}")
+    print(f"grid {sim.grid.shape}, {len(sim.particles)} particles, "
+          f"{sim.particle_model.X.shape[0]} markers, {steps} steps each after 2 warm-up steps")
+    cols = list(runs)
+    print("| part | " + " | ".join(f"{c}: ns/cell/step" for c in cols) + " | "
+          + " | ".join(f"{c}: ms a stage" for c in cols) + " |")
+    print("| --- |" + " ---: |" * (2 * len(cols)))
+
+    def row(label: str, values: list[float]) -> None:
+        per_step = [v / steps for v in values]
+        print(f"| {label} | " + " | ".join(f"{1e9 * v / n_cells:.1f}" for v in per_step) + " | "
+              + " | ".join(f"{1e3 * v / 3:.2f}" for v in per_step) + " |")
+
+    row("whole step", [wall[0] for _, _, wall in runs.values()])
+    for part in sorted({k for sim, _, _ in runs.values() for k in sim.timers}):
+        row(f"timer {part}", [s.timers.get(part, 0.0) for s, _, _ in runs.values()])
+    row("particles: begin_stage + particles timer",
+        [spent.get("begin_stage", 0.0) + s.timers["particles"] for s, spent, _ in runs.values()])
+    for part in ("begin_stage", *KERNELS):
+        values = [spent.get(part, 0.0) for _, spent, _ in runs.values()]
+        if any(values):
+            row(f"- {part}", values)
+    kernels = [sum(spent.get(k, 0.0) for k in KERNELS) - spent.get("begin kernels", 0.0)
+               for _, spent, _ in runs.values()]
+    row("- rest of stage (Python, small arrays)",
+        [s.timers["particles"] - k for (s, _, _), k in zip(runs.values(), kernels, strict=True)])
 
 
 def _times(fns: list[Callable[[], object]], repeat: int) -> list[tuple[float, float]]:
@@ -138,7 +251,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--baseline", default=None,
                         help="git revision whose engine/ibm is timed alongside, alternated")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="time N full steps of the scene (all models) instead")
     args = parser.parse_args()
+    if args.steps:
+        step_table(args.scene, args.steps, args.baseline)
+        return
 
     data = tomllib.loads(args.scene.read_text())
     scene = Scene.model_validate(data)

@@ -14,8 +14,13 @@ import numpy as np
 import pytest
 
 from pipebed.engine.contacts import ContactState, advance, elastic_energy, lubrication_factor
-from pipebed.engine.contacts.forces import compute_forces, compute_forces_serial
-from pipebed.engine.contacts.laws import law_parameters
+from pipebed.engine.contacts.forces import (
+    compute_forces,
+    compute_forces_serial,
+    wall_force,
+    wall_reach_bound,
+)
+from pipebed.engine.contacts.laws import REACH, cutoff, law_parameters
 from pipebed.engine.contacts.neighbours import build_neighbours, build_neighbours_serial
 from pipebed.engine.placement import random_positions
 from pipebed.engine.reference import squeeze_approach
@@ -331,6 +336,38 @@ def test_pipe_wall_lubrication_has_the_concave_gap(eps: float) -> None:
 
     expected = 6 * math.pi * 1e-3 * r * v * switched(lam, eps, 0.075)
     assert state.force[0, 2] == pytest.approx(expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("power", [0.0, 0.42, 1.0, 1.5, -0.3])
+def test_early_range_tests_bound_the_exact_reach(power: float) -> None:
+    """The force loop skips a pair beyond R_a + R_b + ``law.reach`` and a wall beyond
+    ``wall_reach_bound`` before evaluating the cut-off's power: both bound the exact reach of
+    (17') for every radius up to R_max (pairs: mean radius), with a grid and without, for
+    cut-off powers inside and outside [0, 1] (where the bound falls back to the exact reach),
+    and the wall force is still there just inside the exact reach, zero just outside."""
+    r_max = 5e-4
+    for dx in (r_max / 8, 0.0):
+        params = ContactParams(fluid_dt=DT, viscosity=1e-3, grid_spacing=dx,
+                               cutoff_power_pw=power)
+        law = law_parameters(params, r_max)
+        for r in np.geomspace(0.05, 1.0, 40) * r_max:
+            pw = REACH * cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, r) * r
+            pp = REACH * cutoff(law.eps_pp_dx, law.cdx_pp, law.q_pp, law.dx, r) * r
+            assert wall_reach_bound(r, law) >= pw
+            assert law.reach * (1 + 1e-9) >= pp
+        geometry = Geometry.box([0.01, 0.01, 0.01], ["z-"])
+        walls = geometry.kernel_walls()
+        r = 0.3 * r_max
+        reach = REACH * cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, r) * r
+        for gap, touches in ((0.999 * reach, True), (1.001 * reach, False)):
+            x = np.array([[0.005, 0.005, r + gap]])
+            u = np.array([[0.0, 0.0, -0.01]])
+            zero = np.zeros((1, 3))
+            f = wall_force(0, 0, x, u, zero, u, zero, np.array([r]), np.array([1.0]), walls,
+                           law, 1e-7, 0.0, 0.0, 0.0)
+            assert (f[2] != 0.0) == touches
+    dry_law = law_parameters(dry(), r_max)
+    assert wall_reach_bound(r_max, dry_law) == 0.0 and dry_law.reach == 0.0
 
 
 def test_lubrication_slows_approach_to_wall() -> None:

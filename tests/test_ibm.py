@@ -205,10 +205,12 @@ def test_kernels_match_the_direct_formula(walls: tuple[str, ...]) -> None:
         np.testing.assert_allclose(spread[c], expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize("three_at_once", [False, True])
 @pytest.mark.parametrize("walls", [(), ("y-", "y+", "z-", "z+"), ("x-", "x+", "z-", "z+")])
-def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
-    """Spreading near every boundary, then ``refresh_ghosts``, leaves the same fields as a full
-    ``fill_velocity_ghosts``; wall faces of the normal component stay zero."""
+def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...], three_at_once: bool) -> None:
+    """Spreading near every boundary, then ``refresh_ghosts`` per field, or ``near_boundary`` +
+    ``refresh_near_ghosts`` for the three fields (the model's path), leaves the same fields as a
+    full ``fill_velocity_ghosts``; wall faces of the normal component stay zero."""
     grid = Grid((20, 16, 12), DX, walls)
     walled = np.array([not p for p in grid.periodic], dtype=np.int64)
     periodic = np.array(grid.periodic, dtype=np.int8)
@@ -224,12 +226,49 @@ def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
     start = np.empty(n_slabs + 1, dtype=np.int64)
     ibm.sort_into_slabs(X, axis, DX, grid.shape[axis], int(periodic[axis]), n_slabs, order, start)
     ibm.spread(*fields, X, F, dV, 1.0, DX, _origin(), periodic, order, start)
-    for c, f in enumerate(fields):
-        ibm.refresh_ghosts(f, X, DX, _origin()[c], periodic)
+    if three_at_once:
+        near = np.empty(len(X), dtype=np.bool_)
+        ibm.near_boundary(X, DX, _origin(), np.array(grid.shape, dtype=np.int64), near)
+        assert 0 < near.sum() < len(X)
+        ibm.refresh_near_ghosts(*fields, X, near, DX, _origin(), periodic)
+    else:
+        for c, f in enumerate(fields):
+            ibm.refresh_ghosts(f, X, DX, _origin()[c], periodic)
     refilled = [f.copy() for f in fields]
     fill_velocity_ghosts(*refilled, walled)
     for a, b in zip(fields, refilled, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_wrap_is_the_periodic_modulo() -> None:
+    """``wrap`` (the stencil's periodic index, a compare before the division) equals
+    (i - 1) mod n + 1 for indices far outside 1..n on either side."""
+    for n in (1, 2, 3, 7, 96):
+        for i in range(-3 * n - 5, 3 * n + 6):
+            assert ibm.wrap(i, n) == (i - 1) % n + 1
+
+
+@pytest.mark.parametrize("periodic", [0, 1])
+def test_slab_sort_is_the_stable_counting_sort(periodic: int) -> None:
+    """``marker_slabs`` + ``sort_by_slab`` (``sort_into_slabs``) against numpy: the slab of
+    each marker from its formula, min(cell // SLAB_WIDTH, n_slabs - 1), cell = floor(x / dx)
+    wrapped (periodic) or clipped, and the markers ordered by slab, in marker order within a
+    slab (a stable sort), with markers outside the box on both sides."""
+    n, n_slabs, dx = 40, 10, 0.1
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-0.7, n * dx + 0.7, (500, 3))
+    order = np.empty(len(X), dtype=np.int64)
+    start = np.empty(n_slabs + 1, dtype=np.int64)
+    ibm.sort_into_slabs(X, 1, dx, n, periodic, n_slabs, order, start)
+    cell = np.floor(X[:, 1] / dx).astype(np.int64)
+    cell = cell % n if periodic else np.clip(cell, 0, n - 1)
+    slab = np.minimum(cell // ibm.SLAB_WIDTH, n_slabs - 1)
+    np.testing.assert_array_equal(order, np.argsort(slab, kind="stable"))
+    np.testing.assert_array_equal(start, np.concatenate(([0], np.cumsum(np.bincount(
+        slab, minlength=n_slabs)))))
+    kept = np.empty(len(X), dtype=np.int32)
+    ibm.marker_slabs(X, 1, dx, n, periodic, n_slabs, kept)
+    np.testing.assert_array_equal(kept, slab)
 
 
 def test_slab_colouring_separates_writes() -> None:
@@ -340,6 +379,29 @@ def test_stage_forces_markers_to_rigid_motion() -> None:
         np.testing.assert_allclose(particles.velocity, 0.0)
     assert residual[0] < 0.6
     assert residual[1] < 0.5 * residual[0]
+
+
+def test_stage_places_markers_where_the_particles_are() -> None:
+    """``stage`` reuses the markers that ``begin_stage`` placed only while the particles stay
+    where they were: moved in between (in place), the stage forces at the new positions, as a
+    model that never ran ``begin_stage`` does."""
+    grid = Grid((24, 24, 24), DX)
+    fields = [grid.zeros() + 1.0, grid.zeros(), grid.zeros()]
+    models = []
+    for begin in (True, False):
+        particles = Particles.create([[1.2, 1.2, 1.2]], radius=0.5, density=2500.0)
+        model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81],
+                                  slip_time=0.01)
+        if begin:
+            model.begin_stage(*fields)
+            X_begin = model.X.copy()
+        particles.position[0] += [0.13, -0.07, 0.05]
+        model._U_from[:] = 0.0
+        model.stage(*[f.copy() for f in fields], 0, 0.01)
+        models.append(model)
+    assert not np.allclose(X_begin, models[0].X)
+    np.testing.assert_array_equal(models[0].marker_force, models[1].marker_force)
+    np.testing.assert_array_equal(models[0].hydrodynamic_force, models[1].hydrodynamic_force)
 
 
 def test_checkpoint_state_round_trip() -> None:

@@ -26,6 +26,10 @@ from pipebed.engine.rigid import Walls
 
 _Force = tuple[float, float, float, float, float, float, float, float, float]
 
+_MARGIN = 1e-9
+"""Relative margin of the early range tests of ``pair_force`` and ``wall_reach_bound`` over the
+exact reach, so that rounding never drops a pair or wall the exact test keeps."""
+
 
 @njit(cache=True)
 def _pair_velocity(u: np.ndarray, w: np.ndarray, a: int, b: int, ra: float, rb: float, nx: float,
@@ -79,12 +83,17 @@ def pair_force(
     if sinv == 0.0:
         return z, z, z, z, z, z, z, z, z
     ra, rb = radius[a], radius[b]
+    dx, dy, dz = separation(x, a, x, b, lengths, periodic)
+    d2 = dx * dx + dy * dy + dz * dz
+    # beyond the largest reach of any pair (``law.reach``, with a margin for rounding) the pair
+    # is out of range whatever its own cut-off: skip the power of ``cutoff``
+    far = ra + rb + (1.0 + _MARGIN) * law.reach
+    if d2 >= far * far or d2 == 0.0:
+        return z, z, z, z, z, z, z, z, z
     rm = 0.5 * (ra + rb)
     eps_dx = cutoff(law.eps_pp_dx, law.cdx_pp, law.q_pp, law.dx, rm)
     reach = ra + rb + (REACH * eps_dx * rm if law.lubrication else 0.0)
-    dx, dy, dz = separation(x, a, x, b, lengths, periodic)
-    d2 = dx * dx + dy * dy + dz * dz
-    if d2 >= reach * reach or d2 == 0.0:
+    if d2 >= reach * reach:
         return z, z, z, z, z, z, z, z, z
     d = math.sqrt(d2)
     nx, ny, nz = dx / d, dy / d, dz / d
@@ -100,6 +109,20 @@ def pair_force(
     mx, my, mz = _pair_velocity(um, wm, a, b, ra, rb, nx, ny, nz)
     return contact_force(1.0 / sinv, gap, nx, ny, nz, vx, vy, vz, mx, my, mz, law, h, dox, doy,
                          doz)  # fmt: skip
+
+
+@njit(cache=True)
+def wall_reach_bound(ri: float, law: ContactLaw) -> float:
+    """A gap at or beyond which a sphere of radius R_i feels no wall (no lubrication, no
+    contact), computed without a power: at least the exact reach REACH eps_dx R_i of
+    ``wall_force`` (eps_dx of ``cutoff``), using t^q <= max(1, t) for the grid cut-off
+    h_dx = c dx t^q, t = R_i / (4 dx), when 0 <= q <= 1; 0 without lubrication; the exact reach
+    otherwise."""
+    if not law.lubrication:
+        return 0.0
+    if law.cdx_pw > 0.0 and 0.0 <= law.q_pw <= 1.0:
+        return (1.0 + _MARGIN) * REACH * law.cdx_pw * max(1.0, ri / (4.0 * law.dx))
+    return REACH * cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri) * ri
 
 
 @njit(cache=True)
@@ -150,6 +173,8 @@ def wall_force(
         return z, z, z, z, z, z, z, z, z
     ri = radius[i]
     gap, nx, ny, nz = wall_gap(i, k, x, radius, walls)
+    if gap >= wall_reach_bound(ri, law):
+        return z, z, z, z, z, z, z, z, z
     eps_dx = cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri)
     if gap >= (REACH * eps_dx * ri if law.lubrication else 0.0):
         return z, z, z, z, z, z, z, z, z

@@ -71,6 +71,16 @@ def _weights(t: float) -> tuple[float, float, float]:
 
 
 @njit(inline="always", cache=True)
+def wrap(i: int, n: int) -> int:
+    """Periodic index i into 1..n, (i - 1) mod n + 1, with the integer division only for an
+    index outside 1..n (a marker's stencil leaves the box by a few indices at most, so a compare
+    replaces the division in almost every call)."""
+    if i < 1 or i > n:
+        return (i - 1) % n + 1
+    return i
+
+
+@njit(inline="always", cache=True)
 def stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
             hi: int) -> tuple[int, int, int, float, float, float]:
     """Indices and weights of the 3-point kernel along one axis about the point nearest to x.
@@ -83,7 +93,7 @@ def stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
     w0, w1, w2 = _weights(s - c)
     i0, i1, i2 = c - 1, c, c + 1
     if periodic:
-        i0, i1, i2 = (i0 - 1) % n + 1, (i1 - 1) % n + 1, (i2 - 1) % n + 1
+        i0, i1, i2 = wrap(i0, n), wrap(i1, n), wrap(i2, n)
     else:
         if i0 < lo or i0 > hi:
             i0, w0 = min(max(i0, lo), hi), 0.0
@@ -266,34 +276,81 @@ def _refresh_point(f: NDArray[np.float64], i: int, j: int, k: int, org: NDArray[
         f[i, j, gk] = sk * value
 
 
+@njit(inline="always", cache=True)
+def _interior(x: float, y: float, z: float, dx: float, org: NDArray[np.float64], nx: int, ny: int,
+              nz: int) -> bool:
+    """Whether the stencil's centre index per axis (as in ``stencil``) is 3..n-2 on every axis,
+    which puts the whole stencil inside 2..n-1, on no boundary plane (its weights unevaluated)."""
+    ci = int(math.floor(x / dx - org[0] + 0.5))
+    cj = int(math.floor(y / dx - org[1] + 0.5))
+    ck = int(math.floor(z / dx - org[2] + 0.5))
+    return 3 <= ci <= nx - 2 and 3 <= cj <= ny - 2 and 3 <= ck <= nz - 2
+
+
+@njit(inline="always", cache=True)
+def _refresh_marker(f: NDArray[np.float64], x: float, y: float, z: float, dx: float,
+                    org: NDArray[np.float64], periodic: NDArray[np.int8]) -> None:
+    """The ghost images of the points of one marker's stencil in f, if one lies on a boundary
+    plane (index 1 or n along some axis)."""
+    nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
+    i0, i1, i2, _, _, _ = stencil(x, dx, org[0], nx, periodic[0], 1, nx)
+    j0, j1, j2, _, _, _ = stencil(y, dx, org[1], ny, periodic[1], 1, ny)
+    k0, k1, k2, _, _, _ = stencil(z, dx, org[2], nz, periodic[2], 1, nz)
+    near = (min(i0, i1, i2) == 1 or max(i0, i1, i2) == nx or min(j0, j1, j2) == 1
+            or max(j0, j1, j2) == ny or min(k0, k1, k2) == 1 or max(k0, k1, k2) == nz)
+    if not near:
+        return
+    for i in (i0, i1, i2):
+        for j in (j0, j1, j2):
+            for k in (k0, k1, k2):
+                _refresh_point(f, i, j, k, org, periodic)
+
+
 @njit(cache=True)
 def refresh_ghosts(f: NDArray[np.float64], X: NDArray[np.float64], dx: float,
                    org: NDArray[np.float64], periodic: NDArray[np.int8]) -> None:
     """After ``spread``: the ghost images (docs/conventions.md) of the boundary points that the
     markers wrote, so that ghosts valid before spreading are valid after it, as if the whole
     ghost layer had been refilled (``boundary.fill_ghosts``), at the cost of the few markers near
-    a boundary. Serial: only markers whose stencil reaches a boundary plane do any work (the others
-    are told apart by the stencil's centre index alone)."""
+    a boundary. One field, serial; the markers whose stencil touches no boundary plane are told
+    apart by the stencil's centre index alone (``_interior``). ``ParticleModel`` runs the same
+    for the three fields as ``near_boundary`` + ``refresh_near_ghosts``."""
     nx, ny, nz = f.shape[0] - 2, f.shape[1] - 2, f.shape[2] - 2
     for ml in range(X.shape[0]):
-        # the stencil's centre index per axis (as in ``stencil``): 3..n-2 on every axis puts the
-        # whole stencil inside 2..n-1, no boundary plane, without evaluating its weights
-        ci = int(math.floor(X[ml, 0] / dx - org[0] + 0.5))
-        cj = int(math.floor(X[ml, 1] / dx - org[1] + 0.5))
-        ck = int(math.floor(X[ml, 2] / dx - org[2] + 0.5))
-        if 3 <= ci <= nx - 2 and 3 <= cj <= ny - 2 and 3 <= ck <= nz - 2:
-            continue
-        i0, i1, i2, _, _, _ = stencil(X[ml, 0], dx, org[0], nx, periodic[0], 1, nx)
-        j0, j1, j2, _, _, _ = stencil(X[ml, 1], dx, org[1], ny, periodic[1], 1, ny)
-        k0, k1, k2, _, _, _ = stencil(X[ml, 2], dx, org[2], nz, periodic[2], 1, nz)
-        near = (min(i0, i1, i2) == 1 or max(i0, i1, i2) == nx or min(j0, j1, j2) == 1
-                or max(j0, j1, j2) == ny or min(k0, k1, k2) == 1 or max(k0, k1, k2) == nz)
-        if not near:
-            continue
-        for i in (i0, i1, i2):
-            for j in (j0, j1, j2):
-                for k in (k0, k1, k2):
-                    _refresh_point(f, i, j, k, org, periodic)
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        if not _interior(x, y, z, dx, org, nx, ny, nz):
+            _refresh_marker(f, x, y, z, dx, org, periodic)
+
+
+@njit(parallel=True, cache=True)
+def near_boundary(X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
+                  shape: NDArray[np.int64], near: NDArray[np.bool_]) -> None:
+    """near[ml]: whether the stencil of marker ml may touch a boundary plane for some velocity
+    component c (centre index outside 3..n-2 along some axis, ``_interior`` with origin[c];
+    ``shape`` = (nx, ny, nz)), in parallel: the markers whose ghosts ``refresh_near_ghosts``
+    visits."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    for ml in prange(X.shape[0]):
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        near[ml] = not (_interior(x, y, z, dx, origin[0], nx, ny, nz)
+                        and _interior(x, y, z, dx, origin[1], nx, ny, nz)
+                        and _interior(x, y, z, dx, origin[2], nx, ny, nz))
+
+
+@njit(cache=True)
+def refresh_near_ghosts(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+                        X: NDArray[np.float64], near: NDArray[np.bool_], dx: float,
+                        origin: NDArray[np.float64], periodic: NDArray[np.int8]) -> None:
+    """``refresh_ghosts`` of u, v, w at once over the markers flagged by ``near_boundary``
+    (serial: a ghost point may be the image of two markers' points). The same writes as the
+    three calls: a ghost write reads an interior point, which no ghost write changes, so the
+    order of the markers and fields does not matter."""
+    for ml in range(X.shape[0]):
+        if near[ml]:
+            x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+            _refresh_marker(u, x, y, z, dx, origin[0], periodic)
+            _refresh_marker(v, x, y, z, dx, origin[1], periodic)
+            _refresh_marker(w, x, y, z, dx, origin[2], periodic)
 
 
 def slab_layout(shape: tuple[int, int, int], periodic: tuple[bool, bool, bool]) -> tuple[int, int]:
@@ -304,23 +361,44 @@ def slab_layout(shape: tuple[int, int, int], periodic: tuple[bool, bool, bool]) 
     return axis, max(1, n_slabs)
 
 
-@njit(cache=True)
 def sort_into_slabs(X: NDArray[np.float64], axis: int, dx: float, n: int, periodic: int,
                     n_slabs: int, order: NDArray[np.int64], slab_start: NDArray[np.int64]) -> None:
     """Counting sort of the markers by slab, slab s = min(cell // SLAB_WIDTH, n_slabs - 1) with
-    cell = floor(X_axis / dx) (wrapped into 0..n-1 along a periodic axis, clipped otherwise)."""
-    m = X.shape[0]
+    cell = floor(X_axis / dx) (wrapped into 0..n-1 along a periodic axis, clipped otherwise):
+    ``marker_slabs``, then ``sort_by_slab`` (``ParticleModel`` keeps the slab array between
+    stages)."""
+    slab = np.empty(X.shape[0], dtype=np.int32)
+    marker_slabs(X, axis, dx, n, periodic, n_slabs, slab)
+    sort_by_slab(slab, order, slab_start)
+
+
+@njit(parallel=True, cache=True)
+def marker_slabs(X: NDArray[np.float64], axis: int, dx: float, n: int, periodic: int,
+                 n_slabs: int, slab: NDArray[np.int32]) -> None:
+    """slab[ml]: the colouring slab of marker ml (``sort_into_slabs``), in parallel."""
+    for ml in prange(X.shape[0]):
+        slab[ml] = _slab(X[ml, axis], dx, n, periodic, n_slabs)
+
+
+@njit(cache=True)
+def sort_by_slab(slab: NDArray[np.int32], order: NDArray[np.int64],
+                 slab_start: NDArray[np.int64]) -> None:
+    """Stable counting sort of the markers by ``slab``: slab s holds
+    order[slab_start[s]:slab_start[s + 1]], in marker order (serial, integer work only; the
+    start of each slab serves as its fill pointer, then is shifted back)."""
+    n_slabs = slab_start.size - 1
     slab_start[:] = 0
-    for ml in range(m):
-        s = _slab(X[ml, axis], dx, n, periodic, n_slabs)
-        slab_start[s + 1] += 1
+    for ml in range(slab.size):
+        slab_start[slab[ml] + 1] += 1
     for s in range(n_slabs):
         slab_start[s + 1] += slab_start[s]
-    fill = slab_start[:-1].copy()
-    for ml in range(m):
-        s = _slab(X[ml, axis], dx, n, periodic, n_slabs)
-        order[fill[s]] = ml
-        fill[s] += 1
+    for ml in range(slab.size):
+        s = slab[ml]
+        order[slab_start[s]] = ml
+        slab_start[s] += 1
+    for s in range(n_slabs, 0, -1):
+        slab_start[s] = slab_start[s - 1]
+    slab_start[0] = 0
 
 
 @njit(inline="always", cache=True)

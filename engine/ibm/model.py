@@ -17,10 +17,12 @@ from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker
 from pipebed.engine.ibm.kernels import (
     interpolate,
     marker_forces,
+    marker_slabs,
+    near_boundary,
     place_markers,
-    refresh_ghosts,
+    refresh_near_ghosts,
     slab_layout,
-    sort_into_slabs,
+    sort_by_slab,
     spread,
 )
 from pipebed.engine.markers import (
@@ -125,8 +127,9 @@ class ParticleModel(StageModel):
     reaction equals the momentum (and angular momentum) the fluid receives; counting the whole
     F_l dV_l gave a spurious drag near walls that grew as dt shrank (docs/validation_bounce.md).
 
-    ``stage`` keeps the ghost layers of u, v, w valid (``refresh_ghosts``; the divergence of (9)
-    reads them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
+    ``stage`` keeps the ghost layers of u, v, w valid (``refresh_near_ghosts``; the divergence of
+    (9) reads them). ``contacts`` (a ``ContactSetup``) hands the stage to
+    ``engine.contacts.advance``.
 
     ``slip_time`` tau (None: Uhlmann's target U_d in every stage): one forcing iteration leaves
     at the markers a slip proportional to the stage length, and the next stage, forcing to U_d,
@@ -188,6 +191,9 @@ class ParticleModel(StageModel):
         self._axis, n_slabs = slab_layout(grid.shape, grid.periodic)
         self._order = np.empty(m, dtype=np.int64)
         self._slab_start = np.empty(n_slabs + 1, dtype=np.int64)
+        self._slab = np.empty(m, dtype=np.int32)
+        self._near_boundary = np.empty(m, dtype=np.bool_)
+        self._placed_at = np.full((radius.size, 3), np.nan)
 
         self.radius = radius
         self.volume = 4.0 / 3.0 * math.pi * radius**3
@@ -213,12 +219,19 @@ class ParticleModel(StageModel):
         internal_integrals(u, v, w, np.ascontiguousarray(p.position, dtype=np.float64),
                            self.radius, self.dx, self.origin, self.periodic, momentum, angular)
 
+    def _place(self, position: NDArray[np.float64]) -> None:
+        """The markers X at these particle positions (kept when the particles have not moved
+        since the last placement: ``stage`` follows ``begin_stage`` at the same positions)."""
+        if np.array_equal(position, self._placed_at):
+            return
+        place_markers(position, self.owner, self.offset, self.X)
+        self._placed_at[:] = position
+
     def begin_stage(self, u: NDArray[np.float64], v: NDArray[np.float64],
                     w: NDArray[np.float64]) -> None:
         """With a ``slip_time``: the fluid velocity at the markers as the stage begins (u^{k-1},
         before the predictor), from which ``stage`` relaxes the slip."""
-        place_markers(np.ascontiguousarray(self.particles.position, dtype=np.float64),
-                      self.owner, self.offset, self.X)
+        self._place(np.ascontiguousarray(self.particles.position, dtype=np.float64))
         interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U_from)
 
     def stage(self, u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
@@ -237,10 +250,11 @@ class ParticleModel(StageModel):
             self._integrals(u, v, w, self._momentum_prev, self._angular_prev)
             self._has_history = True
 
-        place_markers(position, self.owner, self.offset, self.X)
-        sort_into_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
-                        int(self.periodic[self._axis]), self._slab_start.size - 1, self._order,
-                        self._slab_start)
+        self._place(position)
+        marker_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
+                     int(self.periodic[self._axis]), self._slab_start.size - 1, self._slab)
+        sort_by_slab(self._slab, self._order, self._slab_start)
+        near_boundary(self.X, self.dx, self.origin, self._shape, self._near_boundary)
         kept_shares(self.X, self.dx, self._shape, self.origin, self.periodic, self._solid,
                     self._near, self._use_solid, self._kept, self._kept_moment)
         self.marker_force[:] = 0.0
@@ -250,8 +264,8 @@ class ParticleModel(StageModel):
                           1.0 / zeta_dt, self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
                    self.periodic, self._order, self._slab_start)
-            for c, f in enumerate((u, v, w)):
-                refresh_ghosts(f, self.X, self.dx, self.origin[c], self.periodic)
+            refresh_near_ghosts(u, v, w, self.X, self._near_boundary, self.dx, self.origin,
+                                self.periodic)
         marker_moments(self.marker_force, self.dV, self.offset, self.first, self._kept,
                        self._kept_moment, self._ibm_force, self._ibm_torque)
         self._integrals(u, v, w, self._momentum, self._angular)
