@@ -51,7 +51,7 @@ def _wall_velocity(u: np.ndarray, w: np.ndarray, i: int, ri: float, nx: float, n
             u[i, 2] + ri * (w[i, 0] * ny - w[i, 1] * nx))  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pair_force(
     a: int,
     b: int,
@@ -125,7 +125,7 @@ def wall_reach_bound(ri: float, law: ContactLaw) -> float:
     return REACH * cutoff(law.eps_pw_dx, law.cdx_pw, law.q_pw, law.dx, ri) * ri
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def wall_gap(i: int, k: int, x: np.ndarray, radius: np.ndarray, walls: Walls
              ) -> tuple[float, float, float, float]:  # fmt: skip
     """Gap and unit normal (from the particle towards the wall) for wall object k: the plane
@@ -144,7 +144,7 @@ def wall_gap(i: int, k: int, x: np.ndarray, radius: np.ndarray, walls: Walls
     return walls.pipe_radius - r - radius[i], 0.0, ry / r, rz / r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def wall_force(
     i: int,
     k: int,

@@ -39,7 +39,7 @@ def _wrap(x: np.ndarray, i: int, lengths: np.ndarray, periodic: np.ndarray) -> N
             x[i, a] -= lengths[a] * math.floor(x[i, a] / lengths[a])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _predict(
     i: int,
     x: np.ndarray,
@@ -79,7 +79,7 @@ def _predict(
     moved[i] = d2 > lim2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _correct(
     i: int,
     x: np.ndarray,

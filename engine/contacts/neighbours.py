@@ -25,7 +25,7 @@ def min_image(d: float, length: float, periodic: bool) -> float:
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def separation(x: np.ndarray, a: int, y: np.ndarray, b: int, lengths: np.ndarray,
                periodic: np.ndarray) -> tuple[float, float, float]:  # fmt: skip
     """y[b] - x[a] (rows of two (n, 3) arrays), minimum image along periodic axes."""
@@ -34,7 +34,7 @@ def separation(x: np.ndarray, a: int, y: np.ndarray, b: int, lengths: np.ndarray
             min_image(y[b, 2] - x[a, 2], lengths[2], periodic[2]))  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def distance2(x: np.ndarray, a: int, y: np.ndarray, b: int, lengths: np.ndarray,
               periodic: np.ndarray) -> float:  # fmt: skip
     """|y[b] - x[a]|^2, minimum image (``separation``)."""
