@@ -381,27 +381,41 @@ def test_stage_forces_markers_to_rigid_motion() -> None:
     assert residual[1] < 0.5 * residual[0]
 
 
-def test_stage_places_markers_where_the_particles_are() -> None:
-    """``stage`` reuses the markers that ``begin_stage`` placed only while the particles stay
-    where they were: moved in between (in place), the stage forces at the new positions, as a
-    model that never ran ``begin_stage`` does."""
+def test_stage_relaxes_from_the_fields_handed_to_begin_stage() -> None:
+    """With a slip time, one forcing iteration of ``stage`` gives the marker force (14) with the
+    relaxed target, F_l = (U_from + relax (U_d - U_from) - U(X_l)) / (zeta dt), U_from the
+    fields handed to ``begin_stage`` interpolated where the markers were then, U(X_l) the stage's
+    fields where the particle is at ``stage`` (moved in between, in place: the markers are placed
+    again). With relax = 1 the fields of ``begin_stage`` are not read at all (NaN there changes
+    nothing) and the force is Uhlmann's, as without a slip time."""
     grid = Grid((24, 24, 24), DX)
-    fields = [grid.zeros() + 1.0, grid.zeros(), grid.zeros()]
-    models = []
-    for begin in (True, False):
-        particles = Particles.create([[1.2, 1.2, 1.2]], radius=0.5, density=2500.0)
-        model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, -9.81],
-                                  slip_time=0.01)
-        if begin:
-            model.begin_stage(*fields)
-            X_begin = model.X.copy()
+    rng = np.random.default_rng(3)
+    before = [rng.normal(size=grid.padded) for _ in range(3)]
+    after = [rng.normal(size=grid.padded) for _ in range(3)]
+    periodic = np.ones(3, dtype=np.int8)
+    zdt = 0.01
+    for slip, relax in ((0.02, 0.5), (zdt, 1.0)):
+        particles = Particles.create([[1.2, 1.2, 1.2]], radius=0.5, density=2500.0,
+                                     velocity=[[0.1, -0.2, 0.3]])
+        model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
+                                  slip_time=slip)
+        handed = before if relax != 1.0 else [np.full(grid.padded, np.nan) for _ in range(3)]
+        model.begin_stage(*handed)
+        X_begin = model.X.copy()
         particles.position[0] += [0.13, -0.07, 0.05]
-        model._U_from[:] = 0.0
-        model.stage(*[f.copy() for f in fields], 0, 0.01)
-        models.append(model)
-    assert not np.allclose(X_begin, models[0].X)
-    np.testing.assert_array_equal(models[0].marker_force, models[1].marker_force)
-    np.testing.assert_array_equal(models[0].hydrodynamic_force, models[1].hydrodynamic_force)
+        X_stage = particles.position[0] + model.offset
+        U_from, U = np.empty_like(X_begin), np.empty_like(X_begin)
+        ibm.interpolate(*before, X_begin, DX, _origin(), periodic, U_from)
+        ibm.interpolate(*after, X_stage, DX, _origin(), periodic, U)
+        U_d = np.broadcast_to(particles.velocity[0], U.shape)
+        if relax == 1.0:
+            expected = (U_d - U) / zdt
+        else:
+            expected = (U_from + relax * (U_d - U_from) - U) / zdt
+        model.stage(*[f.copy() for f in after], 0, zdt)
+        np.testing.assert_array_equal(model.X, X_stage)
+        np.testing.assert_allclose(model.marker_force, expected, rtol=1e-12,
+                                   atol=1e-12 * np.abs(expected).max())
 
 
 def test_checkpoint_state_round_trip() -> None:

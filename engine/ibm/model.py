@@ -182,6 +182,7 @@ class ParticleModel(StageModel):
         self.X = np.empty((m, 3))
         self._U = np.empty((m, 3))
         self._U_from = np.zeros((m, 3))
+        self._begin_fields: tuple[NDArray[np.float64], ...] | None = None
         self._F = np.empty((m, 3))
         self.marker_force = np.zeros((m, 3))
         self._kept = np.ones((m, 3))
@@ -230,9 +231,14 @@ class ParticleModel(StageModel):
     def begin_stage(self, u: NDArray[np.float64], v: NDArray[np.float64],
                     w: NDArray[np.float64]) -> None:
         """With a ``slip_time``: the fluid velocity at the markers as the stage begins (u^{k-1},
-        before the predictor), from which ``stage`` relaxes the slip."""
+        before the predictor), from which ``stage`` relaxes the slip. The markers are placed
+        here and the fields kept; ``stage`` interpolates them, before its forcing, only when its
+        relaxation reads them (relax != 1: with tau = dt / 3 the last stage of a full step has
+        relax = 1 and skips it). So the fields handed here must stay unchanged until ``stage``
+        (``Simulation.stage`` hands the previous stage's fields, which its predictor leaves
+        alone: it writes u** into the other buffers)."""
         self._place(np.ascontiguousarray(self.particles.position, dtype=np.float64))
-        interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U_from)
+        self._begin_fields = (u, v, w)
 
     def stage(self, u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
               k: int, zeta_dt: float) -> None:
@@ -241,6 +247,11 @@ class ParticleModel(StageModel):
         ``slip_time`` tau (``begin_stage`` called first) the marker target is
         U_from + (zeta_k dt / tau) (U_d - U_from)."""
         relax = 1.0 if self.slip_time is None else zeta_dt / self.slip_time
+        if self._begin_fields is not None:
+            if relax != 1.0:  # the markers still sit where begin_stage placed them
+                interpolate(*self._begin_fields, self.X, self.dx, self.origin, self.periodic,
+                            self._U_from)
+            self._begin_fields = None
         p = self.particles
         fixed = np.asarray(p.fixed, dtype=bool)
         position = np.ascontiguousarray(p.position, dtype=np.float64)
