@@ -215,15 +215,27 @@ def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarr
         m.stage(u, v, w, 0, zdt)
 
     def ghosts() -> None:
+        # as the package's model does it: three fields at once over the flagged markers (the
+        # flags once a stage), or one call per field
+        if hasattr(pkg, "refresh_near_ghosts"):
+            pkg.near_boundary(m.X, m.dx, m.origin, m._shape, m._near_boundary)
+            pkg.refresh_near_ghosts(u, v, w, m.X, m._near_boundary, m.dx, m.origin, m.periodic)
+            return
         for c, f in enumerate(fields):
             pkg.refresh_ghosts(f, m.X, m.dx, m.origin[c], m.periodic)
 
+    def sort() -> None:
+        if hasattr(pkg, "sort_by_slab"):
+            pkg.marker_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
+                             n_slabs, m._slab)
+            pkg.sort_by_slab(m._slab, m._order, m._slab_start)
+            return
+        pkg.sort_into_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
+                            n_slabs, m._order, m._slab_start)
+
     return {
         "particle stage (begin_stage + stage)": stage,
-        "place + sort markers": lambda: (
-            pkg.place_markers(pos, m.owner, m.offset, m.X),
-            pkg.sort_into_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
-                                n_slabs, m._order, m._slab_start)),
+        "place + sort markers": lambda: (pkg.place_markers(pos, m.owner, m.offset, m.X), sort()),
         "kept shares": lambda: pkg.kept_shares(
             m.X, m.dx, m._shape, m.origin, m.periodic, m._solid, m._near, m._use_solid, m._kept,
             m._kept_moment),
@@ -236,7 +248,7 @@ def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarr
             u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, m._order, m._slab_start),
         "spread, one slab (serial)": lambda: pkg.spread(
             u, v, w, m.X, m._F, m.dV, 0.0, m.dx, m.origin, m.periodic, order, serial_start),
-        "refresh ghosts (3 fields)": ghosts,
+        "refresh ghosts (3 fields; new: with the boundary flags)": ghosts,
         "marker moments (30), (31)": lambda: pkg.marker_moments(
             m.marker_force, m.dV, m.offset, m.first, m._kept, m._kept_moment, m._ibm_force,
             m._ibm_torque),
