@@ -230,6 +230,10 @@ def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...], three_at_once:
         near = np.empty(len(X), dtype=np.bool_)
         ibm.near_boundary(X, DX, _origin(), np.array(grid.shape, dtype=np.int64), near)
         assert 0 < near.sum() < len(X)
+        # exactly the markers whose stencil centre index leaves 3..n-2 for some component
+        centre = np.floor(X[:, None, :] / DX - _origin()[None] + 0.5)
+        n = np.array(grid.shape)
+        np.testing.assert_array_equal(near, ((centre < 3) | (centre > n - 2)).any(axis=(1, 2)))
         ibm.refresh_near_ghosts(*fields, X, near, DX, _origin(), periodic)
     else:
         for c, f in enumerate(fields):

@@ -328,10 +328,22 @@ def near_boundary(X: NDArray[np.float64], dx: float, origin: NDArray[np.float64]
     """near[ml]: whether the stencil of marker ml may touch a boundary plane for some velocity
     component c (centre index outside 3..n-2 along some axis, ``_interior`` with origin[c];
     ``shape`` = (nx, ny, nz)), in parallel: the markers whose ghosts ``refresh_near_ghosts``
-    visits."""
+    visits. A marker with 4 + max_c origin[c, a] <= x_a / dx <= n_a - 3 + min_c origin[c, a] on
+    every axis has every centre index in 4..n-3 (the margin of one index covers the rounding
+    of x_a / dx - origin + 1/2) and is told interior without the floors."""
     nx, ny, nz = shape[0], shape[1], shape[2]
+    lx = 4.0 + max(origin[0, 0], origin[1, 0], origin[2, 0])
+    ly = 4.0 + max(origin[0, 1], origin[1, 1], origin[2, 1])
+    lz = 4.0 + max(origin[0, 2], origin[1, 2], origin[2, 2])
+    hx = nx - 3.0 + min(origin[0, 0], origin[1, 0], origin[2, 0])
+    hy = ny - 3.0 + min(origin[0, 1], origin[1, 1], origin[2, 1])
+    hz = nz - 3.0 + min(origin[0, 2], origin[1, 2], origin[2, 2])
     for ml in prange(X.shape[0]):
         x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        sx, sy, sz = x / dx, y / dx, z / dx
+        if lx <= sx <= hx and ly <= sy <= hy and lz <= sz <= hz:
+            near[ml] = False
+            continue
         near[ml] = not (_interior(x, y, z, dx, origin[0], nx, ny, nz)
                         and _interior(x, y, z, dx, origin[1], nx, ny, nz)
                         and _interior(x, y, z, dx, origin[2], nx, ny, nz))
