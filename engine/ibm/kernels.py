@@ -416,7 +416,7 @@ def sort_by_slab(slab: NDArray[np.int32], order: NDArray[np.int64],
 @njit(inline="always", cache=True)
 def _slab(x: float, dx: float, n: int, periodic: int, n_slabs: int) -> int:
     c = int(math.floor(x / dx))
-    c = c % n if periodic else min(max(c, 0), n - 1)
+    c = wrap(c + 1, n) - 1 if periodic else min(max(c, 0), n - 1)
     return min(c // SLAB_WIDTH, n_slabs - 1)
 
 
