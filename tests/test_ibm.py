@@ -385,13 +385,15 @@ def test_stage_forces_markers_to_rigid_motion() -> None:
     assert residual[1] < 0.5 * residual[0]
 
 
-def test_stage_relaxes_from_the_fields_handed_to_begin_stage() -> None:
+@pytest.mark.parametrize("moved", [True, False])
+def test_stage_relaxes_from_the_fields_handed_to_begin_stage(moved: bool) -> None:
     """With a slip time, one forcing iteration of ``stage`` gives the marker force (14) with the
     relaxed target, F_l = (U_from + relax (U_d - U_from) - U(X_l)) / (zeta dt), U_from the
     fields handed to ``begin_stage`` interpolated where the markers were then, U(X_l) the stage's
-    fields where the particle is at ``stage`` (moved in between, in place: the markers are placed
-    again). With relax = 1 the fields of ``begin_stage`` are not read at all (NaN there changes
-    nothing) and the force is Uhlmann's, as without a slip time."""
+    fields where the particle is at ``stage``: moved in between (in place: the markers are placed
+    again), or not (both fields interpolated in one pass, ``interpolate_pair``). With relax = 1
+    the fields of ``begin_stage`` are not read at all (NaN there changes nothing) and the force
+    is Uhlmann's, as without a slip time."""
     grid = Grid((24, 24, 24), DX)
     rng = np.random.default_rng(3)
     before = [rng.normal(size=grid.padded) for _ in range(3)]
@@ -406,7 +408,8 @@ def test_stage_relaxes_from_the_fields_handed_to_begin_stage() -> None:
         handed = before if relax != 1.0 else [np.full(grid.padded, np.nan) for _ in range(3)]
         model.begin_stage(*handed)
         X_begin = model.X.copy()
-        particles.position[0] += [0.13, -0.07, 0.05]
+        if moved:
+            particles.position[0] += [0.13, -0.07, 0.05]
         X_stage = particles.position[0] + model.offset
         U_from, U = np.empty_like(X_begin), np.empty_like(X_begin)
         ibm.interpolate(*before, X_begin, DX, _origin(), periodic, U_from)
@@ -420,6 +423,25 @@ def test_stage_relaxes_from_the_fields_handed_to_begin_stage() -> None:
         np.testing.assert_array_equal(model.X, X_stage)
         np.testing.assert_allclose(model.marker_force, expected, rtol=1e-12,
                                    atol=1e-12 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("walls", [(), ("x-", "x+", "z-", "z+")])
+def test_interpolate_pair_is_two_interpolations(walls: tuple[str, ...]) -> None:
+    """``interpolate_pair`` (the stencils shared by two sets of fields) gives bit for bit what
+    ``interpolate`` gives for each set, markers against walls and across periodic boundaries."""
+    grid = Grid((12, 10, 8), DX, walls)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    rng = np.random.default_rng(12)
+    L = np.array(grid.lengths)
+    X = rng.uniform(-0.05, 1.05, (200, 3)) * L
+    first = [rng.normal(size=grid.padded) for _ in range(3)]
+    second = [rng.normal(size=grid.padded) for _ in range(3)]
+    A, B, A2, B2 = (np.empty_like(X) for _ in range(4))
+    ibm.interpolate(*first, X, DX, _origin(), periodic, A)
+    ibm.interpolate(*second, X, DX, _origin(), periodic, B)
+    ibm.interpolate_pair(*first, *second, X, DX, _origin(), periodic, A2, B2)
+    np.testing.assert_array_equal(A2, A)
+    np.testing.assert_array_equal(B2, B)
 
 
 def test_checkpoint_state_round_trip() -> None:

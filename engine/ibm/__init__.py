@@ -12,6 +12,7 @@ from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker
 from pipebed.engine.ibm.kernels import (
     SLAB_WIDTH,
     interpolate,
+    interpolate_pair,
     marker_forces,
     marker_slabs,
     near_boundary,
@@ -32,6 +33,7 @@ __all__ = [
     "ParticleModel",
     "internal_integrals",
     "interpolate",
+    "interpolate_pair",
     "kept_shares",
     "marker_forces",
     "marker_moments",

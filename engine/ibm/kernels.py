@@ -151,6 +151,36 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
                                  ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
 
 
+@njit(parallel=True, cache=True)
+def interpolate_pair(u0: NDArray[np.float64], v0: NDArray[np.float64], w0: NDArray[np.float64],
+                     u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+                     X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
+                     periodic: NDArray[np.int8], out0: NDArray[np.float64],
+                     out: NDArray[np.float64]) -> None:
+    """``interpolate`` of two sets of fields at the same markers, the six stencils of each
+    marker evaluated once for both: out0[ml, c] = U_c(X_l) of (u0, v0, w0) and out[ml, c] of
+    (u, v, w), U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3 (section 5), each the
+    same sum as ``interpolate`` gives."""
+    nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
+    for ml in prange(X.shape[0]):
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
+        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
+        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
+        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
+        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
+        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
+        for t in range(2):
+            fu, fv, fw = (u0, v0, w0) if t == 0 else (u, v, w)
+            o = out0 if t == 0 else out
+            o[ml, 0] = _interp_one(fu, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                   fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+            o[ml, 1] = _interp_one(fv, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                   ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+            o[ml, 2] = _interp_one(fw, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                   ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+
+
 @njit(inline="always", cache=True)
 def _add_plane(f: NDArray[np.float64], i: int, j0: int, j1: int, j2: int, k0: int, k1: int,
                k2: int, a: float, b0: float, b1: float, b2: float, c0: float, c1: float,

@@ -16,6 +16,7 @@ from pipebed.engine.grid import Grid
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
     interpolate,
+    interpolate_pair,
     marker_forces,
     marker_slabs,
     near_boundary,
@@ -223,10 +224,14 @@ class ParticleModel(StageModel):
     def _place(self, position: NDArray[np.float64]) -> None:
         """The markers X at these particle positions (kept when the particles have not moved
         since the last placement: ``stage`` follows ``begin_stage`` at the same positions)."""
-        if np.array_equal(position, self._placed_at):
+        if self._placed(position):
             return
         place_markers(position, self.owner, self.offset, self.X)
         self._placed_at[:] = position
+
+    def _placed(self, position: NDArray[np.float64]) -> bool:
+        """Whether the markers X sit at these particle positions."""
+        return bool(np.array_equal(position, self._placed_at))
 
     def begin_stage(self, u: NDArray[np.float64], v: NDArray[np.float64],
                     w: NDArray[np.float64]) -> None:
@@ -234,7 +239,9 @@ class ParticleModel(StageModel):
         before the predictor), from which ``stage`` relaxes the slip. The markers are placed
         here and the fields kept; ``stage`` interpolates them, before its forcing, only when its
         relaxation reads them (relax != 1: with tau = dt / 3 the last stage of a full step has
-        relax = 1 and skips it). So the fields handed here must stay unchanged until ``stage``
+        relax = 1 and skips it), together with its own fields when the particles have not moved
+        in between (``interpolate_pair``: one evaluation of the stencils for both). So the
+        fields handed here must stay unchanged until ``stage``
         (``Simulation.stage`` hands the previous stage's fields, which its predictor leaves
         alone: it writes u** into the other buffers)."""
         self._place(np.ascontiguousarray(self.particles.position, dtype=np.float64))
@@ -247,14 +254,15 @@ class ParticleModel(StageModel):
         ``slip_time`` tau (``begin_stage`` called first) the marker target is
         U_from + (zeta_k dt / tau) (U_d - U_from)."""
         relax = 1.0 if self.slip_time is None else zeta_dt / self.slip_time
-        if self._begin_fields is not None:
-            if relax != 1.0:  # the markers still sit where begin_stage placed them
-                interpolate(*self._begin_fields, self.X, self.dx, self.origin, self.periodic,
-                            self._U_from)
-            self._begin_fields = None
+        # the fields of begin_stage, still to interpolate at the markers begin_stage placed
+        pending = self._begin_fields if relax != 1.0 else None
+        self._begin_fields = None
         p = self.particles
         fixed = np.asarray(p.fixed, dtype=bool)
         position = np.ascontiguousarray(p.position, dtype=np.float64)
+        if pending is not None and not self._placed(position):
+            interpolate(*pending, self.X, self.dx, self.origin, self.periodic, self._U_from)
+            pending = None
         velocity = np.where(fixed[:, None], 0.0, p.velocity)
         omega = np.where(fixed[:, None], 0.0, p.angular_velocity)
         if not self._has_history:
@@ -270,7 +278,12 @@ class ParticleModel(StageModel):
                     self._near, self._use_solid, self._kept, self._kept_moment)
         self.marker_force[:] = 0.0
         for _ in range(self.forcing_iterations):
-            interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
+            if pending is not None:  # both at the same markers, their stencils evaluated once
+                interpolate_pair(*pending, u, v, w, self.X, self.dx, self.origin, self.periodic,
+                                 self._U_from, self._U)
+                pending = None
+            else:
+                interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
             marker_forces(self._U, self._U_from, relax, self.offset, self.owner, velocity, omega,
                           1.0 / zeta_dt, self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
