@@ -58,8 +58,9 @@ PACKAGES = {"ibm": ("kernels", "integrals", "model", "__init__"),
             "contacts": ("diagnostics", "forces", "integration", "jit", "laws", "neighbours",
                          "state", "__init__")}
 KERNELS = ("place_markers", "marker_slabs", "sort_into_slabs", "sort_by_slab", "near_boundary",
-           "kept_shares", "interpolate", "marker_forces", "spread", "refresh_ghosts",
-           "refresh_near_ghosts", "marker_moments", "internal_integrals", "advance")
+           "kept_shares", "interpolate", "interpolate_pair", "marker_forces", "spread",
+           "refresh_ghosts", "refresh_near_ghosts", "marker_moments", "internal_integrals",
+           "advance")
 
 
 def load_baseline(rev: str, package: str = "ibm") -> ModuleType:

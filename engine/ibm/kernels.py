@@ -170,15 +170,18 @@ def interpolate_pair(u0: NDArray[np.float64], v0: NDArray[np.float64], w0: NDArr
         cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
         fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
         ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
-        for t in range(2):
-            fu, fv, fw = (u0, v0, w0) if t == 0 else (u, v, w)
-            o = out0 if t == 0 else out
-            o[ml, 0] = _interp_one(fu, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
-                                   fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
-            o[ml, 1] = _interp_one(fv, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
-                                   ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
-            o[ml, 2] = _interp_one(fw, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
-                                   ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+        out0[ml, 0] = _interp_one(u0, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                  fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out0[ml, 1] = _interp_one(v0, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                  ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out0[ml, 2] = _interp_one(w0, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                  ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
 
 
 @njit(inline="always", cache=True)
