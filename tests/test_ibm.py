@@ -205,10 +205,12 @@ def test_kernels_match_the_direct_formula(walls: tuple[str, ...]) -> None:
         np.testing.assert_allclose(spread[c], expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize("three_at_once", [False, True])
 @pytest.mark.parametrize("walls", [(), ("y-", "y+", "z-", "z+"), ("x-", "x+", "z-", "z+")])
-def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
-    """Spreading near every boundary, then ``refresh_ghosts``, leaves the same fields as a full
-    ``fill_velocity_ghosts``; wall faces of the normal component stay zero."""
+def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...], three_at_once: bool) -> None:
+    """Spreading near every boundary, then ``refresh_ghosts`` per field, or ``near_boundary`` +
+    ``refresh_near_ghosts`` for the three fields (the model's path), leaves the same fields as a
+    full ``fill_velocity_ghosts``; wall faces of the normal component stay zero."""
     grid = Grid((20, 16, 12), DX, walls)
     walled = np.array([not p for p in grid.periodic], dtype=np.int64)
     periodic = np.array(grid.periodic, dtype=np.int8)
@@ -224,12 +226,53 @@ def test_ghost_refresh_equals_full_refill(walls: tuple[str, ...]) -> None:
     start = np.empty(n_slabs + 1, dtype=np.int64)
     ibm.sort_into_slabs(X, axis, DX, grid.shape[axis], int(periodic[axis]), n_slabs, order, start)
     ibm.spread(*fields, X, F, dV, 1.0, DX, _origin(), periodic, order, start)
-    for c, f in enumerate(fields):
-        ibm.refresh_ghosts(f, X, DX, _origin()[c], periodic)
+    if three_at_once:
+        near = np.empty(len(X), dtype=np.bool_)
+        ibm.near_boundary(X, DX, _origin(), np.array(grid.shape, dtype=np.int64), near)
+        assert 0 < near.sum() < len(X)
+        # exactly the markers whose stencil centre index leaves 3..n-2 for some component
+        centre = np.floor(X[:, None, :] / DX - _origin()[None] + 0.5)
+        n = np.array(grid.shape)
+        np.testing.assert_array_equal(near, ((centre < 3) | (centre > n - 2)).any(axis=(1, 2)))
+        ibm.refresh_near_ghosts(*fields, X, near, DX, _origin(), periodic)
+    else:
+        for c, f in enumerate(fields):
+            ibm.refresh_ghosts(f, X, DX, _origin()[c], periodic)
     refilled = [f.copy() for f in fields]
     fill_velocity_ghosts(*refilled, walled)
     for a, b in zip(fields, refilled, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_wrap_is_the_periodic_modulo() -> None:
+    """``wrap`` (the stencil's periodic index, a compare before the division) equals
+    (i - 1) mod n + 1 for indices far outside 1..n on either side."""
+    for n in (1, 2, 3, 7, 96):
+        for i in range(-3 * n - 5, 3 * n + 6):
+            assert ibm.wrap(i, n) == (i - 1) % n + 1
+
+
+@pytest.mark.parametrize("periodic", [0, 1])
+def test_slab_sort_is_the_stable_counting_sort(periodic: int) -> None:
+    """``marker_slabs`` + ``sort_by_slab`` (``sort_into_slabs``) against numpy: the slab of
+    each marker from its formula, min(cell // SLAB_WIDTH, n_slabs - 1), cell = floor(x / dx)
+    wrapped (periodic) or clipped, and the markers ordered by slab, in marker order within a
+    slab (a stable sort), with markers outside the box on both sides."""
+    n, n_slabs, dx = 40, 10, 0.1
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-0.7, n * dx + 0.7, (500, 3))
+    order = np.empty(len(X), dtype=np.int64)
+    start = np.empty(n_slabs + 1, dtype=np.int64)
+    ibm.sort_into_slabs(X, 1, dx, n, periodic, n_slabs, order, start)
+    cell = np.floor(X[:, 1] / dx).astype(np.int64)
+    cell = cell % n if periodic else np.clip(cell, 0, n - 1)
+    slab = np.minimum(cell // ibm.SLAB_WIDTH, n_slabs - 1)
+    np.testing.assert_array_equal(order, np.argsort(slab, kind="stable"))
+    np.testing.assert_array_equal(start, np.concatenate(([0], np.cumsum(np.bincount(
+        slab, minlength=n_slabs)))))
+    kept = np.empty(len(X), dtype=np.int32)
+    ibm.marker_slabs(X, 1, dx, n, periodic, n_slabs, kept)
+    np.testing.assert_array_equal(kept, slab)
 
 
 def test_slab_colouring_separates_writes() -> None:
@@ -340,6 +383,65 @@ def test_stage_forces_markers_to_rigid_motion() -> None:
         np.testing.assert_allclose(particles.velocity, 0.0)
     assert residual[0] < 0.6
     assert residual[1] < 0.5 * residual[0]
+
+
+@pytest.mark.parametrize("moved", [True, False])
+def test_stage_relaxes_from_the_fields_handed_to_begin_stage(moved: bool) -> None:
+    """With a slip time, one forcing iteration of ``stage`` gives the marker force (14) with the
+    relaxed target, F_l = (U_from + relax (U_d - U_from) - U(X_l)) / (zeta dt), U_from the
+    fields handed to ``begin_stage`` interpolated where the markers were then, U(X_l) the stage's
+    fields where the particle is at ``stage``: moved in between (in place: the markers are placed
+    again), or not (both fields interpolated in one pass, ``interpolate_pair``). With relax = 1
+    the fields of ``begin_stage`` are not read at all (NaN there changes nothing) and the force
+    is Uhlmann's, as without a slip time."""
+    grid = Grid((24, 24, 24), DX)
+    rng = np.random.default_rng(3)
+    before = [rng.normal(size=grid.padded) for _ in range(3)]
+    after = [rng.normal(size=grid.padded) for _ in range(3)]
+    periodic = np.ones(3, dtype=np.int8)
+    zdt = 0.01
+    for slip, relax in ((0.02, 0.5), (zdt, 1.0)):
+        particles = Particles.create([[1.2, 1.2, 1.2]], radius=0.5, density=2500.0,
+                                     velocity=[[0.1, -0.2, 0.3]])
+        model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0],
+                                  slip_time=slip)
+        handed = before if relax != 1.0 else [np.full(grid.padded, np.nan) for _ in range(3)]
+        model.begin_stage(*handed)
+        X_begin = model.X.copy()
+        if moved:
+            particles.position[0] += [0.13, -0.07, 0.05]
+        X_stage = particles.position[0] + model.offset
+        U_from, U = np.empty_like(X_begin), np.empty_like(X_begin)
+        ibm.interpolate(*before, X_begin, DX, _origin(), periodic, U_from)
+        ibm.interpolate(*after, X_stage, DX, _origin(), periodic, U)
+        U_d = np.broadcast_to(particles.velocity[0], U.shape)
+        if relax == 1.0:
+            expected = (U_d - U) / zdt
+        else:
+            expected = (U_from + relax * (U_d - U_from) - U) / zdt
+        model.stage(*[f.copy() for f in after], 0, zdt)
+        np.testing.assert_array_equal(model.X, X_stage)
+        np.testing.assert_allclose(model.marker_force, expected, rtol=1e-12,
+                                   atol=1e-12 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("walls", [(), ("x-", "x+", "z-", "z+")])
+def test_interpolate_pair_is_two_interpolations(walls: tuple[str, ...]) -> None:
+    """``interpolate_pair`` (the stencils shared by two sets of fields) gives bit for bit what
+    ``interpolate`` gives for each set, markers against walls and across periodic boundaries."""
+    grid = Grid((12, 10, 8), DX, walls)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    rng = np.random.default_rng(12)
+    L = np.array(grid.lengths)
+    X = rng.uniform(-0.05, 1.05, (200, 3)) * L
+    first = [rng.normal(size=grid.padded) for _ in range(3)]
+    second = [rng.normal(size=grid.padded) for _ in range(3)]
+    A, B, A2, B2 = (np.empty_like(X) for _ in range(4))
+    ibm.interpolate(*first, X, DX, _origin(), periodic, A)
+    ibm.interpolate(*second, X, DX, _origin(), periodic, B)
+    ibm.interpolate_pair(*first, *second, X, DX, _origin(), periodic, A2, B2)
+    np.testing.assert_array_equal(A2, A)
+    np.testing.assert_array_equal(B2, B)
 
 
 def test_checkpoint_state_round_trip() -> None:

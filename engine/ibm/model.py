@@ -16,11 +16,14 @@ from pipebed.engine.grid import Grid
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
     interpolate,
+    interpolate_pair,
     marker_forces,
+    marker_slabs,
+    near_boundary,
     place_markers,
-    refresh_ghosts,
+    refresh_near_ghosts,
     slab_layout,
-    sort_into_slabs,
+    sort_by_slab,
     spread,
 )
 from pipebed.engine.markers import (
@@ -125,8 +128,9 @@ class ParticleModel(StageModel):
     reaction equals the momentum (and angular momentum) the fluid receives; counting the whole
     F_l dV_l gave a spurious drag near walls that grew as dt shrank (docs/validation_bounce.md).
 
-    ``stage`` keeps the ghost layers of u, v, w valid (``refresh_ghosts``; the divergence of (9)
-    reads them). ``contacts`` (a ``ContactSetup``) hands the stage to ``engine.contacts.advance``.
+    ``stage`` keeps the ghost layers of u, v, w valid (``refresh_near_ghosts``; the divergence of
+    (9) reads them). ``contacts`` (a ``ContactSetup``) hands the stage to
+    ``engine.contacts.advance``.
 
     ``slip_time`` tau (None: Uhlmann's target U_d in every stage): one forcing iteration leaves
     at the markers a slip proportional to the stage length, and the next stage, forcing to U_d,
@@ -179,6 +183,7 @@ class ParticleModel(StageModel):
         self.X = np.empty((m, 3))
         self._U = np.empty((m, 3))
         self._U_from = np.zeros((m, 3))
+        self._begin_fields: tuple[NDArray[np.float64], ...] | None = None
         self._F = np.empty((m, 3))
         self.marker_force = np.zeros((m, 3))
         self._kept = np.ones((m, 3))
@@ -188,6 +193,9 @@ class ParticleModel(StageModel):
         self._axis, n_slabs = slab_layout(grid.shape, grid.periodic)
         self._order = np.empty(m, dtype=np.int64)
         self._slab_start = np.empty(n_slabs + 1, dtype=np.int64)
+        self._slab = np.empty(m, dtype=np.int32)
+        self._near_boundary = np.empty(m, dtype=np.bool_)
+        self._placed_at = np.full((radius.size, 3), np.nan)
 
         self.radius = radius
         self.volume = 4.0 / 3.0 * math.pi * radius**3
@@ -213,13 +221,31 @@ class ParticleModel(StageModel):
         internal_integrals(u, v, w, np.ascontiguousarray(p.position, dtype=np.float64),
                            self.radius, self.dx, self.origin, self.periodic, momentum, angular)
 
+    def _place(self, position: NDArray[np.float64]) -> None:
+        """The markers X at these particle positions (kept when the particles have not moved
+        since the last placement: ``stage`` follows ``begin_stage`` at the same positions)."""
+        if self._placed(position):
+            return
+        place_markers(position, self.owner, self.offset, self.X)
+        self._placed_at[:] = position
+
+    def _placed(self, position: NDArray[np.float64]) -> bool:
+        """Whether the markers X sit at these particle positions."""
+        return bool(np.array_equal(position, self._placed_at))
+
     def begin_stage(self, u: NDArray[np.float64], v: NDArray[np.float64],
                     w: NDArray[np.float64]) -> None:
         """With a ``slip_time``: the fluid velocity at the markers as the stage begins (u^{k-1},
-        before the predictor), from which ``stage`` relaxes the slip."""
-        place_markers(np.ascontiguousarray(self.particles.position, dtype=np.float64),
-                      self.owner, self.offset, self.X)
-        interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U_from)
+        before the predictor), from which ``stage`` relaxes the slip. The markers are placed
+        here and the fields kept; ``stage`` interpolates them, before its forcing, only when its
+        relaxation reads them (relax != 1: with tau = dt / 3 the last stage of a full step has
+        relax = 1 and skips it), together with its own fields when the particles have not moved
+        in between (``interpolate_pair``: one evaluation of the stencils for both). So the
+        fields handed here must stay unchanged until ``stage``
+        (``Simulation.stage`` hands the previous stage's fields, which its predictor leaves
+        alone: it writes u** into the other buffers)."""
+        self._place(np.ascontiguousarray(self.particles.position, dtype=np.float64))
+        self._begin_fields = (u, v, w)
 
     def stage(self, u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
               k: int, zeta_dt: float) -> None:
@@ -228,30 +254,42 @@ class ParticleModel(StageModel):
         ``slip_time`` tau (``begin_stage`` called first) the marker target is
         U_from + (zeta_k dt / tau) (U_d - U_from)."""
         relax = 1.0 if self.slip_time is None else zeta_dt / self.slip_time
+        # the fields of begin_stage, still to interpolate at the markers begin_stage placed
+        pending = self._begin_fields if relax != 1.0 else None
+        self._begin_fields = None
         p = self.particles
         fixed = np.asarray(p.fixed, dtype=bool)
         position = np.ascontiguousarray(p.position, dtype=np.float64)
+        if pending is not None and not self._placed(position):
+            interpolate(*pending, self.X, self.dx, self.origin, self.periodic, self._U_from)
+            pending = None
         velocity = np.where(fixed[:, None], 0.0, p.velocity)
         omega = np.where(fixed[:, None], 0.0, p.angular_velocity)
         if not self._has_history:
             self._integrals(u, v, w, self._momentum_prev, self._angular_prev)
             self._has_history = True
 
-        place_markers(position, self.owner, self.offset, self.X)
-        sort_into_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
-                        int(self.periodic[self._axis]), self._slab_start.size - 1, self._order,
-                        self._slab_start)
+        self._place(position)
+        marker_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
+                     int(self.periodic[self._axis]), self._slab_start.size - 1, self._slab)
+        sort_by_slab(self._slab, self._order, self._slab_start)
+        near_boundary(self.X, self.dx, self.origin, self._shape, self._near_boundary)
         kept_shares(self.X, self.dx, self._shape, self.origin, self.periodic, self._solid,
                     self._near, self._use_solid, self._kept, self._kept_moment)
         self.marker_force[:] = 0.0
         for _ in range(self.forcing_iterations):
-            interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
+            if pending is not None:  # both at the same markers, their stencils evaluated once
+                interpolate_pair(*pending, u, v, w, self.X, self.dx, self.origin, self.periodic,
+                                 self._U_from, self._U)
+                pending = None
+            else:
+                interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
             marker_forces(self._U, self._U_from, relax, self.offset, self.owner, velocity, omega,
                           1.0 / zeta_dt, self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
                    self.periodic, self._order, self._slab_start)
-            for c, f in enumerate((u, v, w)):
-                refresh_ghosts(f, self.X, self.dx, self.origin[c], self.periodic)
+            refresh_near_ghosts(u, v, w, self.X, self._near_boundary, self.dx, self.origin,
+                                self.periodic)
         marker_moments(self.marker_force, self.dV, self.offset, self.first, self._kept,
                        self._kept_moment, self._ibm_force, self._ibm_torque)
         self._integrals(u, v, w, self._momentum, self._angular)
