@@ -31,15 +31,16 @@ from .scene import (
 )
 from .series import PARTICLE_ARRAYS
 
-NS_PER_CELL_STEP = 110.0
+NS_PER_CELL_STEP = 100.0
 """Fluid cost per cell and step, one thread, for estimates. This and the two constants below are
 the least-squares fit of ``benchmarks/fit_cost_model.py --cells 8 12 16`` (case 3's variants,
-2026-12-15, idle 2-core machine, docs/performance.md): the estimates of those runs fall within
-0.81-1.24 of the measured step times (0.89-1.14 for case 1, which the fit did not see)."""
-NS_PER_MARKER_STEP = 2500.0
+2026-12-15 21:51 UTC, idle 2-core machine, docs/performance.md): the estimates of those runs
+fall within 0.83-1.20 of the measured step times (0.94-1.10 for case 1, which the fit did not
+see)."""
+NS_PER_MARKER_STEP = 1900.0
 """IBM cost per marker and step, one thread: interpolation, forcing and spreading of three
 stages, and the internal integrals (30)-(33), which grow with the spheres' volume."""
-NS_PER_PARTICLE_SUBSTEP = 250.0
+NS_PER_PARTICLE_SUBSTEP = 150.0
 """Contact cost per particle and sub-step, one thread (linear in the number of particles:
 docs/performance_contacts.md)."""
 ARRAYS_PER_CELL = 24

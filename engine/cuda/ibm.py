@@ -53,8 +53,8 @@ class CudaParticleModel(StageModel):
     update (``engine.cuda.rigid.free_motion``) runs on the device before the copy back. With
     ``contacts`` the sub-steps (34)-(36) with collisions and lubrication run on the device too
     (``engine.cuda.contacts.advance``, one upload and one download a stage): on the host they
-    would cost about 3 x substeps x N x 0.25 us a step on one core (``NS_PER_PARTICLE_SUBSTEP``),
-    13 ms for paper case 3 at 50 sub-steps against issue 16's 9 ms for the whole step.
+    would cost about 3 x substeps x N x 0.15 us a step on one core (``NS_PER_PARTICLE_SUBSTEP``),
+    8 ms for paper case 3 at 50 sub-steps against issue 16's 9 ms for the whole step.
 
     ``hydrodynamic_force`` / ``hydrodynamic_torque`` (NumPy, N and N m): as on the CPU, the
     stage-weighted mean of the step. ``X`` and ``marker_force`` copy the markers' positions and
