@@ -57,7 +57,7 @@ SCENE = ROOT / "scenes" / "case3.toml"
 PACKAGES = {"ibm": ("kernels", "integrals", "model", "__init__"),
             "contacts": ("diagnostics", "forces", "integration", "jit", "laws", "neighbours",
                          "state", "__init__")}
-KERNELS = ("place_markers", "marker_slabs", "sort_into_slabs", "sort_by_slab", "near_boundary",
+KERNELS = ("place_markers", "marker_slabs", "sort_into_slabs", "counting_sort", "near_boundary",
            "kept_shares", "interpolate", "interpolate_pair", "marker_forces", "spread",
            "refresh_ghosts", "refresh_near_ghosts", "marker_moments", "internal_integrals",
            "advance")
@@ -226,10 +226,10 @@ def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarr
             pkg.refresh_ghosts(f, m.X, m.dx, m.origin[c], m.periodic)
 
     def sort() -> None:
-        if hasattr(pkg, "sort_by_slab"):
+        if hasattr(pkg, "counting_sort"):
             pkg.marker_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
                              n_slabs, m._slab)
-            pkg.sort_by_slab(m._slab, m._order, m._slab_start)
+            pkg.counting_sort(m._slab, m._order, m._slab_start)
             return
         pkg.sort_into_slabs(m.X, m._axis, m.dx, shape[m._axis], int(m.periodic[m._axis]),
                             n_slabs, m._order, m._slab_start)

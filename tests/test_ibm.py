@@ -254,7 +254,7 @@ def test_wrap_is_the_periodic_modulo() -> None:
 
 @pytest.mark.parametrize("periodic", [0, 1])
 def test_slab_sort_is_the_stable_counting_sort(periodic: int) -> None:
-    """``marker_slabs`` + ``sort_by_slab`` (``sort_into_slabs``) against numpy: the slab of
+    """``marker_slabs`` + ``counting_sort`` (``sort_into_slabs``) against numpy: the slab of
     each marker from its formula, min(cell // SLAB_WIDTH, n_slabs - 1), cell = floor(x / dx)
     wrapped (periodic) or clipped, and the markers ordered by slab, in marker order within a
     slab (a stable sort), with markers outside the box on both sides."""

@@ -94,26 +94,33 @@ def around(ci: int, cj: int, ck: int, t: int, ncell: np.ndarray, periodic: np.nd
 
 
 @njit(cache=True)
+def counting_sort(key: np.ndarray, order: np.ndarray, start: np.ndarray) -> None:
+    """Stable counting sort by ``key`` (0 <= key < start.size - 1): bucket b holds
+    order[start[b]:start[b + 1]], in index order (serial, integer work only, O(n + buckets); the
+    start of each bucket serves as its fill pointer, then is shifted back)."""
+    n_buckets = start.size - 1
+    start[:] = 0
+    for i in range(key.size):
+        start[key[i] + 1] += 1
+    for b in range(n_buckets):
+        start[b + 1] += start[b]
+    for i in range(key.size):
+        b = key[i]
+        order[start[b]] = i
+        start[b] += 1
+    for b in range(n_buckets, 0, -1):
+        start[b] = start[b - 1]
+    start[0] = 0
+
+
+@njit(cache=True)
 def sort_into_cells(x: np.ndarray, lengths: np.ndarray, ncell: np.ndarray, cell_of: np.ndarray,
                     cell_start: np.ndarray, cell_order: np.ndarray) -> None:  # fmt: skip
     """Counting sort of the points into cells: cell_of[i] = ``cell_index`` of x[i], and the points
     of cell c are cell_order[cell_start[c]:cell_start[c + 1]] (serial, O(n + cells))."""
-    n = x.shape[0]
-    n_cells = ncell[0] * ncell[1] * ncell[2]
-    cell_start[:] = 0
-    for i in range(n):
-        c = cell_index(x, i, lengths, ncell)
-        cell_of[i] = c
-        cell_start[c + 1] += 1
-    for c in range(n_cells):
-        cell_start[c + 1] += cell_start[c]
-    for i in range(n):
-        c = cell_of[i]
-        cell_order[cell_start[c]] = i
-        cell_start[c] += 1
-    for c in range(n_cells, 0, -1):
-        cell_start[c] = cell_start[c - 1]
-    cell_start[0] = 0
+    for i in range(x.shape[0]):
+        cell_of[i] = cell_index(x, i, lengths, ncell)
+    counting_sort(cell_of[:x.shape[0]], cell_order, cell_start)
 
 
 @njit(cache=True)

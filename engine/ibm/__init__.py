@@ -11,6 +11,7 @@ from __future__ import annotations
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
     SLAB_WIDTH,
+    counting_sort,
     interpolate,
     interpolate_pair,
     marker_forces,
@@ -21,7 +22,6 @@ from pipebed.engine.ibm.kernels import (
     refresh_near_ghosts,
     roma_delta,
     slab_layout,
-    sort_by_slab,
     sort_into_slabs,
     spread,
     wrap,
@@ -45,7 +45,7 @@ __all__ = [
     "refresh_near_ghosts",
     "roma_delta",
     "slab_layout",
-    "sort_by_slab",
+    "counting_sort",
     "sort_into_slabs",
     "spread",
     "wrap",

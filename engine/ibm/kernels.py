@@ -37,6 +37,8 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
+from ..contacts.neighbours import counting_sort
+
 SLAB_WIDTH = 4
 """Cells per colouring slab (at least 3 for the 3-point kernel)."""
 
@@ -121,6 +123,35 @@ def _interp_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: 
             + a2 * _plane(f, i2, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2))
 
 
+@njit(inline="always", cache=True)
+def _six_stencils(x: float, y: float, z: float, dx: float, origin: NDArray[np.float64],
+                  nx: int, ny: int, nz: int, periodic: NDArray[np.int8]) -> tuple:
+    """The stencils of a marker at (x, y, z) (indices and weights, ``stencil``): per axis the
+    face one (component a along its own axis a) and the centre one (the two other components,
+    offset -1/2 alike), in the order x face, x centre, y face, y centre, z face, z centre."""
+    return (stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1),
+            stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1),
+            stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1),
+            stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1),
+            stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1),
+            stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1))
+
+
+@njit(inline="always", cache=True)
+def _interp_uvw(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
+                st: tuple) -> tuple[float, float, float]:
+    """U_c(X_l) of the three components from the marker's ``_six_stencils``."""
+    (fi0, fi1, fi2, fa0, fa1, fa2), (ci0, ci1, ci2, ca0, ca1, ca2) = st[0], st[1]
+    (fj0, fj1, fj2, fb0, fb1, fb2), (cj0, cj1, cj2, cb0, cb1, cb2) = st[2], st[3]
+    (fk0, fk1, fk2, fc0, fc1, fc2), (ck0, ck1, ck2, cc0, cc1, cc2) = st[4], st[5]
+    return (_interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                        fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2),
+            _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                        ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2),
+            _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                        ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2))
+
+
 @njit(parallel=True, cache=True)
 def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                 X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
@@ -136,19 +167,8 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
     """
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
-        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
-        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
-        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
-        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
-        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
-        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
-        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
-        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
-                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
-        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
-                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
-        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
-                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+        st = _six_stencils(X[ml, 0], X[ml, 1], X[ml, 2], dx, origin, nx, ny, nz, periodic)
+        out[ml, 0], out[ml, 1], out[ml, 2] = _interp_uvw(u, v, w, st)
 
 
 @njit(parallel=True, cache=True)
@@ -163,25 +183,9 @@ def interpolate_pair(u0: NDArray[np.float64], v0: NDArray[np.float64], w0: NDArr
     same sum as ``interpolate`` gives."""
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
-        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
-        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
-        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
-        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
-        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
-        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
-        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
-        out0[ml, 0] = _interp_one(u0, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
-                                  fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
-        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
-                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
-        out0[ml, 1] = _interp_one(v0, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
-                                  ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
-        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
-                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
-        out0[ml, 2] = _interp_one(w0, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
-                                  ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
-        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
-                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+        st = _six_stencils(X[ml, 0], X[ml, 1], X[ml, 2], dx, origin, nx, ny, nz, periodic)
+        out0[ml, 0], out0[ml, 1], out0[ml, 2] = _interp_uvw(u0, v0, w0, st)
+        out[ml, 0], out[ml, 1], out[ml, 2] = _interp_uvw(u, v, w, st)
 
 
 @njit(inline="always", cache=True)
@@ -410,11 +414,11 @@ def sort_into_slabs(X: NDArray[np.float64], axis: int, dx: float, n: int, period
                     n_slabs: int, order: NDArray[np.int64], slab_start: NDArray[np.int64]) -> None:
     """Counting sort of the markers by slab, slab s = min(cell // SLAB_WIDTH, n_slabs - 1) with
     cell = floor(X_axis / dx) (wrapped into 0..n-1 along a periodic axis, clipped otherwise):
-    ``marker_slabs``, then ``sort_by_slab`` (``ParticleModel`` keeps the slab array between
+    ``marker_slabs``, then ``counting_sort`` (``ParticleModel`` keeps the slab array between
     stages)."""
     slab = np.empty(X.shape[0], dtype=np.int32)
     marker_slabs(X, axis, dx, n, periodic, n_slabs, slab)
-    sort_by_slab(slab, order, slab_start)
+    counting_sort(slab, order, slab_start)
 
 
 @njit(parallel=True, cache=True)
@@ -423,27 +427,6 @@ def marker_slabs(X: NDArray[np.float64], axis: int, dx: float, n: int, periodic:
     """slab[ml]: the colouring slab of marker ml (``sort_into_slabs``), in parallel."""
     for ml in prange(X.shape[0]):
         slab[ml] = _slab(X[ml, axis], dx, n, periodic, n_slabs)
-
-
-@njit(cache=True)
-def sort_by_slab(slab: NDArray[np.int32], order: NDArray[np.int64],
-                 slab_start: NDArray[np.int64]) -> None:
-    """Stable counting sort of the markers by ``slab``: slab s holds
-    order[slab_start[s]:slab_start[s + 1]], in marker order (serial, integer work only; the
-    start of each slab serves as its fill pointer, then is shifted back)."""
-    n_slabs = slab_start.size - 1
-    slab_start[:] = 0
-    for ml in range(slab.size):
-        slab_start[slab[ml] + 1] += 1
-    for s in range(n_slabs):
-        slab_start[s + 1] += slab_start[s]
-    for ml in range(slab.size):
-        s = slab[ml]
-        order[slab_start[s]] = ml
-        slab_start[s] += 1
-    for s in range(n_slabs, 0, -1):
-        slab_start[s] = slab_start[s - 1]
-    slab_start[0] = 0
 
 
 @njit(inline="always", cache=True)

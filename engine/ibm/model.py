@@ -15,6 +15,7 @@ from pipebed.engine.contacts.state import ContactSetup, ContactState
 from pipebed.engine.grid import Grid
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
+    counting_sort,
     interpolate,
     interpolate_pair,
     marker_forces,
@@ -23,7 +24,6 @@ from pipebed.engine.ibm.kernels import (
     place_markers,
     refresh_near_ghosts,
     slab_layout,
-    sort_by_slab,
     spread,
 )
 from pipebed.engine.markers import (
@@ -272,7 +272,7 @@ class ParticleModel(StageModel):
         self._place(position)
         marker_slabs(self.X, self._axis, self.dx, self.grid.shape[self._axis],
                      int(self.periodic[self._axis]), self._slab_start.size - 1, self._slab)
-        sort_by_slab(self._slab, self._order, self._slab_start)
+        counting_sort(self._slab, self._order, self._slab_start)
         near_boundary(self.X, self.dx, self.origin, self._shape, self._near_boundary)
         kept_shares(self.X, self.dx, self._shape, self.origin, self.periodic, self._solid,
                     self._near, self._use_solid, self._kept, self._kept_moment)
