@@ -123,7 +123,7 @@ def _interp_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: 
             + a2 * _plane(f, i2, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2))
 
 
-@njit(inline="always", cache=True)
+@njit(cache=True)
 def _six_stencils(x: float, y: float, z: float, dx: float, origin: NDArray[np.float64],
                   nx: int, ny: int, nz: int, periodic: NDArray[np.int8]) -> tuple:
     """The stencils of a marker at (x, y, z) (indices and weights, ``stencil``): per axis the
@@ -137,7 +137,7 @@ def _six_stencils(x: float, y: float, z: float, dx: float, origin: NDArray[np.fl
             stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1))
 
 
-@njit(inline="always", cache=True)
+@njit(cache=True)
 def _interp_uvw(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                 st: tuple) -> tuple[float, float, float]:
     """U_c(X_l) of the three components from the marker's ``_six_stencils``."""
