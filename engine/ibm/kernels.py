@@ -123,35 +123,6 @@ def _interp_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: 
             + a2 * _plane(f, i2, j0, j1, j2, k0, k1, k2, b0, b1, b2, c0, c1, c2))
 
 
-@njit(cache=True)
-def _six_stencils(x: float, y: float, z: float, dx: float, origin: NDArray[np.float64],
-                  nx: int, ny: int, nz: int, periodic: NDArray[np.int8]) -> tuple:
-    """The stencils of a marker at (x, y, z) (indices and weights, ``stencil``): per axis the
-    face one (component a along its own axis a) and the centre one (the two other components,
-    offset -1/2 alike), in the order x face, x centre, y face, y centre, z face, z centre."""
-    return (stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1),
-            stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1),
-            stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1),
-            stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1),
-            stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1),
-            stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1))
-
-
-@njit(cache=True)
-def _interp_uvw(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
-                st: tuple) -> tuple[float, float, float]:
-    """U_c(X_l) of the three components from the marker's ``_six_stencils``."""
-    (fi0, fi1, fi2, fa0, fa1, fa2), (ci0, ci1, ci2, ca0, ca1, ca2) = st[0], st[1]
-    (fj0, fj1, fj2, fb0, fb1, fb2), (cj0, cj1, cj2, cb0, cb1, cb2) = st[2], st[3]
-    (fk0, fk1, fk2, fc0, fc1, fc2), (ck0, ck1, ck2, cc0, cc1, cc2) = st[4], st[5]
-    return (_interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
-                        fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2),
-            _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
-                        ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2),
-            _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
-                        ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2))
-
-
 @njit(parallel=True, cache=True)
 def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                 X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
@@ -167,8 +138,19 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
     """
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
-        st = _six_stencils(X[ml, 0], X[ml, 1], X[ml, 2], dx, origin, nx, ny, nz, periodic)
-        out[ml, 0], out[ml, 1], out[ml, 2] = _interp_uvw(u, v, w, st)
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
+        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
+        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
+        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
+        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
+        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
+        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
 
 
 @njit(parallel=True, cache=True)
@@ -183,9 +165,25 @@ def interpolate_pair(u0: NDArray[np.float64], v0: NDArray[np.float64], w0: NDArr
     same sum as ``interpolate`` gives."""
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
-        st = _six_stencils(X[ml, 0], X[ml, 1], X[ml, 2], dx, origin, nx, ny, nz, periodic)
-        out0[ml, 0], out0[ml, 1], out0[ml, 2] = _interp_uvw(u0, v0, w0, st)
-        out[ml, 0], out[ml, 1], out[ml, 2] = _interp_uvw(u, v, w, st)
+        x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
+        fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
+        ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
+        fj0, fj1, fj2, fb0, fb1, fb2 = stencil(y, dx, origin[1, 1], ny, periodic[1], 0, ny + 1)
+        cj0, cj1, cj2, cb0, cb1, cb2 = stencil(y, dx, origin[0, 1], ny, periodic[1], 0, ny + 1)
+        fk0, fk1, fk2, fc0, fc1, fc2 = stencil(z, dx, origin[2, 2], nz, periodic[2], 0, nz + 1)
+        ck0, ck1, ck2, cc0, cc1, cc2 = stencil(z, dx, origin[0, 2], nz, periodic[2], 0, nz + 1)
+        out0[ml, 0] = _interp_one(u0, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                  fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out[ml, 0] = _interp_one(u, fi0, fi1, fi2, cj0, cj1, cj2, ck0, ck1, ck2,
+                                 fa0, fa1, fa2, cb0, cb1, cb2, cc0, cc1, cc2)
+        out0[ml, 1] = _interp_one(v0, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                  ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out[ml, 1] = _interp_one(v, ci0, ci1, ci2, fj0, fj1, fj2, ck0, ck1, ck2,
+                                 ca0, ca1, ca2, fb0, fb1, fb2, cc0, cc1, cc2)
+        out0[ml, 2] = _interp_one(w0, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                  ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
+        out[ml, 2] = _interp_one(w, ci0, ci1, ci2, cj0, cj1, cj2, fk0, fk1, fk2,
+                                 ca0, ca1, ca2, cb0, cb1, cb2, fc0, fc1, fc2)
 
 
 @njit(inline="always", cache=True)
