@@ -81,7 +81,8 @@ def load_baseline(rev: str, package: str = "ibm") -> ModuleType:
                               check=True, capture_output=True, text=True).stdout
         target = folder / f"{module}.py"
         for pkg in PACKAGES:
-            text = text.replace(f"pipebed.engine.{pkg}.", f"{pkg}_{sha[:10]}.")
+            for prefix in (f"pipebed.engine.{pkg}.", f"..{pkg}."):
+                text = text.replace(prefix, f"{pkg}_{sha[:10]}.")
         if not target.is_file() or target.read_text() != text:
             target.write_text(text)
     if str(base) not in sys.path:

@@ -11,7 +11,8 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
-from pipebed.engine.ibm.kernels import last_fluid, stencil
+from pipebed.engine.ibm.kernels import last_fluid, stencil, wrap
+from pipebed.engine.prefetch import prefetch
 
 
 @njit(inline="always", cache=True)
@@ -223,6 +224,25 @@ def _range(xc: float, R: float, dx: float, org: float, n: int, periodic: int) ->
     return lo, hi
 
 
+@njit(inline="always", cache=True)
+def _prefetch_plane(f: NDArray[np.float64], i: int, rx: float, jlo: int, jhi: int, klo: int,
+                    khi: int, yc: float, orgy: float, dx: float, h: float, R2: float) -> None:
+    """Cache hints for the grid lines along z of plane i (wrapped index) that the sphere cuts
+    (nearest corner across the line inside, as in ``internal_integrals``), one per cache line of
+    eight values over k = klo..khi (clamped to 1..nz): the loop then finds the plane's short runs
+    in cache instead of waiting on each from memory in turn."""
+    ny, nz = f.shape[1] - 2, f.shape[2] - 2
+    ka, kb = min(max(klo, 1), nz), min(max(khi, 1), nz)
+    for j in range(jlo, jhi + 1):
+        ry = (j + orgy) * dx - yc
+        if (abs(rx) - h) ** 2 + (abs(ry) - h) ** 2 >= R2:
+            continue
+        jw = wrap(j, ny)
+        for k in range(ka, kb + 1, 8):
+            prefetch(f, i, jw, k)
+        prefetch(f, i, jw, kb)
+
+
 @njit(parallel=True, cache=True)
 def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                        centre: NDArray[np.float64], radius: NDArray[np.float64], dx: float,
@@ -241,6 +261,9 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
     take sum u and sum k u (z - z_c = (k + org_z) dx - z_c) without evaluating alpha; only the
     cells cut by the surface (nearest corner inside, farthest outside) on either side of the run
     evaluate it, sharing corners along the line.
+    The reads are short runs scattered over memory: the lines of the first plane, then while
+    each plane is summed those of the next, are hinted to the cache first (``_prefetch_plane``;
+    no value changes).
     The particles are visited in the order of ``_stride``, so that the threads get equal work
     when the list is ordered by size.
     """
@@ -261,9 +284,14 @@ def internal_integrals(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArra
             klo, khi = _range(centre[p, 2], R, dx, org[2], nz, periodic[2])
             R2 = R * R
             s0 = sx = sy = sz = 0.0
+            _prefetch_plane(f, wrap(ilo, nx), (ilo + org[0]) * dx - centre[p, 0], jlo, jhi, klo,
+                            khi, centre[p, 1], org[1], dx, h, R2)
             for i in range(ilo, ihi + 1):
                 rx = (i + org[0]) * dx - centre[p, 0]
                 iw = (i - 1) % nx + 1
+                if i < ihi:
+                    _prefetch_plane(f, wrap(i + 1, nx), rx + dx, jlo, jhi, klo, khi, centre[p, 1],
+                                    org[1], dx, h, R2)
                 for j in range(jlo, jhi + 1):
                     ry = (j + org[1]) * dx - centre[p, 1]
                     # squared distance across the line to the nearest and farthest cell corner

@@ -37,7 +37,7 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
-from ..contacts.neighbours import counting_sort
+from pipebed.engine.contacts.neighbours import counting_sort
 
 SLAB_WIDTH = 4
 """Cells per colouring slab (at least 3 for the 3-point kernel)."""
