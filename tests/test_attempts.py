@@ -4,8 +4,10 @@ the job database. The hosts themselves are ``test_dask_hosts.py``."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -142,3 +144,31 @@ def test_progress_reports_race_no_heartbeat(tmp_path: Path):
     finally:
         sys.setswitchinterval(interval)
     assert errors == []
+
+
+CANCELLED_WORKER = """
+import os, sys, threading, time
+from pipebed.server.runner.attempts import Channel
+from pipebed.server.runner.worker import Monitor, WorkerTask
+
+class Cancelled(Channel):
+    def call(self, operation, body):
+        print(time.monotonic(), flush=True)  # the moment the worker hears of the cancel
+        return {"ours": False, "cancelled": True}
+
+task = WorkerTask(job_id="j", attempt=1, job_dir=sys.argv[1], threads=1,
+                  parent_pid=os.getppid(), beat_s=0.2)
+Monitor(Cancelled("j", 1), task, threading.Event()).start()
+time.sleep(30)  # a step that takes minutes
+"""
+
+
+def test_a_cancelled_worker_process_leaves_right_after_the_beat_that_says_so(tmp_path: Path):
+    """A worker process in a long step hears of its job's cancellation at a heartbeat and exits
+    then (before: 0.5 s of grace and up to 0.1 s more, so a DELETE took up to 1.1 s to stop
+    it on an idle machine and 1.53 s in CI under load)."""
+    worker = subprocess.Popen([sys.executable, "-c", CANCELLED_WORKER, str(tmp_path)],
+                              stdout=subprocess.PIPE, text=True)
+    heard = float(worker.stdout.readline())  # type: ignore[union-attr]
+    assert worker.wait(10) == 3
+    assert time.monotonic() - heard < 0.3

@@ -56,8 +56,9 @@ class WorkerTask:
     beat_s: float = 0.5
     # A worker process told to stop leaves by itself at the next step boundary; if a long step
     # (or compilation) keeps it longer, it exits: at once when its job was cancelled (its files
-    # go), after ``stop_grace_s`` otherwise (the job resumes from its last checkpoint).
-    cancel_grace_s: float = 0.5
+    # go, nothing is left to save), after ``stop_grace_s`` otherwise (the job resumes from its
+    # last checkpoint).
+    cancel_grace_s: float = 0.0
     stop_grace_s: float = 10.0
     # How long the claim and the final status are tried again while the server is unreachable.
     report_s: float = 120.0
@@ -110,14 +111,18 @@ class Monitor(threading.Thread):
         self._deadline = deadline if self._deadline is None else min(self._deadline, deadline)
 
     def run(self) -> None:
+        """Beat every ``beat_s``; once told to stop, look at the deadline every 0.1 s, the
+        first time right after the beat that told it (before: 0.1 s later, after a 0.5 s
+        grace even for a cancelled job, so a cancel took up to 1.1 s and 1.53 s under load)."""
         while not self._done.wait(min(self.task.beat_s, 0.1) if self._deadline else
                                   self.task.beat_s):
-            if self._deadline is not None and time.monotonic() > self._deadline:
+            if self._deadline is None or time.monotonic() < self._deadline:
+                self.beat()
+            if self._deadline is not None and time.monotonic() >= self._deadline:
                 if _own_process(self.task, main=False):
                     log.warning("job %s: the run did not stop in time; leaving now",
                                 self.task.job_id)
                     os._exit(3)
-            self.beat()
 
     def close(self) -> None:
         self._done.set()
