@@ -23,6 +23,8 @@ larger size (``engine.extremes`` at 8 cells per diameter).
 
 Every measurement runs in a fresh process (``--jobs`` at a time) and is kept as JSON under
 ``--cache``; a second call only reports, unless ``--rerun``. Every number comes from a run.
+A case-3 window checkpoints into the cache every ten minutes and continues from there when run
+again, so a window longer than one sitting runs in pieces (``--pause-after HOURS`` ends a piece).
 """
 
 from __future__ import annotations
@@ -114,31 +116,79 @@ def case3_scene(overrides: list[str], window: float) -> Scene:
     return Scene.model_validate(apply_overrides(data, overrides + [f"run.t_star_end={window}"]))
 
 
-def case3(overrides: list[str], window: float) -> dict[str, Any]:
+class Paused(Exception):
+    """A long measurement stopped at its wall-time budget; its checkpoint resumes it."""
+
+
+CHECKPOINT_S = 600.0
+"""Wall seconds between the checkpoints of a case-3 window."""
+
+
+def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
+          pause_after_s: float | None = None) -> dict[str, Any]:
     """Case 3 from its seeded placement to t* = ``window``; particle means and the bed height
-    averaged over every fifth step of the window's second half."""
+    averaged over every fifth step of the window's second half.
+
+    With ``checkpoint``, the state and the running sums are saved there every
+    ``CHECKPOINT_S`` of wall time, and a run that finds the file continues from it, bit for
+    bit (the `paper` preset's window to t* = 50 takes longer than one session). After
+    ``pause_after_s`` the run saves and raises ``Paused``. The wall time returned
+    (``wall_before_s`` plus the last piece) is that of all the pieces."""
     scene = case3_scene(overrides, window)
     sim = Simulation(scene)
     stats = ParticleStatistics.for_simulation(sim)
     names = [s.name for s in scene.species]
     sums: dict[str, float] = {}
-    samples = 0
+    samples, wall_before = 0, 0.0
+    if checkpoint is not None and checkpoint.exists():
+        sums, samples, wall_before = _load_window(sim, checkpoint)
+    start = saved = time.perf_counter()
     while sim.proceed():
         sim.step()
-        if sim.t_star < 0.5 * window or sim.step_count % 5:
+        if sim.t_star >= 0.5 * window and sim.step_count % 5 == 0:
+            pt = sim.particles
+            stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
+            now = {"bed_height": stats.bed_height()}
+            for s, name in enumerate(names):
+                now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
+                now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
+            for k, v in now.items():
+                sums[k] = sums.get(k, 0.0) + v
+            samples += 1
+        if checkpoint is None:
             continue
-        pt = sim.particles
-        stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
-        now = {"bed_height": stats.bed_height()}
-        for s, name in enumerate(names):
-            now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
-            now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
-        for k, v in now.items():
-            sums[k] = sums.get(k, 0.0) + v
-        samples += 1
+        clock = time.perf_counter()
+        pause = pause_after_s is not None and clock - start >= pause_after_s
+        if pause or clock - saved >= CHECKPOINT_S:
+            _save_window(checkpoint, sim, sums, samples, wall_before + clock - start)
+            saved = clock
+        if pause:
+            raise Paused(f"paused at step {sim.step_count}, t* = {sim.t_star:.3f} of {window:g};"
+                         f" the same command continues from {checkpoint}")
     out = {k: v / max(samples, 1) for k, v in sums.items()}
+    if checkpoint is not None:
+        checkpoint.unlink(missing_ok=True)
     return {**out, "steps": sim.step_count, "cells": sim.grid.n_cells, "samples": samples,
-            "d_large": max(s.diameter for s in scene.species)}
+            "d_large": max(s.diameter for s in scene.species), "wall_before_s": wall_before}
+
+
+def _save_window(path: Path, sim: Simulation, sums: dict[str, float], samples: int,
+                 wall_s: float) -> None:
+    """The simulation's state and the window's sums, written whole or not at all."""
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **{f"sim.{k}": v for k, v in sim.state_arrays().items()},
+             **{f"sum.{k}": np.float64(v) for k, v in sums.items()},
+             samples=np.int64(samples), wall_s=np.float64(wall_s))
+    tmp.replace(path)
+
+
+def _load_window(sim: Simulation, path: Path) -> tuple[dict[str, float], int, float]:
+    with np.load(path) as data:
+        sim.load_state({k.removeprefix("sim."): data[k] for k in data.files
+                        if k.startswith("sim.")})
+        sums = {k.removeprefix("sum."): float(data[k]) for k in data.files
+                if k.startswith("sum.")}
+        return sums, int(data["samples"]), float(data["wall_s"])
 
 
 def stability(case: str) -> dict[str, Any]:
@@ -146,10 +196,16 @@ def stability(case: str) -> dict[str, Any]:
 
 
 # ---- the plan --------------------------------------------------------------------------------
-def plan(window: float, cache: Path) -> dict[str, tuple[Callable[..., dict[str, Any]], tuple]]:
+def plan(window: float, cache: Path, pause_after_s: float | None = None
+         ) -> dict[str, tuple[Callable[..., dict[str, Any]], tuple]]:
     tasks: dict[str, tuple[Callable[..., dict[str, Any]], tuple]] = {}
+
+    def window_run(key: str, overrides: list[str]) -> None:
+        checkpoint = cache / f"{key.replace('/', '__')}__window{window:g}.partial.npz"
+        tasks[key] = (case3, (overrides, window, checkpoint, pause_after_s))
+
     for name, p in PRESETS.items():
-        tasks[f"preset/{name}/case3"] = (case3, (fidelity(name), window))
+        window_run(f"preset/{name}/case3", fidelity(name))
         tasks[f"preset/{name}/settling"] = (settling, ({"fidelity": name},))
         tasks[f"preset/{name}/bounce"] = (bounce, (BOUNCE_NU["St 27"], p.cells_per_diameter,
                                                    fidelity(name), cache))
@@ -157,7 +213,7 @@ def plan(window: float, cache: Path) -> dict[str, tuple[Callable[..., dict[str, 
         tasks[f"preset/{name}/pipe"] = (pipe, (name,))
     draft = fidelity("draft")
     for cfl in (0.4, 0.8, 1.2):
-        tasks[f"knob/cfl/case3/{cfl}"] = (case3, (draft + [f"numerics.cfl={cfl}"], window))
+        window_run(f"knob/cfl/case3/{cfl}", draft + [f"numerics.cfl={cfl}"])
         tasks[f"knob/cfl/settling/{cfl}"] = (settling, ({"fidelity": "draft", "cfl": cfl},))
     for sub in (5, 10, 20, 50):
         tasks[f"knob/substeps/bounce/{sub}"] = (
@@ -177,18 +233,22 @@ def plan(window: float, cache: Path) -> dict[str, tuple[Callable[..., dict[str, 
         tasks[f"knob/precision/stokes/{prec}"] = (stokes, (8, draft + knob))
         tasks[f"knob/precision/settling/{prec}"] = (settling, ({"fidelity": "draft",
                                                                 "precision": prec},))
-        tasks[f"knob/precision/case3/{prec}"] = (case3, (draft + knob, window))
+        window_run(f"knob/precision/case3/{prec}", draft + knob)
     for case in extremes.CASES:
         tasks[f"stability/{case}"] = (stability, (case,))
     return tasks
 
 
 def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Path) -> str:
-    """Runs one measurement in this (fresh) process and writes it to the cache."""
+    """Runs one measurement in this (fresh) process and writes it to the cache; a paused one
+    leaves only its checkpoint."""
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    out = fn(*args)
-    out["wall_s"] = time.perf_counter() - t0
+    try:
+        out = fn(*args)
+    except Paused as paused:
+        return f"{key}: {paused}"
+    out["wall_s"] = out.pop("wall_before_s", 0.0) + time.perf_counter() - t0
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["run_rss_mib"] = out["peak_rss_mib"] - base / 1024
     path = cache / (key.replace("/", "__") + ".json")
@@ -428,13 +488,21 @@ def main() -> None:
     ap.add_argument("--only", default="", help="run only the keys starting with this")
     ap.add_argument("--cache", type=Path, default=ROOT / "runs" / "tradeoff")
     ap.add_argument("--rerun", action="store_true", help="run again what the cache holds")
+    ap.add_argument("--pause-after", type=float, default=None, metavar="HOURS",
+                    help="case-3 windows save a checkpoint and stop after this wall time; the "
+                         "same command continues them")
     ap.add_argument("--md", type=Path, default=ROOT / "docs" / "tradeoff.md")
     ap.add_argument("--png", type=Path, default=ROOT / "docs" / "img" / "tradeoff_pareto.png")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
-    tasks = plan(args.window, args.cache)
+    tasks = plan(args.window, args.cache,
+                 None if args.pause_after is None else 3600.0 * args.pause_after)
     todo = [(k, fn, a) for k, (fn, a) in tasks.items() if k.startswith(args.only)
             and (args.rerun or not (args.cache / (k.replace("/", "__") + ".json")).exists())]
+    if args.rerun:  # from the start, not from the checkpoint of an unfinished window
+        for _, fn, a in todo:
+            if fn is case3 and a[2] is not None:
+                a[2].unlink(missing_ok=True)
     # the longest first, so that two jobs finish together
     todo.sort(key=lambda t: ("paper" not in t[0], "standard" not in t[0],
                              not any(p in t[0] for p in ("case3", "settling"))))

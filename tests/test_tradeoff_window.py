@@ -1,0 +1,42 @@
+"""The case-3 window of benchmarks/tradeoff.py runs in pieces: paused at its wall-time budget
+and continued from its checkpoint, it gives the numbers of the run in one piece, bit for bit
+(the `paper` preset's window to t* = 50 takes longer than one sitting)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import tradeoff  # noqa: E402
+
+WINDOW = 0.08  # t*: 13 steps of the draft preset, the last 7 sampled every fifth step
+DRAFT = ['numerics.fidelity="draft"']
+
+
+def test_a_paused_window_continues_to_the_same_numbers(tmp_path: Path):
+    whole = tradeoff.case3(DRAFT, WINDOW)
+    checkpoint = tmp_path / "case3.partial.npz"
+    pieces = 0
+    while True:
+        try:
+            split = tradeoff.case3(DRAFT, WINDOW, checkpoint, pause_after_s=0.0)
+            break
+        except tradeoff.Paused as paused:
+            assert checkpoint.exists() and str(checkpoint) in str(paused)
+            pieces += 1
+    assert pieces == whole["steps"]  # each piece paused after its one step
+    assert whole["samples"] >= 1 and not checkpoint.exists()
+    split.pop("wall_before_s"), whole.pop("wall_before_s")
+    assert split == whole
+
+
+def test_a_window_in_one_piece_leaves_no_checkpoint(tmp_path: Path):
+    checkpoint = tmp_path / "case3.partial.npz"
+    out = tradeoff.case3(DRAFT, WINDOW, checkpoint, pause_after_s=None)
+    assert not checkpoint.exists() and out["steps"] > 0
+    with pytest.raises(tradeoff.Paused, match="paused at step 1,"):
+        tradeoff.case3(DRAFT, WINDOW, checkpoint, pause_after_s=0.0)
