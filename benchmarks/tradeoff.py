@@ -126,8 +126,9 @@ CHECKPOINT_S = 600.0
 
 def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
           pause_after_s: float | None = None) -> dict[str, Any]:
-    """Case 3 from its seeded placement to t* = ``window``; particle means and the bed height
-    averaged over every fifth step of the window's second half.
+    """Case 3 from its seeded placement to t* = ``window``; particle means, the bed height and
+    the mean pressure gradient (the bed's friction at the fixed flow rate) averaged over every
+    fifth step of the window's second half.
 
     With ``checkpoint``, the state and the running sums are saved there every
     ``CHECKPOINT_S`` of wall time, and a run that finds the file continues from it, bit for
@@ -148,7 +149,7 @@ def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
         if sim.t_star >= 0.5 * window and sim.step_count % 5 == 0:
             pt = sim.particles
             stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
-            now = {"bed_height": stats.bed_height()}
+            now = {"bed_height": stats.bed_height(), "dpdx": sim.pressure_gradient()}
             for s, name in enumerate(names):
                 now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
                 now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
@@ -325,10 +326,12 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     for name in ("large", "small"):
         row("case3", f"u_{name} m/s", ".4f", f"u_{name}")
     row("case3", "bed height mm", ".3f", "bed_height")
+    row("case3", "dp/dx Pa/m", ".2f", "dpdx")
     if ref3:
-        def against_paper(label: str, error: Callable[[dict[str, Any]], float]) -> None:
-            vals = [f"{error(r):.3f}" if (r := get(f"preset/{n}/case3")) else "n/a"
-                    for n in PRESETS]
+        def against_paper(label: str, error: Callable[[dict[str, Any]], float],
+                          field: str = "u_large") -> None:
+            vals = [f"{error(r):.3f}" if (r := get(f"preset/{n}/case3")) and field in r
+                    and field in ref3 else "n/a" for n in PRESETS]
             lines.append(f"| case3 | {label} against `paper` | " + " | ".join(vals) + " |")
 
         for name in ("large", "small"):
@@ -336,6 +339,7 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
                           lambda r, k=f"u_{name}": abs(r[k] / ref3[k] - 1.0))
         against_paper("bed height error (large d)",
                       lambda r: abs(r["bed_height"] - ref3["bed_height"]) / r["d_large"])
+        against_paper("dp/dx error", lambda r: abs(r["dpdx"] / ref3["dpdx"] - 1.0), "dpdx")
     row("case3", "wall s", ".0f", "wall_s")
     row("case3", "peak memory MiB", ".0f", "peak_rss_mib")
     estimates = {n: case3_scene(fidelity(n), window).derived() for n in PRESETS}

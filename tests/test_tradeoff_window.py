@@ -30,6 +30,7 @@ def test_a_paused_window_continues_to_the_same_numbers(tmp_path: Path):
             pieces += 1
     assert pieces == whole["steps"]  # each piece paused after its one step
     assert whole["samples"] >= 1 and not checkpoint.exists()
+    assert whole["dpdx"] < 0.0  # the pressure drives the flow along +x against the bed
     split.pop("wall_before_s"), whole.pop("wall_before_s")
     assert split == whole
 
