@@ -120,6 +120,8 @@ class Paused(Exception):
     """A long measurement stopped at its wall-time budget; its checkpoint resumes it."""
 
 
+MM = 1e3
+"""The bed height is measured in m and shown in mm (before: shown in m under an mm label)."""
 CHECKPOINT_S = 600.0
 """Wall seconds between the checkpoints of a case-3 window."""
 
@@ -278,9 +280,11 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     def get(key: str) -> dict[str, Any] | None:
         return done.get(key)
 
-    def cell(key: str, fmt: str, field: str = "error") -> str:
+    def cell(key: str, fmt: str, field: str = "error", scale: float = 1.0) -> str:
         r = get(key)
-        return "n/a" if r is None or field not in r else format(r[field], fmt)
+        if r is None or field not in r:
+            return "n/a"
+        return format(r[field] if scale == 1.0 else r[field] * scale, fmt)
 
     ref3, ref_b = get("preset/paper/case3"), get("preset/paper/bounce")
     lines = [f"Command: `{command}` on the 2-core development machine, every measurement in a "
@@ -297,8 +301,8 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
               "| problem | measure | " + " | ".join(PRESETS) + " |",
               "| --- | --- | " + " | ".join(["---:"] * len(PRESETS)) + " |"]
 
-    def row(problem: str, measure: str, fmt: str, field: str) -> None:
-        vals = [cell(f"preset/{n}/{problem}", fmt, field) for n in PRESETS]
+    def row(problem: str, measure: str, fmt: str, field: str, scale: float = 1.0) -> None:
+        vals = [cell(f"preset/{n}/{problem}", fmt, field, scale) for n in PRESETS]
         lines.append(f"| {problem} | {measure} | " + " | ".join(vals) + " |")
 
     row("pipe", "L2 error of u(r)", ".2e", "error")
@@ -325,7 +329,7 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     row("case3", "steps", "d", "steps")
     for name in ("large", "small"):
         row("case3", f"u_{name} m/s", ".4f", f"u_{name}")
-    row("case3", "bed height mm", ".3f", "bed_height")
+    row("case3", "bed height mm", ".2f", "bed_height", MM)
     row("case3", "dp/dx Pa/m", ".2f", "dpdx")
     if ref3:
         def against_paper(label: str, error: Callable[[dict[str, Any]], float],
@@ -428,8 +432,10 @@ def precision_report(done: dict[str, dict[str, Any]], window: float) -> str:
         a, b = (done.get(f"knob/precision/{problem}/{p}") for p in PRECISIONS)
         if a is None or b is None:
             continue
-        lines.append(f"| {problem} | {label} | {a[field]:{fmt}} | {b[field]:{fmt}} | "
-                     f"{b[field] - a[field]:+.2e} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | "
+        scale = MM if field == "bed_height" else 1.0
+        va, vb = a[field] * scale, b[field] * scale
+        lines.append(f"| {problem} | {label} | {va:{fmt}} | {vb:{fmt}} | "
+                     f"{vb - va:+.2e} | {a['wall_s']:.1f} | {b['wall_s']:.1f} | "
                      f"{b['wall_s'] / a['wall_s']:.2f} |")
     est = [case3_scene(fidelity("draft") + [f'numerics.precision="{p}"'], window).derived()
            for p in PRECISIONS]

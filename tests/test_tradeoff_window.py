@@ -41,3 +41,14 @@ def test_a_window_in_one_piece_leaves_no_checkpoint(tmp_path: Path):
     assert not checkpoint.exists() and out["steps"] > 0
     with pytest.raises(tradeoff.Paused, match="paused at step 1,"):
         tradeoff.case3(DRAFT, WINDOW, checkpoint, pause_after_s=0.0)
+
+
+def test_the_report_shows_the_bed_height_in_mm():
+    """The window's bed height is measured in m (before: the report printed those metres,
+    0.003, under the label 'bed height mm')."""
+    standard = {"u_large": 0.1091, "u_small": 0.0453, "bed_height": 0.0030385, "dpdx": -1490.1,
+                "steps": 15138, "cells": 1244160, "samples": 1543, "d_large": 0.001,
+                "wall_s": 7556.0, "peak_rss_mib": 489.0, "run_rss_mib": 170.0}
+    text = tradeoff.report({"preset/standard/case3": standard}, "tradeoff.py", 50.0)
+    assert "| case3 | bed height mm | n/a | 3.04 | n/a |" in text
+    assert "| case3 | dp/dx Pa/m | n/a | -1490.10 | n/a |" in text
