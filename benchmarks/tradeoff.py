@@ -332,18 +332,18 @@ def report(done: dict[str, dict[str, Any]], command: str, window: float) -> str:
     row("case3", "bed height mm", ".2f", "bed_height", MM)
     row("case3", "dp/dx Pa/m", ".2f", "dpdx")
     if ref3:
-        def against_paper(label: str, error: Callable[[dict[str, Any]], float],
-                          field: str = "u_large") -> None:
+        def against_paper(label: str, field: str, error: Callable[[dict[str, Any]], float]
+                          ) -> None:
             vals = [f"{error(r):.3f}" if (r := get(f"preset/{n}/case3")) and field in r
                     and field in ref3 else "n/a" for n in PRESETS]
             lines.append(f"| case3 | {label} against `paper` | " + " | ".join(vals) + " |")
 
         for name in ("large", "small"):
-            against_paper(f"u_{name} error",
+            against_paper(f"u_{name} error", f"u_{name}",
                           lambda r, k=f"u_{name}": abs(r[k] / ref3[k] - 1.0))
-        against_paper("bed height error (large d)",
+        against_paper("bed height error (large d)", "bed_height",
                       lambda r: abs(r["bed_height"] - ref3["bed_height"]) / r["d_large"])
-        against_paper("dp/dx error", lambda r: abs(r["dpdx"] / ref3["dpdx"] - 1.0), "dpdx")
+        against_paper("dp/dx error", "dpdx", lambda r: abs(r["dpdx"] / ref3["dpdx"] - 1.0))
     row("case3", "wall s", ".0f", "wall_s")
     row("case3", "peak memory MiB", ".0f", "peak_rss_mib")
     estimates = {n: case3_scene(fidelity(n), window).derived() for n in PRESETS}
