@@ -211,6 +211,7 @@ def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarr
     n_slabs = m._slab_start.size - 1
     serial_start = np.array([0, m.X.shape[0]], dtype=np.int64)
     order = np.arange(m.X.shape[0], dtype=np.int64)
+    hints = (m._spheres,) if hasattr(m, "_spheres") else ()  # the model's cache hints, if any
 
     def stage() -> None:
         m.begin_stage(u, v, w)
@@ -242,7 +243,7 @@ def _kernels(pkg: Any, model: Any, fields: tuple[np.ndarray, ...], pos: np.ndarr
             m.X, m.dx, m._shape, m.origin, m.periodic, m._solid, m._near, m._use_solid, m._kept,
             m._kept_moment),
         "interpolate (3 components)": lambda: pkg.interpolate(
-            u, v, w, m.X, m.dx, m.origin, m.periodic, m._U),
+            u, v, w, m.X, m.dx, m.origin, m.periodic, m._U, *hints),
         "marker forces": lambda: pkg.marker_forces(
             m._U, m._U_from, 0.5, m.offset, m.owner, m.particles.velocity,
             m.particles.angular_velocity, 1.0 / zdt, m._F, m.marker_force),

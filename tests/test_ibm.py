@@ -444,6 +444,40 @@ def test_interpolate_pair_is_two_interpolations(walls: tuple[str, ...]) -> None:
     np.testing.assert_array_equal(B2, B)
 
 
+@pytest.mark.parametrize("walls", [(), ("x-", "x+", "z-", "z+")])
+def test_the_next_sphere_hints_change_no_value(walls: tuple[str, ...]) -> None:
+    """With the markers' spheres (``Spheres``), ``interpolate`` and ``interpolate_pair`` hint
+    the next sphere's grid lines to the cache as they go: bit for bit the values without, for
+    spheres of 3 to 9 cells across against walls and across every periodic boundary (the hints
+    wrap or clamp their indices into the arrays), as the model calls them."""
+    grid = Grid((24, 20, 16), DX, walls)
+    periodic = np.array(grid.periodic, dtype=np.int8)
+    rng = np.random.default_rng(13)
+    L = np.array(grid.lengths)
+    centres = np.vstack([[0.01, 0.99, 0.5] * L, [0.5, 0.02, 0.98] * L,
+                         rng.uniform(0.0, 1.0, (5, 3)) * L])
+    radius = np.array([0.45, 0.2, 0.15, 0.3, 0.4, 0.25, 0.35])
+    particles = Particles.create(centres, radius=radius, density=2500.0)
+    model = ibm.ParticleModel(grid, particles, rho_f=1000.0, nu=1e-3, gravity=[0, 0, 0])
+    ibm.place_markers(centres, model.owner, model.offset, model.X)
+    spheres = ibm.Spheres(model.first, model.owner, np.ascontiguousarray(centres), radius)
+    first = [rng.normal(size=grid.padded) for _ in range(3)]
+    second = [rng.normal(size=grid.padded) for _ in range(3)]
+    kept = [f.copy() for f in first + second]
+    A, B, A2, B2, C = (np.empty_like(model.X) for _ in range(5))
+    ibm.interpolate(*first, model.X, DX, _origin(), periodic, A)
+    ibm.interpolate_pair(*first, *second, model.X, DX, _origin(), periodic, A2, B2)
+    ibm.interpolate(*second, model.X, DX, _origin(), periodic, B)
+    ibm.interpolate(*first, model.X, DX, _origin(), periodic, C, spheres)
+    np.testing.assert_array_equal(C, A)
+    A2[:], B2[:] = np.nan, np.nan
+    ibm.interpolate_pair(*first, *second, model.X, DX, _origin(), periodic, A2, B2, spheres)
+    np.testing.assert_array_equal(A2, A)
+    np.testing.assert_array_equal(B2, B)
+    for f, g in zip(first + second, kept, strict=True):
+        np.testing.assert_array_equal(f, g)
+
+
 def test_checkpoint_state_round_trip() -> None:
     grid = Grid((16, 16, 16), DX)
     particles = Particles.create([[0.8, 0.8, 0.8]], radius=0.3, density=1500.0)

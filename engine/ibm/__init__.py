@@ -11,6 +11,7 @@ from __future__ import annotations
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
     SLAB_WIDTH,
+    Spheres,
     counting_sort,
     interpolate,
     interpolate_pair,
@@ -31,6 +32,7 @@ from pipebed.engine.ibm.model import ParticleModel, pipe_solid_masks
 __all__ = [
     "SLAB_WIDTH",
     "ParticleModel",
+    "Spheres",
     "internal_integrals",
     "interpolate",
     "interpolate_pair",

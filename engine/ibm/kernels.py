@@ -32,12 +32,14 @@ of slabs keeps this true across a periodic boundary).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
 from pipebed.engine.contacts.neighbours import counting_sort
+from pipebed.engine.prefetch import prefetch
 
 SLAB_WIDTH = 4
 """Cells per colouring slab (at least 3 for the 3-point kernel)."""
@@ -106,6 +108,71 @@ def stencil(x: float, dx: float, org: float, n: int, periodic: int, lo: int,
     return i0, i1, i2, w0, w1, w2
 
 
+class Spheres(NamedTuple):
+    """Which sphere the markers belong to, for the cache hints of ``interpolate`` and
+    ``interpolate_pair``: the markers of sphere p are first[p]:first[p + 1] (owner[ml] = p), its
+    centre ``centre[p]`` where the markers were placed, its radius ``radius[p]``."""
+
+    first: NDArray[np.int64]
+    owner: NDArray[np.int64]
+    centre: NDArray[np.float64]
+    radius: NDArray[np.float64]
+
+
+@njit(inline="always", cache=True)
+def _hint_index(i: int, n: int, periodic: int) -> int:
+    """A padded index near i inside the array: wrapped into 1..n, or clamped to 0..n + 1."""
+    if periodic:
+        return wrap(i, n)
+    return min(max(i, 0), n + 1)
+
+
+@njit(inline="always", cache=True)
+def _hint_next_sphere(f0: NDArray[np.float64], f1: NDArray[np.float64],
+                      f2: NDArray[np.float64], g0: NDArray[np.float64], g1: NDArray[np.float64],
+                      g2: NDArray[np.float64], pair: bool, spheres: Spheres, ml: int, dx: float,
+                      periodic: NDArray[np.int8]) -> None:
+    """Cache hints for the sphere after the one of marker ml: the grid lines along z that its
+    markers' stencils can read (the rows (i, j) within R / dx + 2 of its centre, each from
+    k_c - R / dx - 2 to k_c + R / dx + 2), shared out over the markers of this sphere, so that
+    each marker hints a few lines and the next sphere's values arrive while this one is summed.
+    The fields f0, f1, f2, and g0, g1, g2 too when ``pair``. No value changes: a hint only
+    decides when a line is loaded."""
+    p = spheres.owner[ml]
+    q = p + 1
+    if q >= spheres.radius.size:
+        return
+    n_l = spheres.first[q] - spheres.first[p]
+    own = ml - spheres.first[p]
+    nx, ny, nz = f0.shape[0] - 2, f0.shape[1] - 2, f0.shape[2] - 2
+    reach = spheres.radius[q] / dx + 2.0
+    h = int(reach)
+    side = 2 * h + 1
+    rows = side * side
+    ci = int(math.floor(spheres.centre[q, 0] / dx)) + 1
+    cj = int(math.floor(spheres.centre[q, 1] / dx)) + 1
+    ck = int(math.floor(spheres.centre[q, 2] / dx)) + 1
+    klo = _hint_index(ck - h, nz, periodic[2])
+    khi = _hint_index(ck + h, nz, periodic[2])
+    if khi < klo:  # across a periodic boundary in z: no hints for this sphere
+        return
+    for r in range(own * rows // n_l, (own + 1) * rows // n_l):
+        a, b = r // side - h, r % side - h
+        if a * a + b * b > reach * reach:
+            continue
+        i = _hint_index(ci + a, nx, periodic[0])
+        j = _hint_index(cj + b, ny, periodic[1])
+        for k in range(klo, khi + 8, 8):
+            k = min(k, khi)
+            prefetch(f0, i, j, k)
+            prefetch(f1, i, j, k)
+            prefetch(f2, i, j, k)
+            if pair:
+                prefetch(g0, i, j, k)
+                prefetch(g1, i, j, k)
+                prefetch(g2, i, j, k)
+
+
 @njit(inline="always", cache=True)
 def _plane(f: NDArray[np.float64], i: int, j0: int, j1: int, j2: int, k0: int, k1: int, k2: int,
            b0: float, b1: float, b2: float, c0: float, c1: float, c2: float) -> float:
@@ -126,7 +193,8 @@ def _interp_one(f: NDArray[np.float64], i0: int, i1: int, i2: int, j0: int, j1: 
 @njit(parallel=True, cache=True)
 def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                 X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
-                periodic: NDArray[np.int8], out: NDArray[np.float64]) -> None:
+                periodic: NDArray[np.int8], out: NDArray[np.float64],
+                spheres: Spheres | None = None) -> None:
     """Velocity at the markers, out[ml, c] = U_c(X_l) (section 5, first step):
 
         U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3
@@ -135,9 +203,14 @@ def interpolate(u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.fl
     axis, -1/2 along the other two. So each axis has two stencils, the face one (component a) and
     the centre one (the other two components, origin[c, a] equal for c != a): six evaluations of
     the kernel's weights per marker, shared by the three components, instead of nine.
+
+    With ``spheres`` (the markers listed sphere by sphere) each marker also hints a share of the
+    next sphere's grid lines to the cache (``_hint_next_sphere``): the same sums, sooner.
     """
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
+        if spheres is not None:
+            _hint_next_sphere(u, v, w, u, v, w, False, spheres, ml, dx, periodic)
         x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
         fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
         ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)
@@ -158,13 +231,16 @@ def interpolate_pair(u0: NDArray[np.float64], v0: NDArray[np.float64], w0: NDArr
                      u: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64],
                      X: NDArray[np.float64], dx: float, origin: NDArray[np.float64],
                      periodic: NDArray[np.int8], out0: NDArray[np.float64],
-                     out: NDArray[np.float64]) -> None:
+                     out: NDArray[np.float64], spheres: Spheres | None = None) -> None:
     """``interpolate`` of two sets of fields at the same markers, the six stencils of each
     marker evaluated once for both: out0[ml, c] = U_c(X_l) of (u0, v0, w0) and out[ml, c] of
     (u, v, w), U_c(X_l) = sum_ijk u_c[ijk] delta_h(x_c[ijk] - X_l) dx^3 (section 5), each the
-    same sum as ``interpolate`` gives."""
+    same sum as ``interpolate`` gives (``spheres``: the cache hints of ``interpolate``, for both
+    sets)."""
     nx, ny, nz = u.shape[0] - 2, u.shape[1] - 2, u.shape[2] - 2
     for ml in prange(X.shape[0]):
+        if spheres is not None:
+            _hint_next_sphere(u0, v0, w0, u, v, w, True, spheres, ml, dx, periodic)
         x, y, z = X[ml, 0], X[ml, 1], X[ml, 2]
         fi0, fi1, fi2, fa0, fa1, fa2 = stencil(x, dx, origin[0, 0], nx, periodic[0], 0, nx + 1)
         ci0, ci1, ci2, ca0, ca1, ca2 = stencil(x, dx, origin[1, 0], nx, periodic[0], 0, nx + 1)

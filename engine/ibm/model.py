@@ -15,6 +15,7 @@ from pipebed.engine.contacts.state import ContactSetup, ContactState
 from pipebed.engine.grid import Grid
 from pipebed.engine.ibm.integrals import internal_integrals, kept_shares, marker_moments
 from pipebed.engine.ibm.kernels import (
+    Spheres,
     counting_sort,
     interpolate,
     interpolate_pair,
@@ -198,6 +199,7 @@ class ParticleModel(StageModel):
         self._placed_at = np.full((radius.size, 3), np.nan)
 
         self.radius = radius
+        self._spheres = Spheres(self.first, self.owner, self._placed_at, radius)
         self.volume = 4.0 / 3.0 * math.pi * radius**3
         self.mass = np.asarray(particles.density, dtype=np.float64) * self.volume
         self.inertia = 0.4 * self.mass * radius**2
@@ -261,7 +263,8 @@ class ParticleModel(StageModel):
         fixed = np.asarray(p.fixed, dtype=bool)
         position = np.ascontiguousarray(p.position, dtype=np.float64)
         if pending is not None and not self._placed(position):
-            interpolate(*pending, self.X, self.dx, self.origin, self.periodic, self._U_from)
+            interpolate(*pending, self.X, self.dx, self.origin, self.periodic, self._U_from,
+                        self._spheres)
             pending = None
         velocity = np.where(fixed[:, None], 0.0, p.velocity)
         omega = np.where(fixed[:, None], 0.0, p.angular_velocity)
@@ -280,10 +283,11 @@ class ParticleModel(StageModel):
         for _ in range(self.forcing_iterations):
             if pending is not None:  # both at the same markers, their stencils evaluated once
                 interpolate_pair(*pending, u, v, w, self.X, self.dx, self.origin, self.periodic,
-                                 self._U_from, self._U)
+                                 self._U_from, self._U, self._spheres)
                 pending = None
             else:
-                interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U)
+                interpolate(u, v, w, self.X, self.dx, self.origin, self.periodic, self._U,
+                            self._spheres)
             marker_forces(self._U, self._U_from, relax, self.offset, self.owner, velocity, omega,
                           1.0 / zeta_dt, self._F, self.marker_force)
             spread(u, v, w, self.X, self._F, self.dV, zeta_dt, self.dx, self.origin,
