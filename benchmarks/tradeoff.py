@@ -37,7 +37,7 @@ import resource
 import sys
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -242,18 +242,35 @@ def plan(window: float, cache: Path, pause_after_s: float | None = None
     return tasks
 
 
+def peak_rss_mib() -> float:
+    """The peak resident memory of this process, MiB: Linux's ``VmHWM``, which counts only the
+    process's own address space. (``ru_maxrss`` does not: a spawned child starts from the peak of
+    the parent it was forked from, and the parent here holds every compiled kernel, 0.7-1.1 GiB,
+    so every measurement showed at least that.) Where there is no /proc, ``ru_maxrss`` (KiB,
+    bytes on macOS)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
+
+
 def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Path) -> str:
     """Runs one measurement in this (fresh) process and writes it to the cache; a paused one
     leaves only its checkpoint."""
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = peak_rss_mib()
     t0 = time.perf_counter()
     try:
         out = fn(*args)
     except Paused as paused:
         return f"{key}: {paused}"
     out["wall_s"] = out.pop("wall_before_s", 0.0) + time.perf_counter() - t0
-    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out["run_rss_mib"] = out["peak_rss_mib"] - base / 1024
+    out["peak_rss_mib"] = peak_rss_mib()
+    out["run_rss_mib"] = out["peak_rss_mib"] - base
     path = cache / (key.replace("/", "__") + ".json")
     path.write_text(json.dumps(out, default=float))
     return f"{key}: {json.dumps(out, default=float)}"
@@ -261,6 +278,15 @@ def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Pat
 
 def _measure_item(item: tuple) -> str:
     return measure(*item)
+
+
+def run_all(items: list[tuple[str, Callable[..., dict[str, Any]], tuple, Path]],
+            jobs: int) -> Iterator[str]:
+    """Each measurement (key, function, arguments, cache) in a fresh spawned process, ``jobs``
+    at a time; yields each one's line as it ends."""
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(jobs, maxtasksperchild=1) as pool:
+        yield from pool.imap_unordered(_measure_item, items)
 
 
 def warm_up() -> None:
@@ -518,11 +544,8 @@ def main() -> None:
                              not any(p in t[0] for p in ("case3", "settling"))))
     if todo:
         warm_up()
-        ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
-            items = [(k, fn, a, args.cache) for k, fn, a in todo]
-            for line in pool.imap_unordered(_measure_item, items):
-                print(line, flush=True)
+        for line in run_all([(k, fn, a, args.cache) for k, fn, a in todo], args.jobs):
+            print(line, flush=True)
     done = {k: json.loads(p.read_text()) for k in tasks
             if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
     command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "

@@ -4,9 +4,11 @@ and continued from its checkpoint, it gives the numbers of the run in one piece,
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -52,3 +54,22 @@ def test_the_report_shows_the_bed_height_in_mm():
     text = tradeoff.report({"preset/standard/case3": standard}, "tradeoff.py", 50.0)
     assert "| case3 | bed height mm | n/a | 3.04 | n/a |" in text
     assert "| case3 | dp/dx Pa/m | n/a | -1490.10 | n/a |" in text
+
+
+def allocate(mib: int) -> dict[str, float]:
+    """A measurement that touches ``mib`` MiB of its own."""
+    block = np.ones(mib * 2**20 // 8)
+    return {"total": float(block.sum())}
+
+
+def test_a_measurements_peak_memory_is_its_own(tmp_path: Path):
+    """The peak memory of a measurement counts its spawned process alone. Before, it was Linux's
+    ``ru_maxrss``, which a spawned child inherits from its parent's peak: with the parent holding
+    the compiled kernels (1.1 GiB) every window showed 1.1 GiB and 'measured memory of the run'
+    0 MiB."""
+    held = np.ones(1024 * 2**20 // 8)  # the parent holds 1 GiB
+    lines = list(tradeoff.run_all([("probe/allocate", allocate, (96,), tmp_path)], jobs=1))
+    out = json.loads((tmp_path / "probe__allocate.json").read_text())
+    assert lines and out["total"] == 96 * 2**17
+    assert 90.0 <= out["run_rss_mib"] < 400.0  # its own 96 MiB, and not the parent's GiB
+    assert out["peak_rss_mib"] < held.nbytes / 2**20
