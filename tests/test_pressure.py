@@ -176,7 +176,7 @@ RESUMED = """
 import hashlib
 import sys
 import numpy as np
-from pipebed.engine import pressure
+from pipebed.engine import pressure, wisdom
 from pipebed.engine.boundary import fill_velocity_ghosts
 from pipebed.engine.scene import Scene
 from pipebed.engine.simulation import Simulation
@@ -202,35 +202,45 @@ if mode == "whole":  # 4 steps from a random flow (a phi to solve for), the chec
     sim.run_steps(2)
     print(fields(), transform())
 if mode == "resume":  # the last 2 steps from the checkpoint, on the machine's plans first
-    own = transform()
+    own, machines = transform(), sim.pressure.plans.wisdom
     with np.load(checkpoint) as data:
-        sim.load_state({k: data[k] for k in data.files})
+        state = {k: data[k] for k in data.files}
+    sim.load_state(state)
+    saved = wisdom.decode(state["pressure.wisdom"])
+    rebuilt = machines != saved and sim.pressure.plans.wisdom == saved
+    after = transform()
     sim.run_steps(2)
-    print(fields(), own)
+    print(fields(), own, after, rebuilt)
 """
 
 
 @pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
 def test_a_run_resumed_in_a_fresh_process_plans_from_its_checkpoints_wisdom(tmp_path):
     """The pipe (48 x 24 x 24) run 4 steps in one process, and resumed after 2 from its
-    checkpoint in another, whose machine wisdom file holds other plans of the same transforms
+    checkpoint in another, whose machine wisdom file holds other wisdom for the same transforms
     (FFTW_PATIENT's or FFTW_EXHAUSTIVE's, made in a third process ("plan"), which a measuring
-    planner takes; made again until their round-off differs from the first process's plans):
-    the resumed run rebuilds its plans from the checkpoint's wisdom and ends bit for bit where
-    the unbroken run ended."""
+    planner takes): the resumed run rebuilds its plans from the checkpoint's wisdom, its
+    transforms then round off as the first process's, and it ends bit for bit where the
+    unbroken run ended.
+
+    The other wisdom is made again until its plans round off differently from the first
+    process's, so that the resumed run would have drifted on the machine's plans; a machine
+    whose patient planners pick the measuring planner's plans each time (CI's did, in six
+    tries) checks the rebuild by the plans' wisdom and round-off alone."""
     checkpoint = tmp_path / "checkpoint.npz"
     whole, transform = in_fresh_process(RESUMED, "whole", str(checkpoint), "FFTW_MEASURE",
                                         wisdom_file=tmp_path / "first")
-    for attempt in range(6):
+    for attempt in range(4):
         foreign = tmp_path / f"other-{attempt}"
         in_fresh_process(RESUMED, "plan", str(checkpoint),
                          ("FFTW_PATIENT", "FFTW_EXHAUSTIVE")[attempt % 2], wisdom_file=foreign)
-        resumed, own = in_fresh_process(RESUMED, "resume", str(checkpoint), "FFTW_MEASURE",
-                                        wisdom_file=foreign)
+        resumed, own, after, rebuilt = in_fresh_process(
+            RESUMED, "resume", str(checkpoint), "FFTW_MEASURE", wisdom_file=foreign)
+        assert rebuilt == "True", "the plans were not rebuilt from the checkpoint's wisdom"
+        assert after == transform
         assert resumed == whole
-        if own != transform:  # the other plans do round off differently
+        if own != transform:  # the machine's plans do round off differently
             break
-    assert own != transform, "no plan other than the first process's was found to resume on"
 
 
 @pytest.mark.skipif(pressure.pyfftw is None, reason="pyfftw is not installed")
