@@ -25,6 +25,9 @@ Every measurement runs in a fresh process (``--jobs`` at a time) and is kept as 
 ``--cache``; a second call only reports, unless ``--rerun``. Every number comes from a run.
 A case-3 window checkpoints into the cache every ten minutes and continues from there when run
 again, so a window longer than one sitting runs in pieces (``--pause-after HOURS`` ends a piece).
+Ctrl-C, or SIGTERM to the command, stops it without losing a window: each running window saves
+its checkpoint at the end of its step and pauses, the measurements not yet started do not start,
+and one without a checkpoint (minutes long) is dropped on Ctrl-C and run to its end on SIGTERM.
 """
 
 from __future__ import annotations
@@ -34,10 +37,12 @@ import json
 import math
 import multiprocessing
 import resource
+import signal
 import sys
 import time
 import tomllib
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -126,6 +131,36 @@ CHECKPOINT_S = 600.0
 """Wall seconds between the checkpoints of a case-3 window."""
 
 
+class Stopped(Exception):
+    """The command was stopped by Ctrl-C or SIGTERM; its windows continue from their checkpoints."""
+
+
+_stop: Any = None
+"""In a measurement's process: the event that the command was told to stop (``run_all``)."""
+_in_window = False
+"""In a measurement's process: whether a checkpointed case-3 window is running, which pauses at
+the end of its step on the stop; any other measurement is interrupted by Ctrl-C."""
+
+
+def _listen(stop: Any) -> None:
+    """A measurement process's start: Ctrl-C and SIGTERM set ``stop`` (seen by every process
+    of the command); outside a checkpointed window, Ctrl-C also interrupts the measurement."""
+    global _stop
+    _stop = stop
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+        if signum == signal.SIGINT and not _in_window:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _stopping() -> bool:
+    return _stop is not None and _stop.is_set()
+
+
 def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
           pause_after_s: float | None = None) -> dict[str, Any]:
     """Case 3 from its seeded placement to t* = ``window``; particle means, the bed height and
@@ -135,8 +170,10 @@ def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
     With ``checkpoint``, the state and the running sums are saved there every
     ``CHECKPOINT_S`` of wall time, and a run that finds the file continues from it, bit for
     bit (the `paper` preset's window to t* = 50 takes longer than one session). After
-    ``pause_after_s`` the run saves and raises ``Paused``. The wall time returned
-    (``wall_before_s`` plus the last piece) is that of all the pieces."""
+    ``pause_after_s``, or when the command is stopped (``run_all``), the run saves at the end
+    of its step and raises ``Paused``. The wall time returned (``wall_before_s`` plus the last
+    piece) is that of all the pieces."""
+    global _in_window
     scene = case3_scene(overrides, window)
     sim = Simulation(scene)
     stats = ParticleStatistics.for_simulation(sim)
@@ -146,6 +183,7 @@ def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
     if checkpoint is not None and checkpoint.exists():
         sums, samples, wall_before = _load_window(sim, checkpoint)
     start = saved = time.perf_counter()
+    _in_window = checkpoint is not None
     while sim.proceed():
         sim.step()
         if sim.t_star >= 0.5 * window and sim.step_count % 5 == 0:
@@ -161,13 +199,15 @@ def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
         if checkpoint is None:
             continue
         clock = time.perf_counter()
-        pause = pause_after_s is not None and clock - start >= pause_after_s
+        pause = _stopping() or (pause_after_s is not None and clock - start >= pause_after_s)
         if pause or clock - saved >= CHECKPOINT_S:
             _save_window(checkpoint, sim, sums, samples, wall_before + clock - start)
             saved = clock
         if pause:
+            _in_window = False
             raise Paused(f"paused at step {sim.step_count}, t* = {sim.t_star:.3f} of {window:g};"
                          f" the same command continues from {checkpoint}")
+    _in_window = False
     out = {k: v / max(samples, 1) for k, v in sums.items()}
     if checkpoint is not None:
         checkpoint.unlink(missing_ok=True)
@@ -262,12 +302,16 @@ def peak_rss_mib() -> float:
 def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Path) -> str:
     """Runs one measurement in this (fresh) process and writes it to the cache; a paused one
     leaves only its checkpoint."""
+    if _stopping():
+        return f"{key}: not started (stopped)"
     base = peak_rss_mib()
     t0 = time.perf_counter()
     try:
         out = fn(*args)
     except Paused as paused:
         return f"{key}: {paused}"
+    except KeyboardInterrupt:
+        return f"{key}: stopped, not saved"
     out["wall_s"] = out.pop("wall_before_s", 0.0) + time.perf_counter() - t0
     out["peak_rss_mib"] = peak_rss_mib()
     out["run_rss_mib"] = out["peak_rss_mib"] - base
@@ -276,17 +320,33 @@ def measure(key: str, fn: Callable[..., dict[str, Any]], args: tuple, cache: Pat
     return f"{key}: {json.dumps(out, default=float)}"
 
 
-def _measure_item(item: tuple) -> str:
-    return measure(*item)
-
-
 def run_all(items: list[tuple[str, Callable[..., dict[str, Any]], tuple, Path]],
             jobs: int) -> Iterator[str]:
     """Each measurement (key, function, arguments, cache) in a fresh spawned process, ``jobs``
-    at a time; yields each one's line as it ends."""
+    at a time; yields each one's line as it ends. Ctrl-C or SIGTERM to this process (or Ctrl-C
+    to the measurements') stops the command: the running windows pause at the end of their
+    step, the measurements not yet started are dropped, and ``Stopped`` is raised after the
+    last running one has ended."""
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(jobs, maxtasksperchild=1) as pool:
-        yield from pool.imap_unordered(_measure_item, items)
+    stop = ctx.Event()
+    previous = {s: signal.signal(s, lambda signum, frame: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_listen, initargs=(stop,),
+                                 max_tasks_per_child=1) as pool:
+            futures = [pool.submit(measure, *item) for item in items]
+            for future in as_completed(futures):
+                if stop.is_set():
+                    for waiting in futures:
+                        waiting.cancel()
+                if not future.cancelled():
+                    yield future.result()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if stop.is_set():
+        raise Stopped("stopped: the same command continues the paused windows from their "
+                      "checkpoints")
 
 
 def warm_up() -> None:
@@ -544,8 +604,11 @@ def main() -> None:
                              not any(p in t[0] for p in ("case3", "settling"))))
     if todo:
         warm_up()
-        for line in run_all([(k, fn, a, args.cache) for k, fn, a in todo], args.jobs):
-            print(line, flush=True)
+        try:
+            for line in run_all([(k, fn, a, args.cache) for k, fn, a in todo], args.jobs):
+                print(line, flush=True)
+        except Stopped as stopped:
+            sys.exit(str(stopped))
     done = {k: json.loads(p.read_text()) for k in tasks
             if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
     command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "

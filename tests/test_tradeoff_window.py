@@ -5,8 +5,14 @@ and continued from its checkpoint, it gives the numbers of the run in one piece,
 from __future__ import annotations
 
 import json
+import os
+import signal
 import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -73,3 +79,69 @@ def test_a_measurements_peak_memory_is_its_own(tmp_path: Path):
     assert lines and out["total"] == 96 * 2**17
     assert 90.0 <= out["run_rss_mib"] < 400.0  # its own 96 MiB, and not the parent's GiB
     assert out["peak_rss_mib"] < held.nbytes / 2**20
+
+
+def started(marker: Path, fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a measurement's process, once it has written its pid to ``marker``."""
+    marker.write_text(str(os.getpid()))
+    return fn(*args)
+
+
+def stop_when_started(marker: Path, *pids_of: Callable[[int], list[int]], signum: int) -> None:
+    """In a thread: once ``marker`` names the measurement's pid, send ``signum`` to the pids
+    that each of ``pids_of`` gives for it."""
+    def wait_and_send() -> None:
+        deadline = time.monotonic() + 120.0
+        while not marker.exists() or not marker.read_text():
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+        child = int(marker.read_text())
+        for pid in [p for of in pids_of for p in of(child)]:  # in order: the command first
+            os.kill(pid, signum)
+
+    threading.Thread(target=wait_and_send, daemon=True).start()
+
+
+def test_sigterm_to_the_command_pauses_its_running_window_and_starts_nothing_more(
+        tmp_path: Path):
+    """SIGTERM to the command alone, as ``pkill -f tradeoff.py`` sends it (before: the parent
+    ended and its spawned window ran on, keeping the cores busy): the running window saves its
+    checkpoint at the end of its step and pauses, the measurement queued behind it does not
+    start, and the command raises ``Stopped``; the window continues from that checkpoint."""
+    checkpoint, marker = tmp_path / "case3.partial.npz", tmp_path / "pid"
+    items = [("probe/window", started, (marker, tradeoff.case3, DRAFT, 5.0, checkpoint),
+              tmp_path),
+             ("probe/allocate", allocate, (8,), tmp_path)]
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    stop_when_started(marker, lambda child: [os.getpid()], signum=signal.SIGTERM)
+    lines = []
+    with pytest.raises(tradeoff.Stopped, match="continues the paused windows"):
+        for line in tradeoff.run_all(items, jobs=1):
+            lines.append(line)
+    assert len(lines) in (1, 2) and lines[0].startswith("probe/window: paused at step ")
+    assert lines[1:] in ([], ["probe/allocate: not started (stopped)"])
+    assert checkpoint.exists() and not (tmp_path / "probe__allocate.json").exists()
+    with np.load(checkpoint) as saved:
+        assert 1 <= int(saved["sim.step"][0]) < 300  # the window's 5 t* are about 800 steps
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers
+
+
+def sleep(seconds: float) -> dict[str, float]:
+    time.sleep(seconds)
+    return {"slept": seconds}
+
+
+def test_ctrl_c_drops_a_measurement_without_a_checkpoint_and_stops(tmp_path: Path):
+    """Ctrl-C (SIGINT to the command and to its measurement): a measurement without a
+    checkpoint is dropped, nothing is written, and the command raises ``Stopped``."""
+    marker = tmp_path / "pid"
+    items = [("probe/sleep", started, (marker, sleep, 120.0), tmp_path)]
+    stop_when_started(marker, lambda child: [os.getpid()], lambda child: [child],
+                      signum=signal.SIGINT)
+    lines, t0 = [], time.monotonic()
+    with pytest.raises(tradeoff.Stopped):
+        for line in tradeoff.run_all(items, jobs=1):
+            lines.append(line)
+    assert lines == ["probe/sleep: stopped, not saved"] and time.monotonic() - t0 < 60.0
+    assert not (tmp_path / "probe__sleep.json").exists()
