@@ -9,6 +9,8 @@ the process has no usable GPU.
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 import types
 
@@ -18,8 +20,8 @@ import scipy.fft
 from pydantic import ValidationError
 
 from pipebed.engine import boundary, fluid, pressure
+from pipebed.engine.cuda import SIMULATOR_SWITCH_S, device
 from pipebed.engine.cuda import boundary as dboundary
-from pipebed.engine.cuda import device
 from pipebed.engine.cuda import fluid as dfluid
 from pipebed.engine.cuda.flowrate import DeviceFlowRate
 from pipebed.engine.cuda.pressure import DevicePoisson
@@ -95,6 +97,18 @@ def perturbed_state(sim: Simulation, amplitude: float = 0.02, seed: int = 3) -> 
 
 
 # ---- the device and the scene key ------------------------------------------------------------
+@pytest.mark.parametrize(("simulated", "interval"), [("1", SIMULATOR_SWITCH_S), ("0", 0.005)])
+def test_only_the_simulator_shortens_the_thread_switch_interval(simulated, interval):
+    """Under the simulator engine/cuda sets the 0.1 ms switch interval that keeps its block
+    manager's polling from stalling the simulated threads (a launch ran 10-100x slower at the
+    default); on a GPU, or importing it for a CPU run, Python's default 5 ms stays."""
+    code = "import sys, pipebed.engine.cuda; print(sys.getswitchinterval())"
+    env = {**os.environ, "NUMBA_ENABLE_CUDASIM": simulated}
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, env=env).stdout
+    assert float(out) == pytest.approx(interval)
+
+
 def test_device_key_defaults_to_cpu_and_cuda_builds_a_device_simulation():
     assert Scene.model_validate(PIPE).numerics.device == "cpu"
     assert type(Simulation(scene(PIPE))) is Simulation
