@@ -13,9 +13,11 @@ precision, adds no kernel signature.
 
 from __future__ import annotations
 
+import multiprocessing
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -82,25 +84,50 @@ PRECISIONS = ("float64", "float32")
 """The precisions the warm-up compiles for (``numerics.precision``)."""
 
 
-def compile_kernels(report: Callable[[str, float], None] | None = None) -> dict[str, float]:
+def compile_kernels(report: Callable[[str, float], None] | None = None,
+                    jobs: int = 1) -> dict[str, float]:
     """Run each warm-up scene in each precision into a scratch store; returns the wall seconds
     of each (``name`` for float64, ``name/float32``).
 
-    The first call on a machine compiles (minutes); later calls load the cache (seconds).
+    The first call on a machine compiles (minutes); later calls load the cache (seconds). With
+    ``jobs`` > 1 the precisions run in that many spawned processes at once, writing one cache:
+    their kernels are compiled apart (the float32 ones have signatures of their own), so two
+    cores compile in 0.56 of the time (173 s against 311 s on the 2-core AMD machine of
+    docs/performance.md); each precision's lines are reported once it is done. With one job the
+    kernels also end up loaded in this process.
     """
     configure_cache()
     seconds: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="pipebed-compile-") as scratch:
-        for precision in PRECISIONS:
-            for name, data in WARMUP_SCENES.items():
-                key = name if precision == "float64" else f"{name}/{precision}"
-                numerics = {**data["numerics"], "precision": precision}
-                start = time.perf_counter()
-                run(Scene.model_validate({**data, "numerics": numerics}),
-                    Path(scratch) / f"{name}_{precision}.zarr")
-                seconds[key] = time.perf_counter() - start
-                if report is not None:
-                    report(key, seconds[key])
+        if jobs <= 1:
+            for precision in PRECISIONS:
+                seconds.update(_compile_precision(precision, scratch, report))
+            return seconds
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(PRECISIONS)), mp_context=context) as pool:
+            futures = [pool.submit(_compile_precision, p, scratch) for p in PRECISIONS]
+            for future in as_completed(futures):
+                for key, value in future.result().items():
+                    seconds[key] = value
+                    if report is not None:
+                        report(key, value)
+    return seconds
+
+
+def _compile_precision(precision: str, scratch: str,
+                       report: Callable[[str, float], None] | None = None) -> dict[str, float]:
+    """The warm-up scenes in one precision (``compile_kernels``)."""
+    configure_cache()
+    seconds: dict[str, float] = {}
+    for name, data in WARMUP_SCENES.items():
+        key = name if precision == "float64" else f"{name}/{precision}"
+        numerics = {**data["numerics"], "precision": precision}
+        start = time.perf_counter()
+        run(Scene.model_validate({**data, "numerics": numerics}),
+            Path(scratch) / f"{name}_{precision}.zarr")
+        seconds[key] = time.perf_counter() - start
+        if report is not None:
+            report(key, seconds[key])
     return seconds
 
 

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -146,15 +147,17 @@ def compile_command(args: argparse.Namespace) -> int:
     from pipebed.engine import CACHE_DIR
     from pipebed.engine.warmup import PRECISIONS, WARMUP_SCENES, compile_kernels
 
+    jobs = args.jobs or min(len(PRECISIONS), os.cpu_count() or 1)
     print(f"compiling the engine's kernels into {CACHE_DIR} ({len(WARMUP_SCENES)} tiny scenes "
-          f"in {' and '.join(PRECISIONS)}; minutes the first time, seconds once cached)",
-          flush=True)
+          f"in {' and '.join(PRECISIONS)}, {jobs} at once; minutes the first time, seconds "
+          "once cached)", flush=True)
 
     def report(name: str, seconds: float) -> None:
         print(f"  {name:<32} {seconds:7.1f} s", flush=True)
 
-    seconds = compile_kernels(report)
-    print(f"done in {sum(seconds.values()):.1f} s")
+    start = time.perf_counter()
+    compile_kernels(report, jobs=jobs)
+    print(f"done in {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -211,6 +214,9 @@ def parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("compile", aliases=["warmup"],
                         help="compile the kernels into the cache ahead of the first run")
+    sp.add_argument("--jobs", type=int, default=0,
+                    help="processes compiling at once (default: one per precision, at most one "
+                         "per core)")
     sp.set_defaults(func=compile_command)
 
     sp = sub.add_parser("plot", help="write PNGs of the paper's figure types from a store")

@@ -141,6 +141,18 @@ print(json.dumps({"compiled": sum(map(len, before.values())), "new": new}))
 """
 
 
+def test_pipebed_compile_runs_the_precisions_in_parallel_processes():
+    """``pipebed compile --jobs 2`` runs each warm-up scene once in each precision, the two
+    precisions in two spawned processes, and reports every one of them."""
+    command = [str(Path(sys.executable).with_name("pipebed")), "compile", "--jobs", "2"]
+    out = subprocess.run(command, env={**os.environ, "NUMBA_NUM_THREADS": "1"}, check=True,
+                         capture_output=True, text=True, cwd=REPO, timeout=840).stdout
+    assert "float64 and float32, 2 at once" in out
+    reported = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    assert sorted(reported) == sorted([*WARMUP_SCENES, *(f"{n}/float32" for n in WARMUP_SCENES)])
+    assert out.splitlines()[-1].startswith("done in ")
+
+
 def test_compile_covers_every_kernel_of_the_scenes():
     """After ``pipebed compile``, running (and resuming) every scene of scenes/, in float64 and
     in float32 (the first-run scene also from a settled start), needs no kernel signature the
