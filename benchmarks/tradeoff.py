@@ -184,30 +184,31 @@ def case3(overrides: list[str], window: float, checkpoint: Path | None = None,
         sums, samples, wall_before = _load_window(sim, checkpoint)
     start = saved = time.perf_counter()
     _in_window = checkpoint is not None
-    while sim.proceed():
-        sim.step()
-        if sim.t_star >= 0.5 * window and sim.step_count % 5 == 0:
-            pt = sim.particles
-            stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
-            now = {"bed_height": stats.bed_height(), "dpdx": sim.pressure_gradient()}
-            for s, name in enumerate(names):
-                now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
-                now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
-            for k, v in now.items():
-                sums[k] = sums.get(k, 0.0) + v
-            samples += 1
-        if checkpoint is None:
-            continue
-        clock = time.perf_counter()
-        pause = _stopping() or (pause_after_s is not None and clock - start >= pause_after_s)
-        if pause or clock - saved >= CHECKPOINT_S:
-            _save_window(checkpoint, sim, sums, samples, wall_before + clock - start)
-            saved = clock
-        if pause:
-            _in_window = False
-            raise Paused(f"paused at step {sim.step_count}, t* = {sim.t_star:.3f} of {window:g};"
-                         f" the same command continues from {checkpoint}")
-    _in_window = False
+    try:
+        while sim.proceed():
+            sim.step()
+            if sim.t_star >= 0.5 * window and sim.step_count % 5 == 0:
+                pt = sim.particles
+                stats.sample(pt.position, pt.velocity, pt.radius, pt.species, False)
+                now = {"bed_height": stats.bed_height(), "dpdx": sim.pressure_gradient()}
+                for s, name in enumerate(names):
+                    now[f"u_{name}"] = float(pt.velocity[pt.species == s, 0].mean())
+                    now[f"z_{name}"] = float(pt.position[pt.species == s, 2].mean())
+                for k, v in now.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                samples += 1
+            if checkpoint is None:
+                continue
+            clock = time.perf_counter()
+            pause = _stopping() or (pause_after_s is not None and clock - start >= pause_after_s)
+            if pause or clock - saved >= CHECKPOINT_S:
+                _save_window(checkpoint, sim, sums, samples, wall_before + clock - start)
+                saved = clock
+            if pause:
+                raise Paused(f"paused at step {sim.step_count}, t* = {sim.t_star:.3f} of "
+                             f"{window:g}; the same command continues from {checkpoint}")
+    finally:
+        _in_window = False
     out = {k: v / max(samples, 1) for k, v in sums.items()}
     if checkpoint is not None:
         checkpoint.unlink(missing_ok=True)

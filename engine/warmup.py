@@ -92,7 +92,7 @@ def compile_kernels(report: Callable[[str, float], None] | None = None,
     The first call on a machine compiles (minutes); later calls load the cache (seconds). With
     ``jobs`` > 1 the precisions run in that many spawned processes at once, writing one cache:
     their kernels are compiled apart (the float32 ones have signatures of their own), so two
-    cores compile in 0.56 of the time (173 s against 311 s on the 2-core AMD machine of
+    cores compile in 0.56 of the time (177 s against 317 s on the 2-core AMD machine of
     docs/performance.md); each precision's lines are reported once it is done. With one job the
     kernels also end up loaded in this process.
     """

@@ -16,7 +16,7 @@ them in a loop that holds the GIL; whenever a simulated thread lets the GIL go (
 lock of an atomic, a NumPy call), the poll keeps it for a whole interval. At 5 ms a launch ran
 10-100 times slower than its work, by chance from run to run: spreading 300 markers took 75 s
 against 3.5 s at 0.1 ms, three RK stages of the particle model (tests/test_cuda_particles.py)
-36-76 s against 10-11 s."""
+36-76 s against 9.5-11 s."""
 
 if config.ENABLE_CUDASIM:
     sys.setswitchinterval(SIMULATOR_SWITCH_S)
