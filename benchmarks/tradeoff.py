@@ -25,6 +25,9 @@ Every measurement runs in a fresh process (``--jobs`` at a time) and is kept as 
 ``--cache``; a second call only reports, unless ``--rerun``. Every number comes from a run.
 A case-3 window checkpoints into the cache every ten minutes and continues from there when run
 again, so a window longer than one sitting runs in pieces (``--pause-after HOURS`` ends a piece).
+A cache of case-3 windows alone (``--only preset/NAME/case3 --window 50``) writes its own table,
+``<!-- table:case3_window50 -->``, per preset with the differences from `paper`; each table of the
+page is written only from the measurements it shows.
 Ctrl-C, or SIGTERM to the command, stops it without losing a window: each running window saves
 its checkpoint at the end of its step and pauses, the measurements not yet started do not start,
 and one without a checkpoint (minutes long) is dropped on Ctrl-C and run to its end on SIGTERM.
@@ -532,6 +535,38 @@ def precision_report(done: dict[str, dict[str, Any]], window: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def window_report(done: dict[str, dict[str, Any]], window: float) -> str:
+    """A cache of case-3 windows alone (the long window, run on its own): per preset the means
+    over t* in [window / 2, window], each with its error against `paper`, and the cost."""
+    ref = done.get("preset/paper/case3")
+
+    def error(r: dict[str, Any], field: str) -> str:
+        if ref is None or r is ref:
+            return ""
+        if field == "bed_height":
+            return f" ({(r[field] - ref[field]) / r['d_large']:+.2f} d)"
+        return f" ({100.0 * (r[field] / ref[field] - 1.0):+.1f} %)"
+
+    lines = [f"Case 3 from its seeded placement to t* = {window:g}, means over t* "
+             f"{window / 2:g}-{window:g} (every fifth step); in brackets the difference from "
+             "`paper` (relative, and for the bed height in large diameters d). The wall time "
+             "is that of all the window's pieces.", "",
+             "| preset | cells | steps | cells x steps | u_large m/s | u_small m/s "
+             "| bed height mm | dp/dx Pa/m | wall s |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name in PRESETS:
+        r = done.get(f"preset/{name}/case3")
+        if r is None:
+            lines.append(f"| {name} | not run | | | | | | | |")
+            continue
+        lines.append(f"| {name} | {r['cells']:,} | {r['steps']:,} | "
+                     f"{r['cells'] * r['steps']:.2e} | {r['u_large']:.4f}{error(r, 'u_large')} | "
+                     f"{r['u_small']:.4f}{error(r, 'u_small')} | "
+                     f"{r['bed_height'] * MM:.2f}{error(r, 'bed_height')} | "
+                     f"{r['dpdx']:.1f}{error(r, 'dpdx')} | {r['wall_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 def pareto(done: dict[str, dict[str, Any]], png: Path) -> None:
     fig, ax = plt.subplots(figsize=(8.5, 4.2))
     problems = {"pipe": ("s", "pipe flow (L2)"), "stokes": ("o", "Stokes array (K)"),
@@ -614,10 +649,15 @@ def main() -> None:
             if (p := args.cache / (k.replace("/", "__") + ".json")).exists()}
     command = ("NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/tradeoff.py "
                f"--window {args.window:g}")
-    tables = {"precision": precision_report(done, window=args.window)}
-    if any(k.startswith("preset/") for k in done):  # else the page keeps the table it has
+    # each table from the measurements it shows; the page keeps the others as they are
+    tables = {}
+    if any(k.startswith("knob/precision/") for k in done):
+        tables["precision"] = precision_report(done, window=args.window)
+    if any(k.startswith("preset/") and not k.endswith("/case3") for k in done):
         tables["report"] = report(done, command, args.window)
         pareto(done, args.png)
+    elif any(k.startswith("preset/") for k in done):
+        tables[f"case3_window{args.window:g}"] = window_report(done, args.window)
     validate_bounce.write_doc(args.md, tables, DOC_STUB)
     print("\n\n".join(tables.values()))
 

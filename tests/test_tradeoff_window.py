@@ -62,6 +62,35 @@ def test_the_report_shows_the_bed_height_in_mm():
     assert "| case3 | dp/dx Pa/m | n/a | -1490.10 | n/a |" in text
 
 
+def test_a_cache_of_windows_writes_their_table_against_paper_and_keeps_the_others(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """The long window runs on its own cache: its table gives each preset's difference from
+    `paper`, and the page's precision and reference-problem tables stay as they are (before,
+    such a cache replaced the precision table with its one estimate row)."""
+    window = {"steps": 100, "cells": 1000, "samples": 10, "d_large": 0.001, "wall_s": 50.0,
+              "z_large": 0.002, "z_small": 0.0015}
+    paper = {**window, "u_large": 0.1, "u_small": 0.05, "bed_height": 0.003, "dpdx": -1500.0}
+    draft = {**window, "u_large": 0.09, "u_small": 0.051, "bed_height": 0.0028, "dpdx": -1530.0}
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for name, r in (("paper", paper), ("draft", draft)):
+        (cache / f"preset__{name}__case3.json").write_text(json.dumps(r))
+    md = tmp_path / "tradeoff.md"
+    md.write_text("<!-- table:report -->\nreference problems\n<!-- /table:report -->\n"
+                  "<!-- table:precision -->\nfloat32\n<!-- /table:precision -->\n")
+    monkeypatch.setattr(sys, "argv", ["tradeoff.py", "--only", "none", "--window", "50",
+                                      "--cache", str(cache), "--md", str(md),
+                                      "--png", str(tmp_path / "p.png")])
+    tradeoff.main()
+    text = md.read_text()
+    assert "reference problems\n" in text and "float32\n" in text
+    assert ("| draft | 1,000 | 100 | 1.00e+05 | 0.0900 (-10.0 %) | 0.0510 (+2.0 %) "
+            "| 2.80 (-0.20 d) | -1530.0 (+2.0 %) | 50 |") in text
+    assert "| standard | not run |" in text
+    assert "| paper | 1,000 | 100 | 1.00e+05 | 0.1000 | 0.0500 | 3.00 | -1500.0 | 50 |" in text
+    assert not (tmp_path / "p.png").exists()
+
+
 def allocate(mib: int) -> dict[str, float]:
     """A measurement that touches ``mib`` MiB of its own."""
     block = np.ones(mib * 2**20 // 8)
